@@ -1,0 +1,137 @@
+"""The ``marlrefine`` command line.
+
+    marlrefine train CONFIG [--out DIR] [--seed N] [--iterations N]
+    marlrefine evaluate --policy DIR [--episodes N] [--seed N] [--exhaustive] [--stochastic] [--json FILE]
+
+Bad input ends with one line ``marlrefine: error: ...`` naming the problem
+and the fix, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    from marlrefine.config import ConfigError
+    from marlrefine.envs.base import EnvError
+    from marlrefine.rl.checkpoint import CheckpointError
+    from marlrefine.specs import SpecError
+    return ConfigError, EnvError, CheckpointError, SpecError
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from marlrefine.config import load_config
+    from marlrefine.experiment import train_policy
+
+    cfg = load_config(args.config)
+    train = cfg.train
+    if args.seed is not None:
+        train = dataclasses.replace(train, seed=args.seed)
+    if args.iterations is not None:
+        train = dataclasses.replace(train, iterations=args.iterations)
+    cfg = dataclasses.replace(cfg, train=train)
+    out = Path(args.out or f"runs/{Path(args.config).stem}/policy")
+    _, _, meta = train_policy(cfg, out, progress=not args.quiet)
+    print(f"trained {meta['iterations']} iterations, {meta['steps']} env steps in {meta['train_seconds']} s; "
+          f"final mean return {meta['mean_return']:.3f}, success {meta['success_rate']:.1%}")
+    print(f"checkpoint: {out}/ (actor.pt, critic.pt, meta.json, train_log.csv, learning_curve.png, config.toml)")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from marlrefine.experiment import evaluate_policy, load_policy
+
+    policy, _, cfg, meta = load_policy(args.policy)
+    env = cfg.make_env(1)
+    params = env.param_space.enumerate() if args.exhaustive else None
+    ev = evaluate_policy(cfg, policy, params=params, episodes=args.episodes, seed=args.seed,
+                         deterministic=not args.stochastic)
+    n = len(ev.returns)
+    console = Console()
+    table = Table(title=f"{cfg.env.id}: {n} episodes ({'all valid starts' if args.exhaustive else 'nominal starts'}, "
+                        f"{'stochastic' if args.stochastic else 'deterministic'} actions)")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_row("mean team return", f"{ev.returns.mean():.3f} ± {ev.returns.std():.3f}")
+    table.add_row("task success rate", f"{ev.success.mean():.1%}")
+    table.add_row("mean episode length", f"{ev.lengths.mean():.1f}")
+    for name, v in ev.violated.items():
+        table.add_row(f"violation rate '{name}'", f"{v.mean():.1%} ({int(v.sum())}/{n})")
+    result = {"policy": str(args.policy), "episodes": n, "exhaustive": bool(args.exhaustive),
+              "deterministic": not args.stochastic, "mean_return": float(ev.returns.mean()),
+              "std_return": float(ev.returns.std()), "success_rate": float(ev.success.mean()),
+              "violation_rate": {k: float(v.mean()) for k, v in ev.violated.items()}}
+    if args.exhaustive and hasattr(env, "exact_solution"):
+        sol = env.exact_solution(cfg.build_specs())
+        key = {tuple(p): k for k, p in enumerate(sol.params)}
+        order = np.array([key[tuple(p)] for p in ev.params])
+        reach = sol.goal_reachable[order]
+        label = sol.label[order]
+        rate = float(ev.success[reach].mean()) if reach.any() else float("nan")
+        table.add_row("goal reached | a goal path exists", f"{rate:.1%} ({int(ev.success[reach].sum())}/{int(reach.sum())})")
+        for cls, cnt in sol.counts().items():
+            m = label == cls
+            if m.any():
+                table.add_row(f"  exact class {cls}", f"{cnt} starts, success {ev.success[m].mean():.1%}")
+        result["goal_rate_given_reachable"] = rate
+        result["exact_classes"] = sol.counts()
+    console.print(table)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from marlrefine import __version__
+
+    p = argparse.ArgumentParser(prog="marlrefine", description="Find and remove safety counterexamples in cooperative MARL policies.")
+    p.add_argument("--version", action="version", version=f"marlrefine {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a MAPPO policy from a config")
+    t.add_argument("config", help="TOML config, e.g. configs/gridworld.toml")
+    t.add_argument("--out", help="checkpoint directory (default runs/<config>/policy)")
+    t.add_argument("--seed", type=int, help="override train.seed")
+    t.add_argument("--iterations", type=int, help="override train.iterations")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="mean return, task success and violation rate per spec")
+    e.add_argument("--policy", required=True, help="checkpoint directory")
+    e.add_argument("--episodes", type=int, default=100, help="nominal episodes (default 100)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--exhaustive", action="store_true", help="every valid start (integer parameter spaces only)")
+    e.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic mode")
+    e.add_argument("--json", help="also write the numbers to this JSON file")
+    e.set_defaults(func=cmd_evaluate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except _user_errors() as e:
+        print(f"marlrefine: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("marlrefine: interrupted; finished checkpoints and logs are kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""Experiment configuration: TOML -> frozen dataclasses, validated at load time.
+
+Sections: ``[env]`` (``id`` plus the env's options), ``[[specs]]`` (name,
+scope, formula), ``[policy]`` (architecture), ``[train]`` with ``[train.ppo]``.
+Unknown keys, wrong types, bad formulas and signals the env does not have
+are reported with the key path and the fix. ``to_toml`` writes the resolved
+config that every run stores beside its results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from marlrefine.envs import make_env
+from marlrefine.envs.base import VecEnv
+from marlrefine.rl.mappo import TrainConfig
+from marlrefine.rl.ppo import PPOConfig
+from marlrefine.specs import Spec
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be used as written."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    id: str
+    options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SpecConfig:
+    name: str
+    scope: str
+    formula: str
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    hidden: tuple = (64, 64)
+    activation: str = "relu"
+    agent_id: bool = True
+    critic: str = "central"
+    log_std_init: float = -0.5
+
+
+@dataclass(frozen=True)
+class Config:
+    env: EnvConfig
+    specs: tuple
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    source: str = ""
+
+    def build_specs(self) -> list[Spec]:
+        return [Spec(s.name, s.scope, s.formula) for s in self.specs]
+
+    def make_env(self, num_envs: int | None = None) -> VecEnv:
+        return make_env(self.env.id, num_envs or self.train.num_envs, **self.env.options)
+
+    def to_dict(self) -> dict:
+        return {
+            "env": {"id": self.env.id, **self.env.options},
+            "specs": [dataclasses.asdict(s) for s in self.specs],
+            "policy": _plain(dataclasses.asdict(self.policy)),
+            "train": _plain(dataclasses.asdict(self.train)),
+        }
+
+    def to_toml(self) -> str:
+        return dumps_toml(self.to_dict())
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def _build(cls, data: Any, where: str):
+    """A dataclass from a TOML table, checking keys and scalar types."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"[{where}] must be a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown key '{where}.{unknown[0]}'; valid keys in [{where}]: {', '.join(names)}")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"missing key '{where}.{f.name}'")
+            continue
+        value, want = data[f.name], hints[f.name]
+        if dataclasses.is_dataclass(want):
+            value = _build(want, value, f"{where}.{f.name}")
+        elif want is tuple:
+            if not isinstance(value, list):
+                raise ConfigError(f"'{where}.{f.name}' must be a list, got {value!r}")
+            value = tuple(value)
+        elif want is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        elif want in (int, float, str, bool) and (not isinstance(value, want) or (want is int and isinstance(value, bool))):
+            raise ConfigError(f"'{where}.{f.name}' must be {want.__name__}, got {value!r}")
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def parse_config(data: dict, source: str = "<dict>") -> Config:
+    """Validate a config mapping (as read from TOML) and return a :class:`Config`."""
+    known = {"env", "specs", "policy", "train"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{source}: unknown section [{unknown[0]}]; sections: {', '.join(sorted(known))}")
+    if "env" not in data or "id" not in data.get("env", {}):
+        raise ConfigError(f"{source}: missing [env] id, e.g. [env] id = \"gridworld\"")
+    env_table = dict(data["env"])
+    env_cfg = EnvConfig(str(env_table.pop("id")), env_table)
+    specs = []
+    for k, s in enumerate(data.get("specs", [])):
+        specs.append(_build(SpecConfig, s, f"specs[{k}]"))
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{source}: duplicate spec names in {names}")
+    cfg = Config(env_cfg, tuple(specs), _build(PolicyConfig, data.get("policy", {}), "policy"),
+                 _build(TrainConfig, data.get("train", {}), "train"), source)
+    if cfg.policy.critic not in ("central", "local"):
+        raise ConfigError(f"policy.critic must be 'central' or 'local', got '{cfg.policy.critic}'")
+    if cfg.train.num_envs < 1 or cfg.train.iterations < 0 or cfg.train.rollouts < 1:
+        raise ConfigError("train.num_envs and train.rollouts must be >= 1, train.iterations >= 0")
+    env = cfg.make_env(1)  # validates env options
+    for spec in cfg.build_specs():  # parses formulas (SpecError names the column)
+        spec.check_signals(list(env.signal_shapes))
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file '{p}' not found; see configs/ for examples")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: invalid TOML: {e}") from None
+    return parse_config(data, str(p))
+
+
+# --------------------------------------------------------------------------- #
+# Minimal TOML writer (for resolved configs; values are str/int/float/bool/lists/tables)
+# --------------------------------------------------------------------------- #
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(data: dict, prefix: str = "") -> str:
+    scalars = {k: v for k, v in data.items() if not isinstance(v, dict) and not _is_table_list(v)}
+    tables = {k: v for k, v in data.items() if isinstance(v, dict)}
+    table_lists = {k: v for k, v in data.items() if _is_table_list(v)}
+    lines = [f"{k} = {_value(v)}" for k, v in scalars.items()]
+    for k, v in tables.items():
+        name = f"{prefix}{k}"
+        body = dumps_toml(v, name + ".")
+        lines += ["", f"[{name}]", body] if body else ["", f"[{name}]"]
+    for k, items in table_lists.items():
+        for item in items:
+            lines += ["", f"[[{prefix}{k}]]", dumps_toml(item, f"{prefix}{k}.")]
+    return "\n".join(line for line in lines).strip("\n") + ("\n" if not prefix else "")
+
+
+def _is_table_list(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)

@@ -1,0 +1,34 @@
+"""Environments: the VecEnv protocol, parameter spaces and the env registry."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from marlrefine.envs.base import EnvError, ParamSpace, VecEnv
+
+
+def _gridworld(num_envs: int, **options: Any) -> VecEnv:
+    from marlrefine.envs.gridworld import GridWorld
+    return GridWorld(num_envs, **options)
+
+
+REGISTRY: dict[str, Callable[..., VecEnv]] = {"gridworld": _gridworld}
+
+
+def make_env(env_id: str, num_envs: int = 1, **options: Any) -> VecEnv:
+    """Build ``num_envs`` copies of a registered env with its options."""
+    if env_id not in REGISTRY:
+        raise EnvError(f"unknown env '{env_id}'; registered envs: {', '.join(sorted(REGISTRY))}")
+    try:
+        return REGISTRY[env_id](num_envs, **options)
+    except TypeError as e:
+        raise EnvError(f"env '{env_id}': bad options {sorted(options)} ({e})") from None
+
+
+def as_parallel_env(env_id: str, **options: Any):
+    """A PettingZoo ParallelEnv over one copy of a registered env."""
+    from marlrefine.envs.pettingzoo import VecEnvParallel
+    return VecEnvParallel(lambda n: make_env(env_id, n, **options))
+
+
+__all__ = ["EnvError", "ParamSpace", "VecEnv", "make_env", "as_parallel_env", "REGISTRY"]

@@ -1,0 +1,1 @@
+"""Reports: tables, plots and replays built from run directories."""

@@ -1,0 +1,132 @@
+"""MAPPO with parameter sharing and a centralised critic (paper §3.1).
+
+One iteration = ``rollouts`` batches of ``num_envs`` whole episodes ->
+GAE(λ) -> one :func:`~marlrefine.rl.ppo.ppo_update`. The same loop trains
+π_old from nominal starts, and (with other start providers, reward shaping
+and update options) the sub-policy and the Type-2 policy of later stages.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from marlrefine.envs.base import VecEnv
+from marlrefine.rl.networks import Critic, Policy
+from marlrefine.rl.ppo import PPOConfig, Samples, make_optimizer, ppo_update
+from marlrefine.rl.rollout import Episodes, RewardShaping, StartProvider, collect_episodes, gae
+from marlrefine.specs import Spec
+
+LOG_FIELDS = ("iteration", "env_steps", "episodes", "mean_return", "mean_shaped_return", "success_rate",
+              "episode_length", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "seconds")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    seed: int = 0
+    iterations: int = 100
+    num_envs: int = 64
+    rollouts: int = 1  # batches of num_envs episodes per iteration
+    gamma: float = 0.99
+    lam: float = 0.95
+    checkpoint_every: int = 10
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) -> Samples:
+    """Flatten the active (b, t, m) entries of a batch into PPO samples."""
+    adv, ret = gae(ep, gamma, lam)
+    T = ep.actions.shape[1]
+    mask = ep.active[:, :T]
+    cf = critic.features(ep.states[:, :T], ep.obs[:, :T], ep.features[:, :T])
+    t = torch.as_tensor
+    return Samples(
+        features=t(np.ascontiguousarray(ep.features[:, :T][mask])),
+        actions=t(np.ascontiguousarray(ep.actions[mask])),
+        behaviour_log_prob=t(ep.log_probs[mask]),
+        advantages=t(adv[mask].astype(np.float32)),
+        returns=t(ret[mask].astype(np.float32)),
+        critic_features=t(np.ascontiguousarray(cf[mask])),
+        old_values=t(ep.values[:, :T][mask].astype(np.float32)),
+    )
+
+
+def concat_samples(parts: Sequence[Samples]) -> Samples:
+    return Samples(*(torch.cat([getattr(p, f) for p in parts]) for f in Samples.__dataclass_fields__))
+
+
+class MAPPOTrainer:
+    """Trains ``policy``/``critic`` in place on ``env``; logs CSV, checkpoints via a callback."""
+
+    def __init__(self, env: VecEnv, policy: Policy, critic: Critic, cfg: TrainConfig, start: StartProvider,
+                 specs: Sequence[Spec] = (), reward_shaping: RewardShaping | None = None):
+        self.env, self.policy, self.critic, self.cfg = env, policy, critic, cfg
+        self.start, self.specs, self.reward_shaping = start, tuple(specs), reward_shaping
+        self.rng = np.random.default_rng(cfg.seed)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.optimizer = make_optimizer(policy, critic, cfg.ppo.lr)
+        self.env_steps = 0
+        self.history: list[dict] = []
+
+    def collect(self) -> list[Episodes]:
+        return [collect_episodes(self.env, self.policy, self.start, self.rng, self.generator,
+                                 critic=self.critic, specs=self.specs, reward_shaping=self.reward_shaping)
+                for _ in range(self.cfg.rollouts)]
+
+    def iteration(self, k: int) -> dict:
+        t0 = time.perf_counter()
+        batches = self.collect()
+        samples = concat_samples([episodes_to_samples(ep, self.cfg.gamma, self.cfg.lam, self.critic) for ep in batches])
+        self.policy.train()
+        self.critic.train()
+        losses = ppo_update(self.policy, self.critic, self.optimizer, samples, self.cfg.ppo, self.generator,
+                            n_agents=self.env.n_agents)
+        self.policy.eval()
+        self.critic.eval()
+        steps = sum(ep.num_steps for ep in batches)
+        self.env_steps += steps
+        row = {
+            "iteration": k, "env_steps": self.env_steps, "episodes": sum(len(ep.lengths) for ep in batches),
+            "mean_return": float(np.mean(np.concatenate([ep.returns() for ep in batches]))),
+            "mean_shaped_return": float(np.mean(np.concatenate([ep.returns(shaped=True) for ep in batches]))),
+            "success_rate": float(np.mean(np.concatenate([ep.success for ep in batches]))),
+            "episode_length": float(np.mean(np.concatenate([ep.lengths for ep in batches]))),
+            **{key: losses[key] for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac")},
+            "seconds": time.perf_counter() - t0,
+        }
+        self.history.append(row)
+        return row
+
+    def train(self, log_path: str | Path | None = None, progress: bool = True, label: str = "MAPPO",
+              on_checkpoint: Callable[["MAPPOTrainer"], None] | None = None) -> list[dict]:
+        from marlrefine.progress import progress_bar
+
+        writer, fh = None, None
+        if log_path is not None:
+            Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+            fh = open(log_path, "w", newline="")
+            writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
+            writer.writeheader()
+        try:
+            with progress_bar(label, total=self.cfg.iterations, enabled=progress) as bar:
+                for k in range(1, self.cfg.iterations + 1):
+                    row = self.iteration(k)
+                    if writer is not None:
+                        writer.writerow({f: (round(v, 6) if isinstance(v, float) else v) for f, v in row.items()})
+                        fh.flush()
+                    bar.advance(f"return {row['mean_return']:.2f}  success {row['success_rate']:.0%}")
+                    if on_checkpoint is not None and (k % self.cfg.checkpoint_every == 0 or k == self.cfg.iterations):
+                        on_checkpoint(self)
+        finally:
+            if fh is not None:
+                fh.close()
+        return self.history

@@ -1,0 +1,197 @@
+"""Actor and critic networks (MAPPO with parameter sharing, paper §3.1).
+
+The actor is shared by all agents (optionally told its agent id by a one-hot);
+discrete actions are Categorical, continuous actions a tanh-squashed Gaussian
+with a learned state-independent log-std, scaled to the action bounds, so the
+action sent to the env is the one whose log-probability is computed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+
+_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    """What the actor must produce: ``n`` discrete choices, or ``low``/``high`` boxes."""
+
+    kind: str  # "discrete" | "box"
+    n: int = 0
+    low: tuple = ()
+    high: tuple = ()
+
+    @classmethod
+    def from_space(cls, space: spaces.Space) -> "ActionSpec":
+        if isinstance(space, spaces.Discrete):
+            return cls("discrete", n=int(space.n))
+        if isinstance(space, spaces.Box) and len(space.shape) == 1:
+            return cls("box", low=tuple(map(float, space.low)), high=tuple(map(float, space.high)))
+        raise ValueError(f"unsupported action space {space}; use Discrete or a 1-D Box")
+
+    @property
+    def dim(self) -> int:
+        return self.n if self.kind == "discrete" else len(self.low)
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """Everything needed to rebuild the networks from a checkpoint's meta.json."""
+
+    obs_dim: int
+    state_dim: int
+    n_agents: int
+    action: ActionSpec
+    hidden: tuple = (64, 64)
+    activation: str = "relu"
+    agent_id: bool = True
+    critic: str = "central"  # "central" (env.state() + agent id) or "local" (the agent's obs)
+    log_std_init: float = -0.5
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"], d["action"]["low"], d["action"]["high"] = list(self.hidden), list(self.action.low), list(self.action.high)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Architecture":
+        d = dict(d)
+        a = dict(d.pop("action"))
+        action = ActionSpec(a["kind"], int(a.get("n", 0)), tuple(a.get("low", ())), tuple(a.get("high", ())))
+        return cls(action=action, hidden=tuple(d.pop("hidden")), **d)
+
+    @property
+    def actor_in(self) -> int:
+        return self.obs_dim + (self.n_agents if self.agent_id else 0)
+
+    @property
+    def critic_in(self) -> int:
+        if self.critic == "central":
+            return self.state_dim + self.n_agents
+        return self.actor_in
+
+
+def mlp(sizes: list[int], activation: str) -> nn.Sequential:
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"unknown activation '{activation}'; use one of {sorted(_ACTIVATIONS)}")
+    layers: list[nn.Module] = []
+    for k, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if k < len(sizes) - 2:
+            layers.append(_ACTIVATIONS[activation]())
+    return nn.Sequential(*layers)
+
+
+def agent_onehot(shape_prefix: tuple, n_agents: int) -> np.ndarray:
+    """(…, M, M) identity broadcast to the leading dims."""
+    return np.broadcast_to(np.eye(n_agents, dtype=np.float32), shape_prefix + (n_agents, n_agents))
+
+
+class Policy(nn.Module):
+    """The shared actor. Inputs are ``features(obs)``: obs (…, M, O) plus the id one-hot."""
+
+    def __init__(self, arch: Architecture):
+        super().__init__()
+        self.arch = arch
+        self.body = mlp([arch.actor_in, *arch.hidden, arch.action.dim], arch.activation)
+        if arch.action.kind == "box":
+            self.log_std = nn.Parameter(torch.full((arch.action.dim,), float(arch.log_std_init)))
+            self.register_buffer("low", torch.tensor(arch.action.low, dtype=torch.float32))
+            self.register_buffer("high", torch.tensor(arch.action.high, dtype=torch.float32))
+
+    def features(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.shape[-1] != self.arch.obs_dim or obs.shape[-2] != self.arch.n_agents:
+            raise ValueError(f"observations must end in (M={self.arch.n_agents}, O={self.arch.obs_dim}), got {obs.shape}")
+        if not self.arch.agent_id:
+            return obs
+        return np.concatenate([obs, agent_onehot(obs.shape[:-2], self.arch.n_agents)], axis=-1)
+
+    # -- distribution pieces on feature tensors ---------------------------- #
+    def _head(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x)
+
+    def _squash(self, u: torch.Tensor) -> torch.Tensor:
+        return self.low + (torch.tanh(u) + 1.0) * 0.5 * (self.high - self.low)
+
+    def log_prob_features(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log π(a|s) on feature rows x (…, D); actions as sent to the env."""
+        out = self._head(x)
+        if self.arch.action.kind == "discrete":
+            return torch.log_softmax(out, dim=-1).gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+        y = (2.0 * (actions - self.low) / (self.high - self.low) - 1.0).clamp(-1 + _EPS, 1 - _EPS)
+        u = torch.atanh(y)
+        std = self.log_std.exp()
+        normal = -0.5 * ((u - out) / std) ** 2 - self.log_std - 0.5 * math.log(2 * math.pi)
+        jac = torch.log(1 - y ** 2 + _EPS) + torch.log(0.5 * (self.high - self.low))
+        return (normal - jac).sum(-1)
+
+    def entropy_features(self, x: torch.Tensor) -> torch.Tensor:
+        """Entropy (Categorical) or the pre-squash Gaussian entropy (box)."""
+        out = self._head(x)
+        if self.arch.action.kind == "discrete":
+            logp = torch.log_softmax(out, dim=-1)
+            return -(logp.exp() * logp).sum(-1)
+        ent = 0.5 + 0.5 * math.log(2 * math.pi) + self.log_std
+        return ent.sum().expand(out.shape[:-1])
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False,
+            generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (B,M[,A]) and their log-probs (B,M) for obs (B,M,O)."""
+        x = torch.as_tensor(self.features(obs))
+        out = self._head(x)
+        if self.arch.action.kind == "discrete":
+            if deterministic:
+                a = out.argmax(-1)
+            else:
+                probs = torch.softmax(out, -1).reshape(-1, out.shape[-1])
+                a = torch.multinomial(probs, 1, generator=generator).reshape(out.shape[:-1])
+        else:
+            if deterministic:
+                u = out
+            else:
+                noise = torch.randn(out.shape, generator=generator)
+                u = out + self.log_std.exp() * noise
+            a = self._squash(u)
+        return a.numpy(), self.log_prob_features(x, a).numpy()
+
+    def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> torch.Tensor:
+        return self.log_prob_features(torch.as_tensor(self.features(obs)), torch.as_tensor(actions))
+
+    @classmethod
+    def load(cls, directory) -> "Policy":
+        """The actor of a checkpoint directory (see :mod:`marlrefine.rl.checkpoint`)."""
+        from marlrefine.rl.checkpoint import load_checkpoint
+        return load_checkpoint(directory)[0]
+
+
+class Critic(nn.Module):
+    """Value network; central (state + agent id) or local (the actor's features)."""
+
+    def __init__(self, arch: Architecture):
+        super().__init__()
+        self.arch = arch
+        self.body = mlp([arch.critic_in, *arch.hidden, 1], arch.activation)
+
+    def features(self, states: np.ndarray, obs: np.ndarray, policy_features: np.ndarray) -> np.ndarray:
+        """Per-agent critic inputs (…, M, D) from states (…, S) or the agents' features."""
+        if self.arch.critic == "local":
+            return policy_features
+        M = self.arch.n_agents
+        s = np.broadcast_to(np.asarray(states, dtype=np.float32)[..., None, :], states.shape[:-1] + (M, states.shape[-1]))
+        return np.concatenate([s, agent_onehot(states.shape[:-1], M)], axis=-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x).squeeze(-1)
+
+
+__all__ = ["ActionSpec", "Architecture", "Policy", "Critic", "mlp"]
