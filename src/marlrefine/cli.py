@@ -39,11 +39,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         train = dataclasses.replace(train, iterations=args.iterations)
     cfg = dataclasses.replace(cfg, train=train)
     out = Path(args.out or f"runs/{Path(args.config).stem}/policy")
-    _, _, meta = train_policy(cfg, out, progress=not args.quiet)
+    command = "marlrefine " + " ".join(sys.argv[1:]) if argv_is_cli() else None
+    _, _, meta = train_policy(cfg, out, progress=not args.quiet, command=command)
     print(f"trained {meta['iterations']} iterations, {meta['steps']} env steps in {meta['train_seconds']} s; "
           f"final mean return {meta['mean_return']:.3f}, success {meta['success_rate']:.1%}")
     print(f"checkpoint: {out}/ (actor.pt, critic.pt, meta.json, train_log.csv, learning_curve.png, config.toml)")
     return 0
+
+
+def argv_is_cli() -> bool:
+    return Path(sys.argv[0]).name in ("marlrefine", "cli.py", "__main__.py")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

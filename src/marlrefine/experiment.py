@@ -38,9 +38,14 @@ def new_networks(arch: Architecture, seed: int) -> tuple[Policy, Critic]:
     return Policy(arch), Critic(arch)
 
 
-def train_policy(cfg: Config, out: str | Path, progress: bool = True) -> tuple[Policy, Critic, dict]:
-    """Train π_old with MAPPO from nominal starts; write the checkpoint, log, curve and config to ``out``."""
+def train_policy(cfg: Config, out: str | Path, progress: bool = True,
+                 command: str | None = None) -> tuple[Policy, Critic, dict]:
+    """Train π_old with MAPPO from nominal starts; write the checkpoint, log, curve and config to ``out``.
+
+    ``command`` (the command line that reproduces the run) is kept in meta.json.
+    """
     out = Path(out)
+    command = command or f"marlrefine train {cfg.source or 'CONFIG'} --out {out}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(cfg.to_toml())
     env = cfg.make_env()
@@ -51,7 +56,7 @@ def train_policy(cfg: Config, out: str | Path, progress: bool = True) -> tuple[P
 
     def meta() -> dict:
         last = trainer.history[-1] if trainer.history else {}
-        return {"env": {"id": cfg.env.id, "options": cfg.env.options}, "config": cfg.to_dict(),
+        return {"env": {"id": cfg.env.id, "options": cfg.env.options}, "config": cfg.to_dict(), "command": command,
                 "steps": trainer.env_steps, "iterations": len(trainer.history),
                 "mean_return": last.get("mean_return"), "success_rate": last.get("success_rate"),
                 "train_seconds": round(time.perf_counter() - t0, 2), "torch": torch.__version__,

@@ -481,8 +481,14 @@ class Spec:
             ctx = _Ctx(arrays, self.scope, self)
             for c in self.terms:
                 c.state.evaluate(ctx)
-        if shape_bt is None:
-            raise SpecError(f"spec '{self.name}': the formula uses no signal")
+        if shape_bt is None:  # a formula of constants: take (B,T) from any signal given
+            if not arrays:
+                raise SpecError(f"spec '{self.name}': no signals given; pass arrays of shape (B,T) or more")
+            any_arr = next(iter(arrays.values()))
+            shape_bt = any_arr.shape[:2]
+            n_agents = any_arr.shape[2] if any_arr.ndim > 2 else None
+        if n_agents is None:
+            n_agents = next((a.shape[2] for a in arrays.values() if a.ndim > 2 and a.shape[:2] == shape_bt), None)
         B, T = shape_bt
         alive = np.ones((B, T), dtype=bool)
         if lengths is not None:
@@ -500,23 +506,26 @@ class Spec:
         +inf where masked, or (``boolean``) the Boolean semantics with True
         where masked. Both reduce with min (min of bools is logical and)."""
         arrays, B, T, M, alive = self._prepare(signals, lengths)
+        ctx = _Ctx(arrays, self.scope, self)
+        raws = [c.state.holds(ctx) if boolean else c.state.evaluate(ctx) for c in self.terms]
         if self.scope != "global" and M is None:
             raise SpecError(f"spec '{self.name}': a {self.scope} spec needs at least one per-agent or per-pair signal")
-        ctx = _Ctx(arrays, self.scope, self)
         extra = {"global": 0, "local": 1, "mutual": 2}[self.scope]
         full = (B, T) + (M,) * extra
         neutral = True if boolean else np.inf
         out = []
-        for c in self.terms:
-            raw = c.state.holds(ctx) if boolean else c.state.evaluate(ctx)
-            v = np.array(np.broadcast_to(raw, full), dtype=bool if boolean else np.float64)
+        for c, raw in zip(self.terms, raws):
             mask = alive.copy()
             mask[:, : c.start] = False
             if c.stop is not None:
                 mask[:, c.stop + 1:] = False
-            v[np.broadcast_to(~mask.reshape((B, T) + (1,) * extra), full)] = neutral
-            if self.scope == "mutual":
-                v[:, :, np.arange(M), np.arange(M)] = neutral  # pairs i != j only
+            if mask.all() and self.scope != "mutual":  # nothing to mask: no copy
+                v = np.broadcast_to(raw, full)
+            else:
+                v = np.where(mask.reshape((B, T) + (1,) * extra), raw, neutral)
+                v = np.array(np.broadcast_to(v, full), dtype=bool if boolean else np.float64)
+                if self.scope == "mutual":
+                    v[:, :, np.arange(M), np.arange(M)] = neutral  # pairs i != j only
             out.append(v)
         return out, B, T, M
 
