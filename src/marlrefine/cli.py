@@ -2,6 +2,8 @@
 
     marlrefine train CONFIG [--out DIR] [--seed N] [--iterations N]
     marlrefine evaluate --policy DIR [--episodes N] [--seed N] [--exhaustive] [--stochastic] [--json FILE]
+    marlrefine falsify --policy DIR [--config CONFIG] [--spec NAME|all] [--method bo|random|sobol]
+                       [--budget 200] [--batch 8] [--seed 0] --out RUN
 
 Bad input ends with one line ``marlrefine: error: ...`` naming the problem
 and the fix, and exit status 2.
@@ -22,9 +24,10 @@ import numpy as np
 def _user_errors() -> tuple[type[Exception], ...]:
     from marlrefine.config import ConfigError
     from marlrefine.envs.base import EnvError
+    from marlrefine.falsify.store import StoreError
     from marlrefine.rl.checkpoint import CheckpointError
     from marlrefine.specs import SpecError
-    return ConfigError, EnvError, CheckpointError, SpecError
+    return ConfigError, EnvError, CheckpointError, SpecError, StoreError
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -97,6 +100,41 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_falsify(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from marlrefine.config import load_config
+    from marlrefine.experiment import falsify_policy, load_policy
+    from marlrefine.falsify.campaign import distinct_counterexamples
+
+    policy, _, train_cfg, _ = load_policy(args.policy)
+    cfg = load_config(args.config) if args.config else train_cfg
+    if cfg.env.id != train_cfg.env.id:
+        from marlrefine.config import ConfigError
+        raise ConfigError(f"policy '{args.policy}' was trained on '{train_cfg.env.id}', the config is for '{cfg.env.id}'")
+    overrides = {k: v for k, v in (("method", args.method), ("budget", args.budget), ("batch", args.batch),
+                                   ("seed", args.seed)) if v is not None}
+    cfg = dataclasses.replace(cfg, falsify=dataclasses.replace(cfg.falsify, **overrides))
+    from marlrefine.config import parse_config
+    cfg = parse_config(cfg.to_dict(), cfg.source)  # validate the overrides
+    names = None if args.spec in (None, "all") else [args.spec]
+    results = falsify_policy(cfg, policy, args.out, names, progress=not args.quiet)
+    space = cfg.make_env(1).param_space
+    table = Table(title=f"falsification of {args.policy} ({cfg.falsify.method}, seed {cfg.falsify.seed})")
+    for col in ("spec", "evaluations", "counterexamples", "distinct", "lowest robustness", "evals to first"):
+        table.add_column(col, justify="right" if col != "spec" else "left")
+    for name, res in results.items():
+        first = res.first_counterexample
+        table.add_row(name, str(res.evaluations), str(len(res.violations)),
+                      str(len(distinct_counterexamples(res.records, space, cfg.falsify.exclusion_radius))),
+                      f"{res.lowest_robustness:.4g}", "-" if first is None else str(first))
+    Console().print(table)
+    print(f"stores: {args.out}/falsify/*.jsonl; counterexamples: {args.out}/counterexamples.json; "
+          f"figures: {args.out}/figures/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from marlrefine import __version__
 
@@ -120,6 +158,18 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic mode")
     e.add_argument("--json", help="also write the numbers to this JSON file")
     e.set_defaults(func=cmd_evaluate)
+
+    f = sub.add_parser("falsify", help="search initial conditions for counterexamples (BO, random, Sobol)")
+    f.add_argument("--policy", required=True, help="checkpoint directory")
+    f.add_argument("--config", help="config with the specs and [falsify] options (default: the policy's own)")
+    f.add_argument("--spec", default="all", help="spec name or 'all' (default)")
+    f.add_argument("--method", choices=("bo", "random", "sobol"), help="override falsify.method (default bo)")
+    f.add_argument("--budget", type=int, help="evaluations per spec (default 200)")
+    f.add_argument("--batch", type=int, help="evaluations per rollout / BO q (default 8)")
+    f.add_argument("--seed", type=int, help="override falsify.seed (default 0)")
+    f.add_argument("--out", required=True, help="run directory; re-running the same command resumes it")
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.set_defaults(func=cmd_falsify)
     return p
 
 

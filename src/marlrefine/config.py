@@ -50,12 +50,39 @@ class PolicyConfig:
 
 
 @dataclass(frozen=True)
+class FalsifyConfig:
+    """Falsification campaign options (paper §3.2); CLI flags override them."""
+
+    method: str = "bo"  # bo | random | sobol
+    budget: int = 200  # evaluations per spec
+    batch: int = 8  # evaluations per rollout (BO q-batch)
+    seed: int = 0
+    initial: int = 10  # Sobol initial design of bo
+    candidates: int = 2048  # Sobol candidate set of bo's acquisition
+    exclusion_radius: float = 0.05  # unit-cube ball removed around each counterexample; also the dedup distance
+    mc_samples: int = 128
+    deterministic: bool = True  # policy actions during falsification
+    plot_param: str = ""  # parameter on the x axis of the Fig. 4 plot (default: the first)
+
+    def bo_options(self) -> dict:
+        return {"initial": self.initial, "candidates": self.candidates,
+                "exclusion_radius": self.exclusion_radius, "mc_samples": self.mc_samples}
+
+
+@dataclass(frozen=True)
 class Config:
     env: EnvConfig
     specs: tuple
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    falsify: FalsifyConfig = field(default_factory=FalsifyConfig)
     source: str = ""
+
+    def spec(self, name: str) -> Spec:
+        for s in self.build_specs():
+            if s.name == name:
+                return s
+        raise ConfigError(f"unknown spec '{name}'; the config has {', '.join(s.name for s in self.specs)} (or use 'all')")
 
     def build_specs(self) -> list[Spec]:
         return [Spec(s.name, s.scope, s.formula) for s in self.specs]
@@ -69,6 +96,7 @@ class Config:
             "specs": [dataclasses.asdict(s) for s in self.specs],
             "policy": _plain(dataclasses.asdict(self.policy)),
             "train": _plain(dataclasses.asdict(self.train)),
+            "falsify": _plain(dataclasses.asdict(self.falsify)),
         }
 
     def to_toml(self) -> str:
@@ -115,7 +143,7 @@ def _build(cls, data: Any, where: str):
 
 def parse_config(data: dict, source: str = "<dict>") -> Config:
     """Validate a config mapping (as read from TOML) and return a :class:`Config`."""
-    known = {"env", "specs", "policy", "train"}
+    known = {"env", "specs", "policy", "train", "falsify"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{source}: unknown section [{unknown[0]}]; sections: {', '.join(sorted(known))}")
@@ -130,12 +158,21 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
     if len(set(names)) != len(names):
         raise ConfigError(f"{source}: duplicate spec names in {names}")
     cfg = Config(env_cfg, tuple(specs), _build(PolicyConfig, data.get("policy", {}), "policy"),
-                 _build(TrainConfig, data.get("train", {}), "train"), source)
+                 _build(TrainConfig, data.get("train", {}), "train"),
+                 _build(FalsifyConfig, data.get("falsify", {}), "falsify"), source)
     if cfg.policy.critic not in ("central", "local"):
         raise ConfigError(f"policy.critic must be 'central' or 'local', got '{cfg.policy.critic}'")
     if cfg.train.num_envs < 1 or cfg.train.iterations < 0 or cfg.train.rollouts < 1:
         raise ConfigError("train.num_envs and train.rollouts must be >= 1, train.iterations >= 0")
+    f = cfg.falsify
+    if f.method not in ("bo", "random", "sobol"):
+        raise ConfigError(f"falsify.method must be bo, random or sobol, got '{f.method}'")
+    if f.budget < 1 or f.batch < 1 or f.initial < 1 or f.candidates < 1 or f.exclusion_radius < 0:
+        raise ConfigError("falsify.budget, batch, initial and candidates must be >= 1 and exclusion_radius >= 0")
     env = cfg.make_env(1)  # validates env options
+    if f.plot_param and f.plot_param not in env.param_space.names:
+        raise ConfigError(f"falsify.plot_param '{f.plot_param}' is not a parameter; use one of "
+                          f"{', '.join(env.param_space.names)}")
     for spec in cfg.build_specs():  # parses formulas (SpecError names the column)
         spec.check_signals(list(env.signal_shapes))
     return cfg

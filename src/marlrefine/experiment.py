@@ -6,9 +6,9 @@ policy trained, loaded or evaluated the same way.
 
 from __future__ import annotations
 
+import hashlib
 import platform
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -20,7 +20,8 @@ from marlrefine.envs.base import VecEnv
 from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.networks import ActionSpec, Architecture, Critic, Policy
-from marlrefine.rl.rollout import NominalStarts, ParamStarts, collect_episodes
+from marlrefine.rl.evaluate import Outcomes, rollout_outcomes
+from marlrefine.rl.rollout import NominalStarts
 from marlrefine.specs import Spec
 
 
@@ -83,23 +84,9 @@ def load_policy(directory: str | Path) -> tuple[Policy, Critic, Config, dict]:
     return policy, critic, cfg, meta
 
 
-@dataclass
-class Evaluation:
-    """Per-episode outcomes of a policy from given initial parameters."""
-
-    params: np.ndarray  # (n,P)
-    seeds: np.ndarray  # (n,)
-    returns: np.ndarray  # (n,) team return
-    lengths: np.ndarray
-    success: np.ndarray  # (n,) bool
-    robustness: dict[str, np.ndarray]  # spec -> (n,)
-    violated: dict[str, np.ndarray]  # spec -> (n,) bool
-    first_violation: dict[str, np.ndarray]  # spec -> (n,) step or -1
-
-
 def evaluate_policy(cfg: Config, policy: Policy, params: np.ndarray | None = None, episodes: int = 100,
                     seed: int = 0, deterministic: bool = True, specs: Sequence[Spec] | None = None,
-                    batch: int | None = None) -> Evaluation:
+                    batch: int | None = None) -> Outcomes:
     """Roll ``policy`` out from ``params`` (or ``episodes`` nominal draws with ``seed``)."""
     specs = cfg.build_specs() if specs is None else list(specs)
     probe = cfg.make_env(1)
@@ -110,28 +97,58 @@ def evaluate_policy(cfg: Config, policy: Policy, params: np.ndarray | None = Non
     else:
         params = probe.param_space.check_shape(params)
         seeds = np.arange(len(params), dtype=np.int64) + seed
-    n = len(params)
-    B = min(batch or cfg.train.num_envs, n)
-    env = cfg.make_env(B)
-    start = ParamStarts(params, seeds, order="cycle")
-    parts: dict[str, list] = {"returns": [], "lengths": [], "success": []}
-    rob = {s.name: [] for s in specs}
-    sat = {s.name: [] for s in specs}
-    first = {s.name: [] for s in specs}
-    gen = torch.Generator().manual_seed(seed)
-    for lo in range(0, n, B):
-        ep = collect_episodes(env, policy, start, rng, gen, deterministic=deterministic, specs=specs)
-        keep = slice(0, min(B, n - lo))
-        parts["returns"].append(ep.returns()[keep])
-        parts["lengths"].append(ep.lengths[keep])
-        parts["success"].append(ep.success[keep])
-        for s in specs:
-            rob[s.name].append(ep.robustness[s.name].min(axis=(1, 2))[keep])
-            ok_t = ep.satisfied[s.name].all(axis=2)
-            sat[s.name].append(ok_t.all(axis=1)[keep])
-            first[s.name].append(np.where(ok_t.all(axis=1), -1, (~ok_t).argmax(axis=1))[keep])
-    cat = np.concatenate
-    return Evaluation(params, seeds, cat(parts["returns"]), cat(parts["lengths"]), cat(parts["success"]),
-                      {k: cat(v) for k, v in rob.items()}, {k: ~cat(v) for k, v in sat.items()},
-                      {k: cat(v) for k, v in first.items()})
+    env = cfg.make_env(min(batch or cfg.train.num_envs, len(params)))
+    return rollout_outcomes(env, policy, specs, params, seeds, deterministic,
+                            torch.Generator().manual_seed(seed))
 
+
+def policy_fingerprint(policy: Policy) -> str:
+    """A short hash of the actor's weights (ties a falsification store to its policy)."""
+    h = hashlib.sha256()
+    for k, v in sorted(policy.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Sequence[str] | None = None,
+                   progress: bool = True) -> dict[str, "CampaignResult"]:
+    """One resumable campaign per spec (cfg.falsify), stores under ``run/falsify/``,
+    ``counterexamples.json`` and the Fig. 4 plots under ``run/figures/``."""
+    from marlrefine.falsify import make_falsifier
+    from marlrefine.falsify.campaign import run_campaign, write_counterexamples
+    from marlrefine.falsify.store import EvaluationStore
+    from marlrefine.progress import progress_bar
+    from marlrefine.report.plots import plot_falsification
+
+    run = Path(run)
+    (run / "falsify").mkdir(parents=True, exist_ok=True)
+    (run / "config.toml").write_text(cfg.to_toml())
+    f = cfg.falsify
+    specs = cfg.build_specs() if not spec_names else [cfg.spec(n) for n in spec_names]
+    env = cfg.make_env(f.batch)
+    param = f.plot_param or env.param_space.names[0]
+    fingerprint = policy_fingerprint(policy)
+    results = {}
+    for spec in specs:
+        identity = {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, "method": f.method,
+                    "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic, "policy": fingerprint,
+                    "env": {"id": cfg.env.id, **cfg.env.options},
+                    **({"bo": f.bo_options()} if f.method == "bo" else {})}
+        store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl", identity)
+        falsifier = make_falsifier(f.method, env.param_space, f.seed, **(f.bo_options() if f.method == "bo" else {}))
+        with progress_bar(f"falsify {spec.name} ({f.method})", total=f.budget, enabled=progress) as bar:
+            done = [0]
+
+            def on_batch(res, bar=bar, done=done):
+                bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
+                            n=res.evaluations - done[0])
+                done[0] = res.evaluations
+
+            results[spec.name] = run_campaign(env, policy, spec, falsifier, store, f.budget, f.batch, f.seed,
+                                              f.deterministic, on_batch)
+        if results[spec.name].records:
+            plot_falsification(results[spec.name].records, param, run / "figures" / f"falsify_{spec.name}.png",
+                               f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")
+    write_counterexamples(run, results, env.param_space, f.exclusion_radius)
+    return results

@@ -1,0 +1,130 @@
+"""A falsification campaign: ``budget`` evaluations in batches of ``q``, each
+batch one vectorised rollout of the policy; every evaluation stored; resumable."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from marlrefine.envs.base import ParamSpace, VecEnv
+from marlrefine.falsify.base import Falsifier
+from marlrefine.falsify.store import EvaluationStore
+from marlrefine.rl.evaluate import rollout_outcomes
+from marlrefine.rl.networks import Policy
+from marlrefine.specs import Spec
+
+
+def evaluation_seed(seed: int, index: int) -> int:
+    """The episode seed of evaluation ``index`` in a campaign seeded ``seed``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+@dataclass
+class CampaignResult:
+    spec: str
+    method: str
+    records: list[dict] = field(default_factory=list)
+
+    @property
+    def evaluations(self) -> int:
+        return len(self.records)
+
+    @property
+    def violations(self) -> list[dict]:
+        return [r for r in self.records if r["violated"]]
+
+    @property
+    def first_counterexample(self) -> int | None:
+        """1-based number of evaluations until the first counterexample (None if none)."""
+        return next((k + 1 for k, r in enumerate(self.records) if r["violated"]), None)
+
+    @property
+    def lowest_robustness(self) -> float:
+        return min((r["robustness"] for r in self.records), default=float("nan"))
+
+
+def run_campaign(env: VecEnv, policy: Policy, spec: Spec, falsifier: Falsifier, store: EvaluationStore,
+                 budget: int, batch: int, seed: int, deterministic: bool = True,
+                 on_batch: Callable[[CampaignResult], None] | None = None) -> CampaignResult:
+    """Resume from ``store``, then evaluate until ``budget`` (or the space is exhausted).
+
+    ``env.num_envs`` should equal ``batch`` (one rollout per batch).
+    """
+    space: ParamSpace = env.param_space
+    result = CampaignResult(spec.name, falsifier.method, store.load())
+    for group in _batches(result.records):
+        falsifier.tell(np.array([[r["params"][n] for n in space.names] for r in group]),
+                       np.array([r["conjuncts"] for r in group]), np.array([r["violated"] for r in group]))
+    if on_batch is not None and result.records:
+        on_batch(result)
+    while len(result.records) < budget:
+        n = min(batch, budget - len(result.records))
+        params = falsifier.ask(n)
+        if len(params) == 0:
+            break  # the whole (integer) space has been evaluated
+        start = len(result.records)
+        seeds = np.array([evaluation_seed(seed, start + k) for k in range(len(params))])
+        out = rollout_outcomes(env, policy, [spec], params, seeds, deterministic).specs[spec.name]
+        b = result.records[-1]["batch"] + 1 if result.records else 0
+        recs = []
+        for k, row in enumerate(space.as_dict(params)):
+            recs.append({
+                "index": start + k, "batch": b, "batch_size": len(params), "method": falsifier.method,
+                "params": row, "seed": int(seeds[k]), "robustness": float(out.robustness[k]),
+                "conjuncts": [float(v) for v in out.conjuncts[k]], "violated": bool(out.violated[k]),
+                "violation_step": int(out.first_violation[k]), "agents": out.agents[k],
+            })
+        store.append(recs)
+        falsifier.tell(params, out.conjuncts, out.violated)
+        result.records.extend(recs)
+        if on_batch is not None:
+            on_batch(result)
+    return result
+
+
+def _batches(records: list[dict]) -> list[list[dict]]:
+    groups: dict[int, list[dict]] = {}
+    for r in records:
+        groups.setdefault(r["batch"], []).append(r)
+    return [groups[k] for k in sorted(groups)]
+
+
+def distinct_counterexamples(records: Sequence[dict], space: ParamSpace, radius: float) -> list[dict]:
+    """Greedy de-duplication by unit-cube distance: keep a counterexample farther than ``radius`` from all kept."""
+    kept, units = [], []
+    for r in records:
+        if not r["violated"]:
+            continue
+        u = space.to_unit(np.array([[r["params"][n] for n in space.names]]))[0]
+        if all(((u - v) ** 2).sum() > radius ** 2 for v in units):
+            kept.append(r)
+            units.append(u)
+    return kept
+
+
+def write_counterexamples(run: str | Path, results: dict[str, CampaignResult], space: ParamSpace, radius: float) -> Path:
+    """``counterexamples.json``: the distinct counterexamples of every spec, refinement fields still null."""
+    items = []
+    for name, res in results.items():
+        for r in distinct_counterexamples(res.records, space, radius):
+            items.append({"spec": name, "params": r["params"], "seed": r["seed"], "robustness": r["robustness"],
+                          "conjuncts": r["conjuncts"], "violation_step": r["violation_step"], "agents": r["agents"],
+                          "method": r["method"], "index": r["index"], "class": None, "corrected_by": None})
+    path = Path(run) / "counterexamples.json"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(items, indent=2) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def exhaustive_counterexamples(env: VecEnv, policy: Policy, specs: Sequence[Spec], seed: int = 0,
+                               deterministic: bool = True) -> dict[str, np.ndarray]:
+    """Ground truth on an integer space: every valid start evaluated; spec -> violating params (n,P)."""
+    params = env.param_space.enumerate()
+    seeds = np.array([evaluation_seed(seed, k) for k in range(len(params))])
+    out = rollout_outcomes(env, policy, specs, params, seeds, deterministic)
+    return {s.name: params[out.specs[s.name].violated] for s in specs}

@@ -1,0 +1,79 @@
+"""Evaluate a policy from given initial parameters: returns, task success and,
+per spec, robustness (overall and per conjunct), violation and the agents
+involved. Shared by ``marlrefine evaluate``, falsification and refinement."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from marlrefine.envs.base import VecEnv
+from marlrefine.rl.networks import Policy
+from marlrefine.rl.rollout import Episodes, ParamStarts, collect_episodes
+from marlrefine.specs import Spec
+
+
+@dataclass
+class SpecOutcome:
+    robustness: np.ndarray  # (n,)
+    conjuncts: np.ndarray  # (n,K) per conjunct (a local spec's agents are conjuncts too)
+    violated: np.ndarray  # (n,) bool (Boolean semantics)
+    first_violation: np.ndarray  # (n,) step index into s_0..s_T, -1 if never
+    agents: list[list[int]]  # per episode, the agents the violation is attributed to
+
+
+@dataclass
+class Outcomes:
+    params: np.ndarray  # (n,P)
+    seeds: np.ndarray  # (n,)
+    returns: np.ndarray  # (n,) team return
+    lengths: np.ndarray  # (n,)
+    success: np.ndarray  # (n,) bool
+    specs: dict[str, SpecOutcome]
+
+    @property
+    def violated(self) -> dict[str, np.ndarray]:
+        return {k: v.violated for k, v in self.specs.items()}
+
+    @property
+    def robustness(self) -> dict[str, np.ndarray]:
+        return {k: v.robustness for k, v in self.specs.items()}
+
+
+def spec_outcome(spec: Spec, ep: Episodes) -> SpecOutcome:
+    """Spec outcome of a batch of episodes (robustness from s_0 to the final state)."""
+    lengths = ep.lengths + 1
+    ok_agent = ep.satisfied[spec.name] if spec.name in ep.satisfied else \
+        spec.agent_satisfied(ep.signals, lengths, n_agents=ep.active.shape[2])
+    ok_t = ok_agent.all(axis=2)
+    violated = ~ok_t.all(axis=1)
+    first = np.where(violated, (~ok_t).argmax(axis=1), -1)
+    agents = [np.flatnonzero(~ok_agent[b, first[b]]).tolist() if violated[b] else [] for b in range(len(first))]
+    return SpecOutcome(spec.robustness(ep.signals, lengths), spec.conjunct_robustness(ep.signals, lengths),
+                       violated, first, agents)
+
+
+def rollout_outcomes(env: VecEnv, policy: Policy, specs: Sequence[Spec], params: np.ndarray, seeds: np.ndarray,
+                     deterministic: bool = True, generator: torch.Generator | None = None) -> Outcomes:
+    """Roll out one episode per parameter row, ``env.num_envs`` at a time (the last batch padded)."""
+    params = env.param_space.check_shape(params)
+    seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+    n, B = len(params), env.num_envs
+    start = ParamStarts(params, seeds, order="cycle")
+    rng = np.random.default_rng(0)  # unused by ParamStarts(cycle); kept for the signature
+    parts: list[tuple[Episodes, slice]] = []
+    for lo in range(0, n, B):
+        ep = collect_episodes(env, policy, start, rng, generator, deterministic=deterministic, specs=specs)
+        parts.append((ep, slice(0, min(B, n - lo))))
+    cat = np.concatenate
+    outs = {}
+    for s in specs:
+        per = [(spec_outcome(s, ep), k) for ep, k in parts]
+        outs[s.name] = SpecOutcome(cat([o.robustness[k] for o, k in per]), cat([o.conjuncts[k] for o, k in per]),
+                                   cat([o.violated[k] for o, k in per]), cat([o.first_violation[k] for o, k in per]),
+                                   [a for o, k in per for a in o.agents[k]])
+    return Outcomes(params, seeds, cat([ep.returns()[k] for ep, k in parts]), cat([ep.lengths[k] for ep, k in parts]),
+                    cat([ep.success[k] for ep, k in parts]), outs)

@@ -1,0 +1,173 @@
+"""Falsification: the three methods, BO details, stores (determinism, kill -9 resume), ground truth."""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from marlrefine.cli import main
+from marlrefine.config import load_config
+from marlrefine.envs.base import ParamSpace
+from marlrefine.experiment import falsify_policy, load_policy
+from marlrefine.falsify import BOFalsifier, BOFitWarning, make_falsifier
+from marlrefine.falsify.campaign import exhaustive_counterexamples
+from marlrefine.falsify.store import EvaluationStore, StoreError
+
+POLICY = "policies/gridworld"
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    policy, _, cfg, _ = load_policy(POLICY)
+    return policy, load_config("configs/gridworld.toml")
+
+
+def with_falsify(cfg, **kw):
+    return dataclasses.replace(cfg, falsify=dataclasses.replace(cfg.falsify, **kw))
+
+
+def toy(p):
+    return np.stack([np.sin(6 * p[:, 0]) + 0.5 - p[:, 1], p[:, 1] + 0.2], 1)
+
+
+@pytest.mark.parametrize("method", ["bo", "random", "sobol"])
+def test_proposals_are_valid_unique_and_seeded(method):
+    space = ParamSpace(["a", "k"], [0, 0], [1, 5], integer=[False, True], constraint=lambda p: p[:, 1] != 3)
+    runs = []
+    for _ in range(2):
+        f = make_falsifier(method, space, seed=3, initial=4, candidates=256)
+        for _ in range(5):
+            x = f.ask(4)
+            assert len(x) == 4 and space.valid(x).all()
+            f.tell(x, toy(x))
+        assert len({tuple(r) for r in f.X}) == len(f.X)  # never re-evaluated
+        runs.append(f.X)
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_bo_excludes_a_ball_around_each_counterexample():
+    space = ParamSpace(["a", "b"], [0, 0], [1, 1])
+    f = BOFalsifier(space, seed=0, initial=4, candidates=512, exclusion_radius=0.2)
+    for _ in range(6):
+        x = f.ask(3)
+        if f.violated.any():
+            d = np.sqrt(((x[:, None] - f.counterexamples[None]) ** 2).sum(-1))
+            assert (d > 0.2).all()
+        f.tell(x, toy(x))
+    assert f.violated.any()
+
+
+def test_bo_fit_failure_warns_and_falls_back(monkeypatch):
+    space = ParamSpace(["a", "b"], [0, 0], [1, 1])
+    f = BOFalsifier(space, seed=0, initial=2)
+    x = f.ask(2)
+    f.tell(x, toy(x))
+
+    def broken():
+        raise RuntimeError("NotPSDError: matrix not positive definite")
+
+    monkeypatch.setattr(f, "fit_model", broken)
+    with pytest.warns(BOFitWarning, match="space-filling"):
+        y = f.ask(4)
+    assert len(y) == 4 and f.fallbacks == 1
+
+
+def test_bo_finds_more_failures_than_random_on_a_smooth_toy_problem():
+    """BO concentrates on the failing region of a smooth toy problem more than random does."""
+    space = ParamSpace(["a", "b"], [0, 0], [1, 1])
+    found = {}
+    for m in ("bo", "random"):
+        f = make_falsifier(m, space, seed=1, initial=6, candidates=512, exclusion_radius=0.0)
+        for _ in range(8):
+            x = f.ask(4)
+            f.tell(x, toy(x))
+        found[m] = int(f.violated.sum())
+    assert found["bo"] > found["random"]
+
+
+def test_same_command_twice_gives_byte_identical_stores(tmp_path, shipped):
+    policy, cfg = shipped
+    for method in ("bo", "random", "sobol"):
+        c = with_falsify(cfg, method=method, budget=24, batch=8)
+        for d in ("a", "b"):
+            falsify_policy(c, policy, tmp_path / method / d, progress=False)
+        for spec in ("flame", "collision"):
+            a = (tmp_path / method / "a" / "falsify" / f"{spec}.jsonl").read_bytes()
+            b = (tmp_path / method / "b" / "falsify" / f"{spec}.jsonl").read_bytes()
+            assert a == b and len(a.splitlines()) == 24
+        assert (tmp_path / method / "a" / "figures" / "falsify_flame.png").exists()
+
+
+def test_resume_after_torn_write_equals_uninterrupted(tmp_path, shipped):
+    policy, cfg = shipped
+    c = with_falsify(cfg, method="bo", budget=32, batch=8)
+    falsify_policy(c, policy, tmp_path / "full", spec_names=["flame"], progress=False)
+    full = (tmp_path / "full" / "falsify" / "flame.jsonl").read_bytes()
+    part = tmp_path / "part" / "falsify"
+    part.mkdir(parents=True)
+    lines = full.splitlines(keepends=True)
+    (part / "flame.jsonl").write_bytes(b"".join(lines[:13]) + lines[13][:20])  # 1.6 batches + a torn line
+    (part / "flame.meta.json").write_bytes((tmp_path / "full" / "falsify" / "flame.meta.json").read_bytes())
+    falsify_policy(c, policy, tmp_path / "part", spec_names=["flame"], progress=False)
+    assert (part / "flame.jsonl").read_bytes() == full
+
+
+def test_kill_9_mid_campaign_then_resume_equals_uninterrupted(tmp_path):
+    cmd = [sys.executable, "-m", "marlrefine.cli", "falsify", "--policy", POLICY, "--config", "configs/gridworld.toml",
+           "--spec", "flame", "--method", "bo", "--budget", "96", "--batch", "4", "--quiet"]
+    ref = subprocess.run(cmd + ["--out", str(tmp_path / "ref")], capture_output=True, text=True)
+    assert ref.returncode == 0, ref.stderr
+    store = tmp_path / "killed" / "falsify" / "flame.jsonl"
+    proc = subprocess.Popen(cmd + ["--out", str(tmp_path / "killed")], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and (not store.exists() or len(store.read_bytes().splitlines()) < 24):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = len(store.read_bytes().splitlines())
+    assert 0 < n_before < 96, "the campaign must be killed mid-way"
+    again = subprocess.run(cmd + ["--out", str(tmp_path / "killed")], capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert store.read_bytes() == (tmp_path / "ref" / "falsify" / "flame.jsonl").read_bytes()
+    idx = [json.loads(line)["index"] for line in store.read_text().splitlines()]
+    assert idx == list(range(96))  # none lost, none repeated
+
+
+def test_store_refuses_other_options(tmp_path, shipped):
+    policy, cfg = shipped
+    falsify_policy(with_falsify(cfg, method="random", budget=8), policy, tmp_path, ["flame"], progress=False)
+    with pytest.raises(StoreError, match="method = 'random', not 'sobol'"):
+        falsify_policy(with_falsify(cfg, method="sobol", budget=8), policy, tmp_path, ["flame"], progress=False)
+
+
+def test_ground_truth_exact_counterexample_set(tmp_path, shipped):
+    policy, cfg = shipped
+    env = cfg.make_env(64)
+    truth = exhaustive_counterexamples(env, policy, cfg.build_specs())
+    assert len(truth["flame"]) == 336 and len(truth["collision"]) == 43  # measured on the shipped policy
+    # a random campaign with a budget above the space size evaluates every start: it finds exactly that set
+    res = falsify_policy(with_falsify(cfg, method="random", budget=700, batch=64), policy, tmp_path, progress=False)
+    for name, t in truth.items():
+        got = {tuple(r["params"].values()) for r in res[name].violations}
+        assert got == {tuple(p) for p in t.astype(int)} and res[name].evaluations == 625
+    cex = json.loads((tmp_path / "counterexamples.json").read_text())
+    assert len(cex) == 336 + 43 and {"spec", "params", "seed", "robustness", "violation_step", "agents",
+                                     "class", "corrected_by"} <= set(cex[0])
+    # every violation step / attribution is consistent with the spec scope
+    assert all(c["violation_step"] >= 0 and c["agents"] for c in cex)
+
+
+def test_cli_falsify_prints_table_and_rejects_unknown_spec(tmp_path, capsys):
+    assert main(["falsify", "--policy", POLICY, "--config", "configs/gridworld.toml", "--method", "sobol",
+                 "--budget", "16", "--out", str(tmp_path), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "flame" in out and "collision" in out and "evals to" in out
+    assert main(["falsify", "--policy", POLICY, "--spec", "nope", "--out", str(tmp_path), "--quiet"]) == 2
+    assert "unknown spec 'nope'" in capsys.readouterr().err
