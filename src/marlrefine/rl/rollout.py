@@ -73,6 +73,24 @@ class ParamStarts:
 
 
 @dataclass
+class MixedStarts:
+    """Each copy starts from one of ``params`` with probability ``fraction``, else nominally
+    (Policy A: nominal plus counterexample starts)."""
+
+    params: np.ndarray
+    seeds: np.ndarray
+    fraction: float = 0.5
+
+    def __call__(self, env, rng):
+        nominal = env.param_space.sample(env.num_envs, rng)
+        pick = rng.random(env.num_envs) < self.fraction
+        rows = rng.integers(0, len(self.params), size=env.num_envs)
+        params = np.where(pick[:, None], np.asarray(self.params, float)[rows], nominal)
+        seeds = np.where(pick, np.asarray(self.seeds)[rows], rng.integers(0, 2**31 - 1, size=env.num_envs))
+        return env.reset(seed=seeds.tolist(), params=params), params, seeds
+
+
+@dataclass
 class SnapshotStarts:
     """Start every copy from a batched snapshot (saddle states, Alg. 3)."""
 

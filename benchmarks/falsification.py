@@ -1,0 +1,92 @@
+"""Falsification methods side by side on the grid-world policy (ARCH-COMP style).
+
+For each spec and method, ``--seeds`` campaigns of ``--budget`` evaluations:
+recall of the exact counterexample set (distinct counterexamples found /
+all counterexamples, from evaluating every start), falsification rate
+(campaigns with at least one counterexample), mean and median evaluations to
+the first counterexample; then the time of one BO step (GP fit + acquisition)
+at 50, 100 and 200 observations.
+
+Usage: python benchmarks/falsification.py [--seeds 10] [--budget 100] [--batch 8]
+"""
+
+import argparse
+import dataclasses
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from marlrefine.config import load_config
+from marlrefine.envs.base import ParamSpace
+from marlrefine.experiment import load_policy
+from marlrefine.falsify import BOFalsifier, make_falsifier
+from marlrefine.falsify.campaign import distinct_counterexamples, exhaustive_counterexamples, run_campaign
+from marlrefine.falsify.store import EvaluationStore
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--policy", default="policies/gridworld")
+    ap.add_argument("--config", default="configs/gridworld.toml")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--budget", type=int, default=100)
+    ap.add_argument("--batch", type=int, default=8)
+    args = ap.parse_args()
+    policy, _, _, _ = load_policy(args.policy)
+    cfg = load_config(args.config)
+    f = cfg.falsify
+    env = cfg.make_env(args.batch)
+    truth = exhaustive_counterexamples(cfg.make_env(128), policy, cfg.build_specs())
+    space = env.param_space
+    print(f"policy {args.policy}; {len(space.enumerate())} valid starts; exact counterexamples: "
+          + ", ".join(f"{k} {len(v)}" for k, v in truth.items()))
+    print(f"{args.seeds} seeds x budget {args.budget}, batch {args.batch}\n")
+    header = f"| spec | method | recall (distinct) | falsification rate | evals to first: mean | median | seconds/campaign |"
+    print(header)
+    print("|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for spec in cfg.build_specs():
+            exact = {tuple(p) for p in truth[spec.name].astype(int)}
+            for method in ("bo", "random", "sobol"):
+                recalls, firsts, falsified, secs = [], [], 0, []
+                for seed in range(args.seeds):
+                    fa = make_falsifier(method, space, seed, **(f.bo_options() if method == "bo" else {}))
+                    store = EvaluationStore(Path(tmp) / f"{spec.name}-{method}-{seed}.jsonl", {"seed": seed})
+                    t0 = time.perf_counter()
+                    res = run_campaign(env, policy, spec, fa, store, args.budget, args.batch, seed)
+                    secs.append(time.perf_counter() - t0)
+                    found = {tuple(int(v) for v in r["params"].values())
+                             for r in distinct_counterexamples(res.records, space, f.exclusion_radius)}
+                    assert found <= exact
+                    recalls.append(len(found) / max(len(exact), 1))
+                    if res.first_counterexample is not None:
+                        falsified += 1
+                        firsts.append(res.first_counterexample)
+                mean_first = f"{np.mean(firsts):.1f}" if firsts else "-"
+                med_first = f"{statistics.median(firsts):.1f}" if firsts else "-"
+                print(f"| {spec.name} | {method} | {np.mean(recalls):.3f} ± {np.std(recalls):.3f} | "
+                      f"{falsified}/{args.seeds} | {mean_first} | {med_first} | {np.mean(secs):.2f} |", flush=True)
+    print("\nBO step (GP fit + log-EI over the candidate set, q = 8), continuous 6-D toy space, 2 conjuncts:")
+    space6 = ParamSpace([f"p{k}" for k in range(6)], [0] * 6, [1] * 6)
+    rng = np.random.default_rng(0)
+    for n_obs in (50, 100, 200):
+        fa = BOFalsifier(space6, seed=0, initial=10)
+        X = rng.uniform(size=(n_obs, 6))
+        Y = np.stack([np.sin(5 * X[:, 0]) + X[:, 1] - 0.3, np.cos(3 * X[:, 2]) * X[:, 3]], 1)
+        fa.tell(X, Y)
+        t0 = time.perf_counter()
+        fa.ask(8)
+        print(f"  {n_obs} observations: {time.perf_counter() - t0:.2f} s")
+    fa = BOFalsifier(space, seed=0)
+    X = space.sample(100, rng)
+    fa.tell(X, rng.normal(size=(100, 2)))
+    t0 = time.perf_counter()
+    fa.ask(8)
+    print(f"  grid world (625 candidates), 100 observations: {time.perf_counter() - t0:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
