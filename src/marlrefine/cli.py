@@ -4,6 +4,9 @@
     marlrefine evaluate --policy DIR [--episodes N] [--seed N] [--exhaustive] [--stochastic] [--json FILE]
     marlrefine falsify --policy DIR [--config CONFIG] [--spec NAME|all] [--method bo|random|sobol]
                        [--budget 200] [--batch 8] [--seed 0] --out RUN
+    marlrefine run CONFIG [--out RUN]
+    marlrefine refine --run RUN [--policy DIR] [--config CONFIG]
+    marlrefine report RUN
 
 Bad input ends with one line ``marlrefine: error: ...`` naming the problem
 and the fix, and exit status 2.
@@ -135,6 +138,66 @@ def cmd_falsify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_summary(metrics: dict, run: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{metrics['env']}: counterexamples before and after refinement")
+    for col in ("spec", "found", "distinct", "after T1", "after T2", "irrecoverable", "retest (recoverable)"):
+        table.add_column(col, justify="right" if col != "spec" else "left")
+    for name, s in metrics["specs"].items():
+        table.add_row(name, str(s["found"]), str(s["distinct"]), str(s["after_type1"]), str(s["after_type2"]),
+                      str(s["irrecoverable"]), f"{s['retest_found']} ({s['retest_recoverable']})")
+    Console().print(table)
+    d = metrics["distance"]
+    rk = metrics["return_kept"]
+    print(f"D_v = {d['mean']:.3f} ± {d['std']:.3f} (n = {d['n']}); return kept "
+          f"{'n/a' if rk is None else f'{rk:.3f}'}; corrected A/B/C: "
+          + " / ".join(f"{k} {b['corrected_pct']:.1f}%" for k, b in metrics["baselines"].items()))
+    print(f"report: {run}/report.md  metrics: {run}/metrics.json  counterexamples: {run}/counterexamples.json")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from marlrefine.config import load_config
+    from marlrefine.pipeline import run_pipeline
+
+    cfg = load_config(args.config)
+    out = Path(args.out or f"runs/{Path(args.config).stem}")
+    metrics = run_pipeline(cfg, out, progress=not args.quiet)
+    _print_summary(metrics, out)
+    return 0
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    from marlrefine.config import load_config
+    from marlrefine.pipeline import run_pipeline
+
+    run = Path(args.run)
+    if not (run / "counterexamples.json").exists():
+        from marlrefine.config import ConfigError
+        raise ConfigError(f"'{run}' has no counterexamples.json; run `marlrefine falsify ... --out {run}` first")
+    cfg = load_config(args.config or run / "config.toml")
+    if args.policy:
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, policy=args.policy))
+    (run / "phases").mkdir(exist_ok=True)
+    if not (run / "phases" / "falsify.json").exists():
+        (run / "phases" / "falsify.json").write_text('{"seconds": 0.0}\n')  # counterexamples given
+    metrics = run_pipeline(cfg, run, progress=not args.quiet)
+    _print_summary(metrics, run)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from marlrefine.report.markdown import write_report
+
+    run = Path(args.run)
+    if not (run / "metrics.json").exists():
+        from marlrefine.config import ConfigError
+        raise ConfigError(f"'{run}' has no metrics.json; run `marlrefine run CONFIG --out {run}` first")
+    print(f"wrote {write_report(run)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from marlrefine import __version__
 
@@ -170,6 +233,23 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", required=True, help="run directory; re-running the same command resumes it")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_falsify)
+
+    r = sub.add_parser("run", help="the whole loop: train/load, falsify, refine (Type-1, Type-2), baselines, retest, report")
+    r.add_argument("config", help="TOML config; [run] policy = DIR loads π_old instead of training it")
+    r.add_argument("--out", help="run directory (default runs/<config>); re-running continues it")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
+    r.set_defaults(func=cmd_run)
+
+    rf = sub.add_parser("refine", help="refine on an existing run's counterexamples (after `falsify --out RUN`)")
+    rf.add_argument("--run", required=True, help="run directory with counterexamples.json")
+    rf.add_argument("--policy", help="π_old checkpoint the counterexamples were found on")
+    rf.add_argument("--config", help="config (default RUN/config.toml)")
+    rf.add_argument("--quiet", action="store_true")
+    rf.set_defaults(func=cmd_refine)
+
+    rp = sub.add_parser("report", help="rebuild RUN/report.md and its figures")
+    rp.add_argument("run", help="run directory")
+    rp.set_defaults(func=cmd_report)
     return p
 
 

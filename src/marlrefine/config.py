@@ -18,6 +18,7 @@ from typing import Any
 
 from marlrefine.envs import make_env
 from marlrefine.envs.base import VecEnv
+from marlrefine.refine.shaping import ShapingConfig
 from marlrefine.rl.mappo import TrainConfig
 from marlrefine.rl.ppo import PPOConfig
 from marlrefine.specs import Spec
@@ -69,6 +70,43 @@ class FalsifyConfig:
                 "exclusion_radius": self.exclusion_radius, "mc_samples": self.mc_samples}
 
 
+def _refine_ppo() -> PPOConfig:
+    return PPOConfig(lr=1e-3, epochs=4, minibatch_size=512, clip=0.2, ent_coef=0.01)
+
+
+def _update_ppo() -> PPOConfig:
+    return PPOConfig(lr=1e-3, epochs=4, minibatch_size=256, clip=0.2, ent_coef=0.0, normalize_advantage=False)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Refinement options (paper §4, Alg. 1-3) and the baselines of Fig. 5."""
+
+    seed: int = 0
+    num_envs: int = 64
+    sub_iterations: int = 60  # Alg. 1: PPO iterations of π_sub on the counterexample starts
+    update_rounds: int = 10  # Alg. 2: collect-with-π_sub + update-π_old rounds
+    update_rollouts: int = 2  # batches of num_envs episodes per round
+    type2_iterations: int = 60  # Alg. 3: PPO iterations of π_safe from saddle states
+    ppo: PPOConfig = field(default_factory=_refine_ppo)  # π_sub and π_safe training
+    update_ppo: PPOConfig = field(default_factory=_update_ppo)  # the Alg. 2 ratio update
+    shaping: ShapingConfig = field(default_factory=ShapingConfig)
+    baselines: bool = True  # also train Policy A and B
+    baseline_a_iterations: int = 0  # 0: as many as train.iterations
+    retest: bool = True  # fresh falsification campaign of π_safe (falsify.budget per spec)
+    distance_episodes: int = 1000  # n of D_v and the return kept
+
+    def train_config(self, iterations: int, train: TrainConfig) -> TrainConfig:
+        """A TrainConfig for the refinement trainers (same γ, λ as π_old's training)."""
+        return TrainConfig(seed=self.seed, iterations=iterations, num_envs=self.num_envs, rollouts=1,
+                           gamma=train.gamma, lam=train.lam, checkpoint_every=max(iterations, 1), ppo=self.ppo)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    policy: str = ""  # load π_old from this checkpoint instead of training it
+
+
 @dataclass(frozen=True)
 class Config:
     env: EnvConfig
@@ -76,6 +114,8 @@ class Config:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     falsify: FalsifyConfig = field(default_factory=FalsifyConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    run: RunConfig = field(default_factory=RunConfig)
     source: str = ""
 
     def spec(self, name: str) -> Spec:
@@ -97,6 +137,8 @@ class Config:
             "policy": _plain(dataclasses.asdict(self.policy)),
             "train": _plain(dataclasses.asdict(self.train)),
             "falsify": _plain(dataclasses.asdict(self.falsify)),
+            "refine": _plain(dataclasses.asdict(self.refine)),
+            "run": _plain(dataclasses.asdict(self.run)),
         }
 
     def to_toml(self) -> str:
@@ -111,8 +153,11 @@ def _plain(x: Any) -> Any:
     return x
 
 
-def _build(cls, data: Any, where: str):
-    """A dataclass from a TOML table, checking keys and scalar types."""
+def _build(cls, data: Any, where: str, base: Any = None):
+    """A dataclass from a TOML table, checking keys and scalar types.
+
+    Keys not given keep the value of ``base`` (a nested table's own defaults).
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"[{where}] must be a table, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
@@ -128,7 +173,8 @@ def _build(cls, data: Any, where: str):
             continue
         value, want = data[f.name], hints[f.name]
         if dataclasses.is_dataclass(want):
-            value = _build(want, value, f"{where}.{f.name}")
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+            value = _build(want, value, f"{where}.{f.name}", default)
         elif want is tuple:
             if not isinstance(value, list):
                 raise ConfigError(f"'{where}.{f.name}' must be a list, got {value!r}")
@@ -138,12 +184,12 @@ def _build(cls, data: Any, where: str):
         elif want in (int, float, str, bool) and (not isinstance(value, want) or (want is int and isinstance(value, bool))):
             raise ConfigError(f"'{where}.{f.name}' must be {want.__name__}, got {value!r}")
         kwargs[f.name] = value
-    return cls(**kwargs)
+    return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
 
 
 def parse_config(data: dict, source: str = "<dict>") -> Config:
     """Validate a config mapping (as read from TOML) and return a :class:`Config`."""
-    known = {"env", "specs", "policy", "train", "falsify"}
+    known = {"env", "specs", "policy", "train", "falsify", "refine", "run"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{source}: unknown section [{unknown[0]}]; sections: {', '.join(sorted(known))}")
@@ -159,7 +205,9 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
         raise ConfigError(f"{source}: duplicate spec names in {names}")
     cfg = Config(env_cfg, tuple(specs), _build(PolicyConfig, data.get("policy", {}), "policy"),
                  _build(TrainConfig, data.get("train", {}), "train"),
-                 _build(FalsifyConfig, data.get("falsify", {}), "falsify"), source)
+                 _build(FalsifyConfig, data.get("falsify", {}), "falsify"),
+                 _build(RefineConfig, data.get("refine", {}), "refine"),
+                 _build(RunConfig, data.get("run", {}), "run"), source)
     if cfg.policy.critic not in ("central", "local"):
         raise ConfigError(f"policy.critic must be 'central' or 'local', got '{cfg.policy.critic}'")
     if cfg.train.num_envs < 1 or cfg.train.iterations < 0 or cfg.train.rollouts < 1:

@@ -25,8 +25,7 @@ class ShapingConfig:
     safety_factor: float = 2.0  # β_t = safety · r_t / (t' - φ), so β_t exceeds Prop. 4.6's bound
     beta_floor: float = 1.0  # β when the bound is <= 0 (r_t <= 0)
     beta_cap: float = 100.0
-    delta: float = 1.0  # Type-2 reward for a safe step close to the boundary
-    boundary_margin: float = 0.5  # "close to 0": 0 <= min robustness at s' <= margin
+    delta: float = 1.0  # Type-2 reward for each safe step beyond the saddle state
 
 
 def importance_factor(reward: np.ndarray, phi: np.ndarray, t: np.ndarray, safety_factor: float = 2.0,
@@ -72,13 +71,13 @@ def type1_reward(cfg: ShapingConfig, use_beta: bool = True):
 
 
 def type2_reward(cfg: ShapingConfig):
-    """Alg. 3: β_t (φ_X(s') - t') when violated; δ for a safe s' close to the boundary
-    (0 <= robustness <= margin); the task reward r while comfortably safe."""
+    """Alg. 3, from the saddle state on: only safety is the objective (paper §4 step 3).
+    δ for every step whose s' violates no spec, β_t (φ_X(s') - t') when one is violated;
+    the task reward is not included beyond the saddle (φ ≈ 0)."""
     def shape(ep: Episodes) -> np.ndarray:
-        violated, phi, lowest = violation_terms(ep)
+        violated, phi, _ = violation_terms(ep)
         r = ep.env_rewards
         t1 = np.arange(1, r.shape[1] + 1)[None, :, None]
         beta = importance_factor(r, phi, t1, cfg.safety_factor, cfg.beta_floor, cfg.beta_cap)
-        near = lowest <= cfg.boundary_margin
-        return np.where(violated, beta * (phi - t1), np.where(near, cfg.delta, r))
+        return np.where(violated, beta * (phi - t1), cfg.delta)
     return shape

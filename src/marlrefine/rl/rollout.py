@@ -92,14 +92,23 @@ class MixedStarts:
 
 @dataclass
 class SnapshotStarts:
-    """Start every copy from a batched snapshot (saddle states, Alg. 3)."""
+    """Start every copy from one row of a batched snapshot of N states (saddle
+    states, Alg. 3); B rows are drawn per call (``"random"``) or walked in order (``"cycle"``)."""
 
     snapshot: dict
     params: np.ndarray
     seeds: np.ndarray
+    order: str = "random"
+    _next: int = field(default=0, repr=False)
 
     def __call__(self, env, rng):
-        return env.restore(self.snapshot), self.params, self.seeds
+        n = len(self.params)
+        if self.order == "cycle":
+            rows = (self._next + np.arange(env.num_envs)) % n
+            self._next = (self._next + env.num_envs) % n
+        else:
+            rows = rng.integers(0, n, size=env.num_envs)
+        return env.restore({k: v[rows] for k, v in self.snapshot.items()}), self.params[rows], self.seeds[rows]
 
 
 @dataclass

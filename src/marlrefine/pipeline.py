@@ -1,0 +1,286 @@
+"""The whole loop of one run (DESIGN "Data flow"): train or load π_old -> falsify
+every spec -> Type-1 -> recheck -> Type-2 -> recheck -> classify -> baselines
+A/B -> retest π_safe -> metrics -> report.
+
+Every phase saves its output under the run directory (policies as
+checkpoints, results in ``phases/<name>.json``); a re-run loads what is done
+and continues with the phase that was in flight.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marlrefine.config import Config
+from marlrefine.experiment import architecture_for, falsify_policy, new_networks, train_policy
+from marlrefine.metrics import corrected_pct, mean_return, policy_distance
+from marlrefine.refine.classify import Replay, classify, corrected_by, replay
+from marlrefine.refine.shaping import type1_reward
+from marlrefine.refine.type1 import train_sub_policy, update_policy
+from marlrefine.refine.type2 import find_saddle_states, train_type2
+from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
+from marlrefine.rl.mappo import MAPPOTrainer
+from marlrefine.rl.rollout import MixedStarts
+
+
+class Run:
+    """A run directory with resumable phases."""
+
+    def __init__(self, path: str | Path, cfg: Config, progress: bool = True):
+        self.path, self.cfg, self.progress = Path(path), cfg, progress
+        (self.path / "phases").mkdir(parents=True, exist_ok=True)
+        (self.path / "logs").mkdir(exist_ok=True)
+        self.arch = architecture_for(cfg.make_env(1), cfg)
+
+    def phase_file(self, name: str) -> Path:
+        return self.path / "phases" / f"{name}.json"
+
+    def done(self, name: str) -> dict | None:
+        f = self.phase_file(name)
+        return json.loads(f.read_text()) if f.exists() else None
+
+    def finish(self, name: str, result: dict[str, Any]) -> dict:
+        tmp = self.phase_file(name).with_suffix(".tmp")
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        tmp.replace(self.phase_file(name))
+        return result
+
+    def save_policy(self, name: str, policy, critic, **meta) -> Path:
+        return save_checkpoint(self.path / "policies" / name, policy, critic,
+                               {"env": {"id": self.cfg.env.id, "options": self.cfg.env.options},
+                                "config": self.cfg.to_dict(), "phase": name, **meta})
+
+    def load_policy(self, name: str):
+        policy, critic, _ = load_checkpoint(self.path / "policies" / name, expect=self.arch)
+        return policy, critic
+
+
+def _cex_arrays(cex: list[dict], names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    params = np.array([[c["params"][n] for n in names] for c in cex], dtype=np.float64).reshape(-1, len(names))
+    seeds = np.array([c["seed"] for c in cex], dtype=np.int64)
+    return params, seeds
+
+
+def _replay_dict(r: Replay) -> dict:
+    return {"violated": r.violated.tolist(), "first_violation": r.first_violation.tolist(),
+            "success": r.success.tolist(), "returns": r.returns.tolist()}
+
+
+def _replay_from(d: dict) -> Replay:
+    return Replay(np.array(d["violated"], bool), np.array(d["first_violation"], int), np.array(d["success"], bool),
+                  np.array(d["returns"], float))
+
+
+def obtain_policy(run: Run):
+    """π_old: loaded from ``[run] policy`` or trained into ``run/policies/old``."""
+    cfg = run.cfg
+    if cfg.run.policy:
+        policy, critic, _ = load_checkpoint(cfg.run.policy, expect=run.arch)
+        return policy, critic, Path(cfg.run.policy)
+    target = run.path / "policies" / "old"
+    if run.done("train") is None:
+        t0 = time.perf_counter()
+        train_policy(cfg, target, progress=run.progress)
+        run.finish("train", {"seconds": time.perf_counter() - t0})
+    policy, critic, _ = load_checkpoint(target, expect=run.arch)
+    return policy, critic, target
+
+
+def refine_counterexamples(run: Run, old, old_critic) -> dict:
+    """Type-1, recheck, Type-2, recheck, classify and the baselines on ``run/counterexamples.json``."""
+    cfg, rc = run.cfg, run.cfg.refine
+    specs = cfg.build_specs()
+    cex_path = run.path / "counterexamples.json"
+    cex = json.loads(cex_path.read_text())
+    names = run.cfg.make_env(1).param_space.names
+    params, seeds = _cex_arrays(cex, names)
+    n = len(cex)
+    eval_env = cfg.make_env(max(1, min(64, n)))
+    train_env = cfg.make_env(rc.num_envs)
+    seconds: dict[str, float] = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        seconds[name] = time.perf_counter() - t0
+        return out
+
+    # -- initial replay under π_old: who is irrecoverable ------------------- #
+    initial = _replay_from(run.done("initial") or run.finish("initial", _replay_dict(
+        replay(eval_env, old, specs, params, seeds))))
+    rec = ~initial.irrecoverable & initial.violated
+    p_rec, s_rec = params[rec], seeds[rec]
+
+    # -- Type-1: π_sub (Alg. 1), then the ratio update of π_old (Alg. 2) ----- #
+    if (t1 := run.done("type1")) is None:
+        sub, sub_critic = new_networks(run.arch, rc.seed + 1)
+        if len(p_rec):
+            trainer = timed("type1_sub", lambda: train_sub_policy(
+                train_env, sub, sub_critic, specs, p_rec, s_rec, rc.train_config(rc.sub_iterations, cfg.train),
+                rc.shaping, run.progress, run.path / "logs" / "sub.csv"))
+            sub_steps = trainer.env_steps
+            updated, updated_critic, stats = timed("type1_update", lambda: update_policy(
+                train_env, old, old_critic, sub, sub_critic, specs, p_rec, s_rec, rc.shaping, rc.update_ppo,
+                rc.update_rounds, rc.update_rollouts, cfg.train.gamma, cfg.train.lam, rc.seed + 2, "sub"))
+            update_steps, positive = stats.env_steps, stats.positive
+        else:
+            updated, updated_critic, sub_steps, update_steps, positive = old, old_critic, 0, 0, 0
+        run.save_policy("sub", sub, sub_critic, steps=sub_steps)
+        run.save_policy("updated", updated, updated_critic, steps=update_steps)
+        after1 = replay(eval_env, updated, specs, params, seeds)
+        t1 = run.finish("type1", {"steps_sub": sub_steps, "steps_update": update_steps, "positive_samples": positive,
+                                  "seconds": dict(seconds), "after": _replay_dict(after1)})
+    updated, updated_critic = run.load_policy("updated")
+    after1 = _replay_from(t1["after"])
+
+    # -- Type-2 from the saddle states of what is still failing (Alg. 3) ---- #
+    if (t2 := run.done("type2")) is None:
+        still = after1.violated & rec
+        saddles = find_saddle_states(cfg.make_env, updated, specs, params[still], seeds[still])
+        steps2 = 0
+        if len(saddles):
+            safe, safe_critic, trainer = timed("type2", lambda: train_type2(
+                train_env, updated, updated_critic, saddles, specs, rc.train_config(rc.type2_iterations, cfg.train),
+                rc.shaping, run.progress, run.path / "logs" / "type2.csv"))
+            steps2 = trainer.env_steps
+        else:
+            safe, safe_critic = updated, updated_critic
+        run.save_policy("safe", safe, safe_critic, steps=steps2)
+        after2 = replay(eval_env, safe, specs, params, seeds)
+        t2 = run.finish("type2", {"steps": steps2, "saddles": int(len(saddles)),
+                                  "saddle_times": saddles.times.tolist(), "seconds": seconds.get("type2", 0.0),
+                                  "after": _replay_dict(after2)})
+    after2 = _replay_from(t2["after"])
+
+    # -- classify ------------------------------------------------------------ #
+    classes = classify(initial, after2)
+    fixed_by = corrected_by(after1, after2)
+    for c, k, f, a1, a2 in zip(cex, classes, fixed_by, after1.violated, after2.violated):
+        c["class"], c["corrected_by"] = str(k), f
+        c["violated_after_type1"], c["violated_after_type2"] = bool(a1), bool(a2)
+    tmp = cex_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(cex, indent=2) + "\n")
+    tmp.replace(cex_path)
+
+    # -- baselines (paper Fig. 5) --------------------------------------------- #
+    baselines = run.done("baselines")
+    if baselines is None and rc.baselines:
+        res = {}
+        a_iters = rc.baseline_a_iterations or cfg.train.iterations
+        pol_a, crit_a = new_networks(run.arch, rc.seed + 3)
+        t0 = time.perf_counter()
+        steps_a = 0
+        if len(p_rec):
+            tr = MAPPOTrainer(train_env, pol_a, crit_a, rc.train_config(a_iters, cfg.train),
+                              MixedStarts(p_rec, s_rec, 0.5), specs, type1_reward(rc.shaping, use_beta=False))
+            tr.train(run.path / "logs" / "baseline_a.csv", progress=run.progress, label="baseline A (from scratch)")
+            steps_a = tr.env_steps
+        run.save_policy("A", pol_a, crit_a, steps=steps_a)
+        res["A"] = {"steps": steps_a, "seconds": time.perf_counter() - t0,
+                    "after": _replay_dict(replay(eval_env, pol_a, specs, params, seeds))}
+        t0 = time.perf_counter()
+        sub, sub_critic = run.load_policy("sub")
+        if len(p_rec):
+            pol_b, crit_b, stats_b = update_policy(train_env, old, old_critic, sub, sub_critic, specs, p_rec, s_rec,
+                                                   rc.shaping, rc.update_ppo, rc.update_rounds, rc.update_rollouts,
+                                                   cfg.train.gamma, cfg.train.lam, rc.seed + 2, "one")
+            steps_b = t1["steps_sub"] + stats_b.env_steps
+        else:
+            pol_b, crit_b, steps_b = old, old_critic, 0
+        run.save_policy("B", pol_b, crit_b, steps=steps_b)
+        res["B"] = {"steps": steps_b, "seconds": time.perf_counter() - t0 + t1["seconds"].get("type1_sub", 0.0),
+                    "after": _replay_dict(replay(eval_env, pol_b, specs, params, seeds))}
+        res["C"] = {"steps": t1["steps_sub"] + t1["steps_update"] + t2["steps"],
+                    "seconds": sum(t1["seconds"].values()) + t2["seconds"], "after": t2["after"]}
+        baselines = run.finish("baselines", res)
+    out = {"n": n, "recoverable": int(rec.sum()), "classes": classes.tolist(), "baselines": {}}
+    for key, b in (baselines or {}).items():
+        out["baselines"][key] = {"corrected_pct": corrected_pct(np.array(b["after"]["violated"], bool), rec),
+                                 "steps": int(b["steps"]), "seconds": float(b["seconds"])}
+    return out
+
+
+def run_pipeline(cfg: Config, path: str | Path, progress: bool = True) -> dict:
+    """The whole loop; returns the metrics (also written to ``metrics.json``) and writes the report."""
+    run = Run(path, cfg, progress)
+    (run.path / "config.toml").write_text(cfg.to_toml())
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    old, old_critic, old_dir = obtain_policy(run)
+    seconds["train"] = (run.done("train") or {}).get("seconds", 0.0)
+    t0 = time.perf_counter()
+    if run.done("falsify") is None:
+        falsify_policy(cfg, old, run.path, progress=progress)
+        run.finish("falsify", {"seconds": time.perf_counter() - t0})
+    seconds["falsify"] = run.done("falsify")["seconds"]
+    refined = refine_counterexamples(run, old, old_critic)
+    t1, t2 = run.done("type1"), run.done("type2")
+    seconds.update({"type1_sub": t1["seconds"].get("type1_sub", 0.0), "type1_update": t1["seconds"].get("type1_update", 0.0),
+                    "type2": t2["seconds"]})
+    safe, _ = run.load_policy("safe")
+
+    if cfg.refine.retest and run.done("retest") is None:
+        t0 = time.perf_counter()
+        retest_cfg = replace(cfg, falsify=replace(cfg.falsify, seed=cfg.falsify.seed + 1))
+        falsify_policy(retest_cfg, safe, run.path / "retest", progress=progress)
+        run.finish("retest", {"seconds": time.perf_counter() - t0})
+    seconds["retest"] = (run.done("retest") or {}).get("seconds", 0.0)
+
+    if (m := run.done("measure")) is None:
+        t0 = time.perf_counter()
+        env = cfg.make_env(min(cfg.refine.num_envs * 4, 256))
+        rng = np.random.default_rng(cfg.refine.seed + 4)
+        nominal = env.param_space.sample(cfg.refine.distance_episodes, rng)
+        nominal_seeds = rng.integers(0, 2**31 - 1, size=len(nominal))
+        cex = json.loads((run.path / "counterexamples.json").read_text())
+        cp, cs = _cex_arrays(cex, env.param_space.names)
+        dist = policy_distance(env, old, safe, np.concatenate([nominal, cp]), np.concatenate([nominal_seeds, cs]))
+        r_old = mean_return(env, old, nominal, nominal_seeds)
+        r_new = mean_return(env, safe, nominal, nominal_seeds)
+        m = run.finish("measure", {"distance": {"mean": dist.mean, "std": dist.std, "n": dist.n},
+                                   "return_old": r_old, "return_new": r_new,
+                                   "seconds": time.perf_counter() - t0})
+    seconds["measure"] = m["seconds"]
+    metrics = build_metrics(run, refined, m, seconds, old_dir)
+    (run.path / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    from marlrefine.report.markdown import write_report
+    write_report(run.path)
+    return metrics
+
+
+def build_metrics(run: Run, refined: dict, measured: dict, seconds: dict, old_dir: Path) -> dict:
+    """``metrics.json`` in the schema of DESIGN.md (plus a few extra keys)."""
+    cfg = run.cfg
+    cex = json.loads((run.path / "counterexamples.json").read_text())
+    specs = {}
+    for spec in cfg.build_specs():
+        mine = [c for c in cex if c["spec"] == spec.name]
+        store = run.path / "falsify" / f"{spec.name}.jsonl"
+        found = sum(1 for line in store.read_text().splitlines() if json.loads(line)["violated"]) if store.exists() else 0
+        retest = run.path / "retest" / "falsify" / f"{spec.name}.jsonl"
+        rt = [json.loads(line) for line in retest.read_text().splitlines()] if retest.exists() else []
+        specs[spec.name] = {
+            "found": found, "distinct": len(mine),
+            "after_type1": sum(c["violated_after_type1"] for c in mine),
+            "after_type2": sum(c["violated_after_type2"] for c in mine),
+            "irrecoverable": sum(c["class"] == "irrecoverable" for c in mine),
+            "retest_found": sum(r["violated"] for r in rt),
+            "retest_recoverable": sum(r["violated"] and r["violation_step"] > 0 for r in rt),
+            "retest_evaluations": len(rt),
+        }
+    t1, t2 = run.done("type1"), run.done("type2")
+    r_old, r_new = measured["return_old"], measured["return_new"]
+    return {
+        "env": cfg.env.id, "policy": str(old_dir), "specs": specs, "distance": measured["distance"],
+        "return_kept": (r_new / r_old) if r_old != 0 else None, "return_old": r_old, "return_new": r_new,
+        "steps": {"sub": t1["steps_sub"], "update": t1["steps_update"], "type2": t2["steps"]},
+        "seconds": {k: round(v, 3) for k, v in seconds.items()},
+        "baselines": refined["baselines"],
+        "classes": {k: refined["classes"].count(k) for k in ("type1", "type2", "irrecoverable", "uncorrected")},
+    }

@@ -1,0 +1,60 @@
+"""Outcome of each counterexample under a policy, and its class (paper §4).
+
+``irrecoverable``: a spec is violated at the initial state (no policy can help);
+``type1``: the task is completed without any violation; ``type2``: no
+violation but the task is not completed (the agents hold a safe region);
+``uncorrected``: still violated. A counterexample counts as fixed only when
+*no* spec is violated (a fix that trades one violation for another is not one).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from marlrefine.envs.base import VecEnv
+from marlrefine.rl.evaluate import rollout_outcomes
+from marlrefine.rl.networks import Policy
+from marlrefine.specs import Spec
+
+CLASSES = ("type1", "type2", "irrecoverable", "uncorrected")
+
+
+@dataclass
+class Replay:
+    violated: np.ndarray  # (n,) any spec
+    first_violation: np.ndarray  # (n,) earliest step over specs, -1 if none
+    success: np.ndarray  # (n,)
+    returns: np.ndarray  # (n,)
+
+    @property
+    def irrecoverable(self) -> np.ndarray:
+        return self.first_violation == 0
+
+
+def replay(env: VecEnv, policy: Policy, specs: list[Spec], params: np.ndarray, seeds: np.ndarray) -> Replay:
+    """Deterministic replay of every counterexample (exact: same params, same seed)."""
+    if len(params) == 0:
+        e = np.empty(0)
+        return Replay(e.astype(bool), e.astype(int), e.astype(bool), e)
+    out = rollout_outcomes(env, policy, specs, params, seeds, deterministic=True)
+    violated = np.zeros(len(params), dtype=bool)
+    first = np.full(len(params), -1)
+    for s in out.specs.values():
+        violated |= s.violated
+        f = s.first_violation
+        first = np.where((f >= 0) & ((first < 0) | (f < first)), f, first)
+    return Replay(violated, first, out.success, out.returns)
+
+
+def classify(initial: Replay, final: Replay) -> np.ndarray:
+    """Class of each counterexample from its replay under π_old (initial) and π_safe (final)."""
+    return np.where(initial.irrecoverable, "irrecoverable",
+                    np.where(final.violated, "uncorrected", np.where(final.success, "type1", "type2")))
+
+
+def corrected_by(after_type1: Replay, after_type2: Replay) -> list[str | None]:
+    """The phase after which each counterexample first stopped failing."""
+    return ["type1" if not a else ("type2" if not b else None)
+            for a, b in zip(after_type1.violated, after_type2.violated)]

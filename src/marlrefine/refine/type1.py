@@ -1,0 +1,80 @@
+"""Type-1 refinement (paper Alg. 1 and 2).
+
+Alg. 1: a sub-policy π_sub and critic V_sub, freshly initialised, are trained
+by PPO on episodes started from the counterexamples' initial conditions with
+the Type-1 reward r + β_t (φ_X(s') - t').
+
+Alg. 2: π_old is updated by the clipped surrogate with ratio
+π_old(a|s) / π_sub(a|s) (Eq. 4) times the advantage from V_sub, on π_sub's
+actions, keeping only the samples whose advantage is positive; V_old is
+regressed to the returns. Policy B (the single-agent method) is the same
+update with the advantage fixed to 1.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from marlrefine.envs.base import VecEnv
+from marlrefine.refine.shaping import ShapingConfig, type1_reward
+from marlrefine.rl.mappo import MAPPOTrainer, TrainConfig, concat_samples, episodes_to_samples
+from marlrefine.rl.networks import Critic, Policy
+from marlrefine.rl.ppo import PPOConfig, make_optimizer, ppo_update
+from marlrefine.rl.rollout import ParamStarts, collect_episodes
+from marlrefine.specs import Spec
+
+
+@dataclass
+class UpdateStats:
+    rounds: int
+    env_steps: int
+    samples: int
+    positive: int
+
+
+def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, specs: list[Spec], params: np.ndarray,
+                     seeds: np.ndarray, train: TrainConfig, shaping: ShapingConfig, progress: bool = True,
+                     log_path=None, label: str = "type-1 sub-policy") -> MAPPOTrainer:
+    """Alg. 1: train the (fresh) π_sub, V_sub in place from the counterexample starts."""
+    trainer = MAPPOTrainer(env, policy, critic, train, ParamStarts(params, seeds, order="random"), specs,
+                           type1_reward(shaping))
+    trainer.train(log_path, progress=progress, label=label)
+    return trainer
+
+
+def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic,
+                  specs: list[Spec], params: np.ndarray, seeds: np.ndarray, shaping: ShapingConfig,
+                  ppo: PPOConfig, rounds: int, rollouts: int, gamma: float, lam: float, seed: int,
+                  advantage: str = "sub") -> tuple[Policy, Critic, UpdateStats]:
+    """Alg. 2 on copies of π_old, V_old; ``advantage="sub"`` (ours) or ``"one"`` (Policy B)."""
+    if advantage not in ("sub", "one"):
+        raise ValueError("advantage must be 'sub' (from V_sub, positive only) or 'one' (Policy B)")
+    policy, critic = copy.deepcopy(old), copy.deepcopy(old_critic)
+    ppo = dataclasses.replace(ppo, normalize_advantage=False)  # all kept advantages are > 0: keep their sign
+    optimizer = make_optimizer(policy, critic, ppo.lr)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    start = ParamStarts(params, seeds, order="random")
+    steps = n_samples = n_positive = 0
+    for _ in range(rounds):
+        batches = [collect_episodes(env, sub, start, rng, gen, critic=sub_critic, specs=specs,
+                                    reward_shaping=type1_reward(shaping)) for _ in range(rollouts)]
+        steps += sum(ep.num_steps for ep in batches)
+        samples = concat_samples([episodes_to_samples(ep, gamma, lam, sub_critic) for ep in batches])
+        n_samples += len(samples)
+        if advantage == "sub":
+            samples = samples.select(samples.advantages > 0)
+        else:
+            samples.advantages = torch.ones_like(samples.advantages)
+        n_positive += len(samples)
+        policy.train()
+        critic.train()
+        ppo_update(policy, critic, optimizer, samples, ppo, gen, n_agents=env.n_agents)
+        policy.eval()
+        critic.eval()
+    return policy, critic, UpdateStats(rounds, steps, n_samples, n_positive)

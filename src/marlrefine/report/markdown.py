@@ -1,0 +1,179 @@
+"""``report.md`` of a run: the paper's Table-1 row beside ours, Fig. 5 (A/B/C),
+Fig. 3-style training curves, Fig. 4 before/after, and, on the grid world,
+pictures of counterexamples before and after refinement."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+# Paper Table 1 and Fig. 5 (walker / CACC / ant).
+PAPER = {
+    "multiwalker": {"specs": {"local": (133, 6, 0), "mutual": (12, 1, 0), "global": (11, 1, 0)},
+                    "distance": "2.97 ± 1.33", "corrected": {"A": 37, "B": 83.4, "C": 100}, "steps": "45K"},
+    "cacc": {"specs": {"local": (25, 0, None), "mutual": (50, 5, 0), "global": (21, 0, None)},
+             "distance": "7.09 ± 0.18", "corrected": {"A": 28, "B": 63, "C": 100}, "steps": "18K"},
+    "ant": {"specs": {"local": (115, 10, 0), "global": (70, 22, 10)},
+            "distance": "5.093 ± 1.574", "corrected": {"A": 15, "B": 33, "C": 94.5}, "steps": "4M"},
+}
+
+
+def _read_log(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path) as fh:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def plot_baselines(metrics: dict, path: Path) -> Path | None:
+    """Fig. 5: counterexamples corrected (%) and training steps of Policy A, B, C."""
+    b = metrics.get("baselines") or {}
+    if not b:
+        return None
+    keys = [k for k in ("A", "B", "C") if k in b]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(8, 3.2), dpi=120)
+    colors = ["tab:gray", "tab:orange", "tab:green"]
+    a1.bar(keys, [b[k]["corrected_pct"] for k in keys], color=colors[: len(keys)])
+    a1.set_ylabel("counterexamples corrected (%)")
+    a1.set_ylim(0, 105)
+    for x, k in enumerate(keys):
+        a1.text(x, b[k]["corrected_pct"] + 2, f"{b[k]['corrected_pct']:.0f}", ha="center")
+    a2.bar(keys, [b[k]["steps"] for k in keys], color=colors[: len(keys)])
+    a2.set_ylabel("training env steps")
+    labels = {"A": "A: from scratch", "B": "B: adv = 1", "C": "C: ours"}
+    for ax in (a1, a2):
+        ax.set_xticks(range(len(keys)), [labels[k] for k in keys], fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(f"{metrics['env']}: baselines (paper Fig. 5)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_training_curves(curves: dict[str, list[dict]], path: Path, env: str) -> Path | None:
+    """Fig. 3 a-c: return per training step of π_old, π_sub and π_safe (shaped where trained shaped)."""
+    curves = {k: v for k, v in curves.items() if v}
+    if not curves:
+        return None
+    fig, axes = plt.subplots(1, len(curves), figsize=(3.6 * len(curves), 3.0), dpi=120, squeeze=False)
+    for ax, (name, rows) in zip(axes[0], curves.items()):
+        ax.plot([r["env_steps"] for r in rows], [r["mean_return"] for r in rows], label="env return")
+        if any(r["mean_shaped_return"] != r["mean_return"] for r in rows):
+            ax.plot([r["env_steps"] for r in rows], [r["mean_shaped_return"] for r in rows], label="shaped return")
+            ax.legend(fontsize=7)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("mean team return")
+    fig.suptitle(f"{env}: training curves (paper Fig. 3)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_grid_counterexamples(run: Path, path: Path) -> Path | None:
+    """One Type-1 and one Type-2 counterexample on the grid, before (π_old) and after (π_safe)."""
+    from marlrefine.config import load_config
+    from marlrefine.rl.checkpoint import load_checkpoint
+    from marlrefine.rl.rollout import ParamStarts, collect_episodes
+
+    cfg = load_config(run / "config.toml")
+    if cfg.env.id != "gridworld":
+        return None
+    cex = json.loads((run / "counterexamples.json").read_text())
+    metrics = json.loads((run / "metrics.json").read_text())
+    picks = [next((c for c in cex if c["class"] == k and c["violation_step"] > 0), None) for k in ("type1", "type2")]
+    picks = [(k, c) for k, c in zip(("type1", "type2"), picks) if c is not None]
+    if not picks:
+        return None
+    old, _, _ = load_checkpoint(metrics["policy"])
+    safe, _, _ = load_checkpoint(run / "policies" / "safe")
+    env = cfg.make_env(1)
+    lay = env.layout
+    fig, axes = plt.subplots(len(picks), 2, figsize=(7, 3.6 * len(picks)), dpi=110, squeeze=False)
+    for row, (kind, c) in enumerate(picks):
+        params = np.array([[c["params"][n] for n in env.param_space.names]])
+        for col, (label, pol) in enumerate((("before: π_old", old), ("after: π_safe", safe))):
+            ep = collect_episodes(env, pol, ParamStarts(params, np.array([c["seed"]]), order="cycle"),
+                                  np.random.default_rng(0), deterministic=True)
+            ax = axes[row][col]
+            img = np.ones((lay.rows, lay.cols, 3))
+            img[lay.obstacle] = (0.45, 0.45, 0.45)
+            img[lay.flame] = (1.0, 0.55, 0.1)
+            img[lay.goal] = (0.5, 0.85, 0.5)
+            ax.imshow(img, origin="upper")
+            L = int(ep.lengths[0]) + 1
+            for m, color in enumerate(("tab:blue", "tab:red")):
+                rr = ep.signals["row"][0, :L, m] + (m - 0.5) * 0.15
+                cc = ep.signals["col"][0, :L, m] + (m - 0.5) * 0.15
+                ax.plot(cc, rr, "-o", color=color, ms=4, lw=2, label=f"agent {m}")
+                ax.plot(cc[0], rr[0], "s", color=color, ms=9)
+            ax.set_xticks(range(lay.cols))
+            ax.set_yticks(range(lay.rows))
+            ax.set_title(f"{c['spec']} cex {tuple(int(v) for v in c['params'].values())} ({kind})\n{label}", fontsize=8)
+            ax.legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(run: str | Path) -> Path:
+    run = Path(run)
+    metrics = json.loads((run / "metrics.json").read_text())
+    fig = run / "figures"
+    fig.mkdir(exist_ok=True)
+    env = metrics["env"]
+    lines = [f"# marlrefine report: {env}", ""]
+    lines += ["## Counterexamples (paper Table 1)", "",
+              "| spec | found | distinct | after T1 | after T2 | irrecoverable | retest found (recoverable) |",
+              "|---|---|---|---|---|---|---|"]
+    for name, s in metrics["specs"].items():
+        lines.append(f"| {name} | {s['found']} | {s['distinct']} | {s['after_type1']} | {s['after_type2']} | "
+                     f"{s['irrecoverable']} | {s['retest_found']} ({s['retest_recoverable']}) of {s['retest_evaluations']} |")
+    d = metrics["distance"]
+    lines += ["", f"D_v(π_old ‖ π_safe) = {d['mean']:.3f} ± {d['std']:.3f} (n = {d['n']}); "
+                  f"nominal return kept {metrics['return_kept'] if metrics['return_kept'] is None else round(metrics['return_kept'], 3)} "
+                  f"({metrics['return_new']:.3f} / {metrics['return_old']:.3f}); refinement steps: "
+                  f"sub {metrics['steps']['sub']}, update {metrics['steps']['update']}, type-2 {metrics['steps']['type2']}.",
+              "", f"Classes under π_safe: " + ", ".join(f"{k} {v}" for k, v in metrics["classes"].items()) + "."]
+    if env in PAPER:
+        p = PAPER[env]
+        lines += ["", "Paper (Table 1): " + "; ".join(f"{k} {v[0]} / {v[1]} / {'–' if v[2] is None else v[2]}"
+                                                       for k, v in p["specs"].items())
+                  + f"; D_v {p['distance']}; steps {p['steps']}; corrected A/B/C "
+                  + " / ".join(str(p["corrected"][k]) for k in "ABC") + " %."]
+    else:
+        lines += ["", "(The paper reports no numbers for this environment.)"]
+    if metrics.get("baselines"):
+        lines += ["", "## Baselines (paper Fig. 5)", "", "| policy | corrected (%) | steps | seconds |", "|---|---|---|---|"]
+        for k, b in metrics["baselines"].items():
+            lines.append(f"| {k} | {b['corrected_pct']:.1f} | {b['steps']} | {b['seconds']:.1f} |")
+        if plot_baselines(metrics, fig / "baselines.png"):
+            lines += ["", "![baselines](figures/baselines.png)"]
+    old_log = Path(metrics["policy"]) / "train_log.csv"
+    curves = {"π_old (MAPPO)": _read_log(old_log), "π_sub (Type-1)": _read_log(run / "logs" / "sub.csv"),
+              "π_safe (Type-2)": _read_log(run / "logs" / "type2.csv")}
+    if plot_training_curves(curves, fig / "training_curves.png", env):
+        lines += ["", "## Training (paper Fig. 3)", "", "![training](figures/training_curves.png)"]
+    lines += ["", "## Falsification before and after (paper Fig. 4)", ""]
+    for name in metrics["specs"]:
+        for label, p in (("π_old", Path("figures") / f"falsify_{name}.png"),
+                         ("π_safe retest", Path("retest") / "figures" / f"falsify_{name}.png")):
+            if (run / p).exists():
+                lines.append(f"![{name} {label}]({p.as_posix()})")
+    if env == "gridworld" and plot_grid_counterexamples(run, fig / "grid_counterexamples.png"):
+        lines += ["", "## Counterexamples before and after", "", "![grid](figures/grid_counterexamples.png)"]
+    lines += ["", "## Time (s)", "", "| phase | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in metrics["seconds"].items()]
+    (run / "report.md").write_text("\n".join(lines) + "\n")
+    return run / "report.md"
