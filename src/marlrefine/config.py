@@ -75,7 +75,12 @@ def _refine_ppo() -> PPOConfig:
 
 
 def _update_ppo() -> PPOConfig:
-    return PPOConfig(lr=1e-3, epochs=4, minibatch_size=256, clip=0.2, ent_coef=0.0, normalize_advantage=False)
+    return PPOConfig(lr=1e-3, epochs=4, minibatch_size=256, clip=0.2, ent_coef=0.0, normalize_advantage=False,
+                     surrogate="log")
+
+
+def _type2_ppo() -> PPOConfig:
+    return PPOConfig(lr=1e-3, epochs=4, minibatch_size=512, clip=0.2, ent_coef=0.0, surrogate="log", anchor_coef=1.0)
 
 
 @dataclass(frozen=True)
@@ -87,19 +92,29 @@ class RefineConfig:
     sub_iterations: int = 60  # Alg. 1: PPO iterations of π_sub on the counterexample starts
     update_rounds: int = 10  # Alg. 2: collect-with-π_sub + update-π_old rounds
     update_rollouts: int = 2  # batches of num_envs episodes per round
-    type2_iterations: int = 60  # Alg. 3: PPO iterations of π_safe from saddle states
-    ppo: PPOConfig = field(default_factory=_refine_ppo)  # π_sub and π_safe training
+    type2_iterations: int = 300  # Alg. 3: PPO iterations of π_safe from saddle states
+    type2_epsilon: float = 0.2  # Type-2 explores around π_updated with (1-ε)·π + ε·uniform
+    type2_rounds: int = 5  # repeat Alg. 3 on what still fails (new saddle states, earlier ones kept)
+    type2_check_every: int = 10  # replay the counterexamples every k iterations; keep the best iterate
+    # V_safe: "fresh" (default) learns the Type-2 (safety) objective from scratch; "copy" starts
+    # from V_updated as Alg. 3 writes, whose values are of the task reward the Type-2 objective drops.
+    type2_critic: str = "fresh"
+    anchor_episodes: int = 1000  # nominal episodes of π_updated whose safe steps anchor π_safe (type2_ppo.anchor_coef)
+    ppo: PPOConfig = field(default_factory=_refine_ppo)  # π_sub training (Alg. 1)
     update_ppo: PPOConfig = field(default_factory=_update_ppo)  # the Alg. 2 ratio update
+    type2_ppo: PPOConfig = field(default_factory=_type2_ppo)  # π_safe training (Alg. 3)
     shaping: ShapingConfig = field(default_factory=ShapingConfig)
     baselines: bool = True  # also train Policy A and B
     baseline_a_iterations: int = 0  # 0: as many as train.iterations
     retest: bool = True  # fresh falsification campaign of π_safe (falsify.budget per spec)
     distance_episodes: int = 1000  # n of D_v and the return kept
 
-    def train_config(self, iterations: int, train: TrainConfig) -> TrainConfig:
+    def train_config(self, iterations: int, train: TrainConfig, ppo: PPOConfig | None = None,
+                     epsilon: float = 0.0) -> TrainConfig:
         """A TrainConfig for the refinement trainers (same γ, λ as π_old's training)."""
         return TrainConfig(seed=self.seed, iterations=iterations, num_envs=self.num_envs, rollouts=1,
-                           gamma=train.gamma, lam=train.lam, checkpoint_every=max(iterations, 1), ppo=self.ppo)
+                           gamma=train.gamma, lam=train.lam, checkpoint_every=max(iterations, 1),
+                           epsilon=epsilon, ppo=ppo or self.ppo)
 
 
 @dataclass(frozen=True)
@@ -208,6 +223,12 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
                  _build(FalsifyConfig, data.get("falsify", {}), "falsify"),
                  _build(RefineConfig, data.get("refine", {}), "refine"),
                  _build(RunConfig, data.get("run", {}), "run"), source)
+    for where, p in (("train.ppo", cfg.train.ppo), ("refine.ppo", cfg.refine.ppo),
+                     ("refine.update_ppo", cfg.refine.update_ppo), ("refine.type2_ppo", cfg.refine.type2_ppo)):
+        if p.surrogate not in ("ratio", "log"):
+            raise ConfigError(f"{where}.surrogate must be 'ratio' or 'log', got '{p.surrogate}'")
+    if cfg.refine.type2_critic not in ("fresh", "copy"):
+        raise ConfigError(f"refine.type2_critic must be 'fresh' or 'copy', got '{cfg.refine.type2_critic}'")
     if cfg.policy.critic not in ("central", "local"):
         raise ConfigError(f"policy.critic must be 'central' or 'local', got '{cfg.policy.critic}'")
     if cfg.train.num_envs < 1 or cfg.train.iterations < 0 or cfg.train.rollouts < 1:

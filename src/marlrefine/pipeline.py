@@ -23,7 +23,7 @@ from marlrefine.metrics import corrected_pct, mean_return, policy_distance
 from marlrefine.refine.classify import Replay, classify, corrected_by, replay
 from marlrefine.refine.shaping import type1_reward
 from marlrefine.refine.type1 import train_sub_policy, update_policy
-from marlrefine.refine.type2 import find_saddle_states, train_type2
+from marlrefine.refine.type2 import find_saddle_states, safe_behaviour, train_type2
 from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.rollout import MixedStarts
@@ -141,20 +141,47 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
 
     # -- Type-2 from the saddle states of what is still failing (Alg. 3) ---- #
     if (t2 := run.done("type2")) is None:
-        still = after1.violated & rec
-        saddles = find_saddle_states(cfg.make_env, updated, specs, params[still], seeds[still])
-        steps2 = 0
-        if len(saddles):
-            safe, safe_critic, trainer = timed("type2", lambda: train_type2(
-                train_env, updated, updated_critic, saddles, specs, rc.train_config(rc.type2_iterations, cfg.train),
-                rc.shaping, run.progress, run.path / "logs" / "type2.csv"))
-            steps2 = trainer.env_steps
-        else:
-            safe, safe_critic = updated, updated_critic
+        safe, safe_critic = updated, updated_critic
+        if rc.type2_critic == "fresh":
+            safe_critic = new_networks(run.arch, rc.seed + 6)[1]
+        anchor = None
+        saddles = None
+        steps2, rounds, current = 0, [], after1
+        t0 = time.perf_counter()
+        for k in range(rc.type2_rounds):
+            still = current.violated & rec
+            if not still.any():
+                break
+            found = find_saddle_states(cfg.make_env, safe, specs, params[still], seeds[still])
+            if not len(found):
+                break
+            # later rounds: the saddles that still fail make up about half of the starts
+            saddles = found if saddles is None else saddles.merged(found.repeated(-(-len(saddles) // len(found))))
+            if anchor is None and rc.type2_ppo.anchor_coef > 0:
+                anchor = safe_behaviour(cfg.make_env(min(256, rc.anchor_episodes)), updated, specs,
+                                        rc.anchor_episodes, rc.seed + 5, params[rec], seeds[rec])
+            train_cfg = rc.train_config(rc.type2_iterations, cfg.train, rc.type2_ppo, rc.type2_epsilon)
+            train_cfg = replace(train_cfg, seed=rc.seed + 10 * k, checkpoint_every=rc.type2_check_every)
+
+            completed = ~after1.violated[rec] & after1.success[rec]
+
+            def failures(policy):
+                r = replay(eval_env, policy, specs, params[rec], seeds[rec])
+                return int(r.violated.sum() + (completed & ~r.success).sum())
+
+            safe, safe_critic, trainer = train_type2(
+                train_env, safe, safe_critic, saddles, specs, train_cfg, rc.shaping, run.progress,
+                run.path / "logs" / ("type2.csv" if k == 0 else f"type2_round{k + 1}.csv"),
+                label=f"type-2 safe policy (round {k + 1})", anchor=anchor, failures=failures)
+            steps2 += trainer.env_steps
+            current = replay(eval_env, safe, specs, params, seeds)
+            rounds.append({"saddles": int(len(found)), "still_failing": int((current.violated & rec).sum()),
+                           "kept_iteration": trainer.best_iteration})
+        seconds["type2"] = time.perf_counter() - t0
         run.save_policy("safe", safe, safe_critic, steps=steps2)
         after2 = replay(eval_env, safe, specs, params, seeds)
-        t2 = run.finish("type2", {"steps": steps2, "saddles": int(len(saddles)),
-                                  "saddle_times": saddles.times.tolist(), "seconds": seconds.get("type2", 0.0),
+        t2 = run.finish("type2", {"steps": steps2, "rounds": rounds, "seconds": seconds["type2"],
+                                  "saddle_times": [] if saddles is None else saddles.times.tolist(),
                                   "after": _replay_dict(after2)})
     after2 = _replay_from(t2["after"])
 

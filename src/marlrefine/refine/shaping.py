@@ -25,7 +25,11 @@ class ShapingConfig:
     safety_factor: float = 2.0  # β_t = safety · r_t / (t' - φ), so β_t exceeds Prop. 4.6's bound
     beta_floor: float = 1.0  # β when the bound is <= 0 (r_t <= 0)
     beta_cap: float = 100.0
-    delta: float = 1.0  # Type-2 reward for each safe step beyond the saddle state
+    delta: float = 3.0  # Type-2 reward for each safe step beyond the saddle state
+    # How the penalty grows with time: t_w = 1 + time_weight·(t' - 1). 1 is the paper's β(φ - t);
+    # 0 keeps it at β(φ - 1), so that delaying a violation (Type-2's first step towards avoiding
+    # it) is not punished by a larger penalty.
+    time_weight: float = 0.0
 
 
 def importance_factor(reward: np.ndarray, phi: np.ndarray, t: np.ndarray, safety_factor: float = 2.0,
@@ -56,6 +60,12 @@ def violation_terms(ep: Episodes, specs: Sequence[str] | None = None) -> tuple[n
     return violated, phi, lowest
 
 
+def penalty_time(cfg: ShapingConfig, T: int) -> np.ndarray:
+    """(1,T,1) the time term t_w of the penalty for s' = s_1 .. s_T."""
+    t1 = np.arange(1, T + 1, dtype=np.float64)
+    return (1.0 + cfg.time_weight * (t1 - 1.0))[None, :, None]
+
+
 def type1_reward(cfg: ShapingConfig, use_beta: bool = True):
     """Alg. 1: r + β_t (φ_X(s') - t') where a spec is violated at s', else r.
 
@@ -64,7 +74,7 @@ def type1_reward(cfg: ShapingConfig, use_beta: bool = True):
     def shape(ep: Episodes) -> np.ndarray:
         violated, phi, _ = violation_terms(ep)
         r = ep.env_rewards
-        t1 = np.arange(1, r.shape[1] + 1)[None, :, None]
+        t1 = penalty_time(cfg, r.shape[1])
         beta = importance_factor(r, phi, t1, cfg.safety_factor, cfg.beta_floor, cfg.beta_cap) if use_beta else 1.0
         return np.where(violated, r + beta * (phi - t1), r)
     return shape
@@ -77,7 +87,7 @@ def type2_reward(cfg: ShapingConfig):
     def shape(ep: Episodes) -> np.ndarray:
         violated, phi, _ = violation_terms(ep)
         r = ep.env_rewards
-        t1 = np.arange(1, r.shape[1] + 1)[None, :, None]
+        t1 = penalty_time(cfg, r.shape[1])
         beta = importance_factor(r, phi, t1, cfg.safety_factor, cfg.beta_floor, cfg.beta_cap)
         return np.where(violated, beta * (phi - t1), cfg.delta)
     return shape

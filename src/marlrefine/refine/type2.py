@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -15,7 +16,7 @@ from marlrefine.envs.base import VecEnv
 from marlrefine.refine.shaping import ShapingConfig, type2_reward
 from marlrefine.rl.mappo import MAPPOTrainer, TrainConfig
 from marlrefine.rl.networks import Critic, Policy
-from marlrefine.rl.rollout import ParamStarts, SnapshotStarts
+from marlrefine.rl.rollout import NominalStarts, ParamStarts, SnapshotStarts, collect_episodes
 from marlrefine.specs import Spec
 
 
@@ -31,6 +32,21 @@ class SaddleStates:
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    def repeated(self, k: int) -> "SaddleStates":
+        idx = np.tile(np.arange(len(self)), max(1, k))
+        return SaddleStates(self.rows[idx], self.times[idx], {key: v[idx] for key, v in self.snapshot.items()},
+                            self.params[idx], self.seeds[idx])
+
+    def merged(self, other: "SaddleStates") -> "SaddleStates":
+        if not len(self):
+            return other
+        if not len(other):
+            return self
+        cat = np.concatenate
+        return SaddleStates(cat([self.rows, other.rows]), cat([self.times, other.times]),
+                            {k: cat([v, other.snapshot[k]]) for k, v in self.snapshot.items()},
+                            cat([self.params, other.params]), cat([self.seeds, other.seeds]))
 
     def starts(self) -> SnapshotStarts:
         """A start provider drawing saddle states at random for every copy."""
@@ -69,11 +85,58 @@ def find_saddle_states(make_env, policy: Policy, specs: list[Spec], params: np.n
     return SaddleStates(rows, times, snapshot, params[rows], np.asarray(seeds)[rows])
 
 
-def train_type2(env: VecEnv, updated: Policy, updated_critic: Critic, saddles: SaddleStates, specs: list[Spec],
+@torch.no_grad()
+def safe_behaviour(env: VecEnv, policy: Policy, specs: list[Spec], episodes: int, seed: int,
+                   extra_params: np.ndarray | None = None, extra_seeds: np.ndarray | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(features, actions) of ``policy`` (deterministic) for every agent along the episodes in
+    which that agent violates no spec: ``episodes`` nominal ones plus those from
+    ``extra_params`` (the counterexamples). Where it is already safe, π_safe is anchored to it."""
+    rng = np.random.default_rng(seed)
+    starts = [NominalStarts()] * max(1, -(-episodes // env.num_envs))
+    if extra_params is not None and len(extra_params):
+        cycle = ParamStarts(extra_params, extra_seeds, order="cycle")
+        starts += [cycle] * -(-len(extra_params) // env.num_envs)
+    feats, acts = [], []
+    for start in starts:
+        ep = collect_episodes(env, policy, start, rng, deterministic=True, specs=specs)
+        # per agent: an agent that violates nothing in an episode is safe there, whatever the others do
+        safe = np.all([ep.satisfied[s.name].all(axis=1) for s in specs], axis=0) if specs else \
+            np.ones(ep.active.shape[::2], bool)
+        T = ep.actions.shape[1]
+        mask = ep.active[:, :T] & safe[:, None, :]
+        feats.append(ep.features[:, :T][mask])
+        acts.append(ep.actions[mask])
+    return torch.as_tensor(np.concatenate(feats)), torch.as_tensor(np.concatenate(acts))
+
+
+def train_type2(env: VecEnv, updated: Policy, critic: Critic, saddles: SaddleStates, specs: list[Spec],
                 train: TrainConfig, shaping: ShapingConfig, progress: bool = True, log_path=None,
-                label: str = "type-2 safe policy") -> tuple[Policy, Critic, MAPPOTrainer]:
-    """Alg. 3: π_safe, V_safe <- copies of π_updated, V_updated; PPO from the saddle states."""
-    policy, critic = copy.deepcopy(updated), copy.deepcopy(updated_critic)
-    trainer = MAPPOTrainer(env, policy, critic, train, saddles.starts(), specs, type2_reward(shaping))
-    trainer.train(log_path, progress=progress, label=label)
+                label: str = "type-2 safe policy", anchor: tuple[torch.Tensor, torch.Tensor] | None = None,
+                failures: Callable[[Policy], int] | None = None) -> tuple[Policy, Critic, MAPPOTrainer]:
+    """Alg. 3: π_safe <- a copy of π_updated, trained by PPO from the saddle states with the
+    Type-2 reward, its advantage from the critic given (V_safe: a copy of V_updated as in the
+    paper, or a fresh one, see RefineConfig.type2_critic); anchored, if given, to π_updated's
+    own actions where it was safe.
+
+    ``failures(policy)`` (how many counterexamples a policy still fails, replayed
+    deterministically, plus how many it no longer completes that π_updated completed) is checked every ``train.checkpoint_every`` iterations; the first
+    iterate with the fewest failures is returned (stochastic training wobbles).
+    """
+    policy, critic = copy.deepcopy(updated), copy.deepcopy(critic)
+    trainer = MAPPOTrainer(env, policy, critic, train, saddles.starts(), specs, type2_reward(shaping), anchor)
+    best = {"failures": failures(policy) if failures else None, "state": copy.deepcopy(policy.state_dict()),
+            "critic": copy.deepcopy(critic.state_dict()), "iteration": 0}
+
+    def keep_best(tr: MAPPOTrainer) -> None:
+        n = failures(tr.policy)
+        if n < best["failures"]:
+            best.update(failures=n, state=copy.deepcopy(tr.policy.state_dict()),
+                        critic=copy.deepcopy(tr.critic.state_dict()), iteration=len(tr.history))
+
+    trainer.train(log_path, progress=progress, label=label, on_checkpoint=keep_best if failures else None)
+    if failures is not None:
+        policy.load_state_dict(best["state"])
+        critic.load_state_dict(best["critic"])
+        trainer.best_iteration = best["iteration"]
     return policy, critic, trainer

@@ -36,6 +36,8 @@ class TrainConfig:
     gamma: float = 0.99
     lam: float = 0.95
     checkpoint_every: int = 10
+    epsilon: float = 0.0  # probability of a uniform random action during collection
+    epsilon_steps: int = 0  # explore only in the first k steps of each episode (0: every step)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def to_dict(self) -> dict:
@@ -68,8 +70,10 @@ class MAPPOTrainer:
     """Trains ``policy``/``critic`` in place on ``env``; logs CSV, checkpoints via a callback."""
 
     def __init__(self, env: VecEnv, policy: Policy, critic: Critic, cfg: TrainConfig, start: StartProvider,
-                 specs: Sequence[Spec] = (), reward_shaping: RewardShaping | None = None):
+                 specs: Sequence[Spec] = (), reward_shaping: RewardShaping | None = None,
+                 anchor: tuple[torch.Tensor, torch.Tensor] | None = None):
         self.env, self.policy, self.critic, self.cfg = env, policy, critic, cfg
+        self.anchor = anchor
         self.start, self.specs, self.reward_shaping = start, tuple(specs), reward_shaping
         self.rng = np.random.default_rng(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
@@ -79,7 +83,8 @@ class MAPPOTrainer:
 
     def collect(self) -> list[Episodes]:
         return [collect_episodes(self.env, self.policy, self.start, self.rng, self.generator,
-                                 critic=self.critic, specs=self.specs, reward_shaping=self.reward_shaping)
+                                 critic=self.critic, specs=self.specs, reward_shaping=self.reward_shaping,
+                                 epsilon=self.cfg.epsilon, epsilon_steps=self.cfg.epsilon_steps)
                 for _ in range(self.cfg.rollouts)]
 
     def iteration(self, k: int) -> dict:
@@ -89,7 +94,7 @@ class MAPPOTrainer:
         self.policy.train()
         self.critic.train()
         losses = ppo_update(self.policy, self.critic, self.optimizer, samples, self.cfg.ppo, self.generator,
-                            n_agents=self.env.n_agents)
+                            n_agents=self.env.n_agents, anchor=self.anchor)
         self.policy.eval()
         self.critic.eval()
         steps = sum(ep.num_steps for ep in batches)

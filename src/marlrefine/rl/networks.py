@@ -144,9 +144,15 @@ class Policy(nn.Module):
         return ent.sum().expand(out.shape[:-1])
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, deterministic: bool = False,
-            generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Actions (B,M[,A]) and their log-probs (B,M) for obs (B,M,O)."""
+    def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None,
+            epsilon: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (B,M[,A]) and their log-probs (B,M) under this policy, for obs (B,M,O).
+
+        ``epsilon`` > 0 explores: with probability ε an agent's action is drawn uniformly
+        instead. The log-prob returned is still this policy's, so that the PPO ratio and its
+        trust region are measured against the policy (not the exploring mixture, whose
+        ratio would only ever push the greedy action down and raise the entropy).
+        """
         x = torch.as_tensor(self.features(obs))
         out = self._head(x)
         if self.arch.action.kind == "discrete":
@@ -162,7 +168,15 @@ class Policy(nn.Module):
                 noise = torch.randn(out.shape, generator=generator)
                 u = out + self.log_std.exp() * noise
             a = self._squash(u)
-        return a.numpy(), self.log_prob_features(x, a).numpy()
+        if epsilon > 0 and not deterministic:
+            explore = torch.rand(a.shape[:2], generator=generator) < epsilon
+            if self.arch.action.kind == "discrete":
+                uniform = torch.randint(0, self.arch.action.n, a.shape, generator=generator)
+            else:
+                uniform = self.low + torch.rand(a.shape, generator=generator) * (self.high - self.low)
+            a = torch.where(explore.reshape(explore.shape + (1,) * (a.dim() - 2)), uniform, a)
+        logp = self.log_prob_features(x, a)
+        return a.numpy(), logp.numpy()
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> torch.Tensor:
         return self.log_prob_features(torch.as_tensor(self.features(obs)), torch.as_tensor(actions))
@@ -175,12 +189,20 @@ class Policy(nn.Module):
 
 
 class Critic(nn.Module):
-    """Value network; central (state + agent id) or local (the actor's features)."""
+    """Value network; central (state + agent id) or local (the actor's features).
+
+    Values are learned on a normalised scale (MAPPO's value normalisation, Yu et al.
+    2022): running mean/variance of the return targets are kept in buffers (saved with
+    the checkpoint); ``forward`` gives values in reward units.
+    """
 
     def __init__(self, arch: Architecture):
         super().__init__()
         self.arch = arch
         self.body = mlp([arch.critic_in, *arch.hidden, 1], arch.activation)
+        self.register_buffer("ret_mean", torch.zeros(()))
+        self.register_buffer("ret_var", torch.ones(()))
+        self.register_buffer("ret_count", torch.zeros(()))
 
     def features(self, states: np.ndarray, obs: np.ndarray, policy_features: np.ndarray) -> np.ndarray:
         """Per-agent critic inputs (…, M, D) from states (…, S) or the agents' features."""
@@ -190,8 +212,29 @@ class Critic(nn.Module):
         s = np.broadcast_to(np.asarray(states, dtype=np.float32)[..., None, :], states.shape[:-1] + (M, states.shape[-1]))
         return np.concatenate([s, agent_onehot(states.shape[:-1], M)], axis=-1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def normalized(self, x: torch.Tensor) -> torch.Tensor:
         return self.body(x).squeeze(-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.normalized(x) * self.ret_var.sqrt() + self.ret_mean
+
+    def normalize(self, returns: torch.Tensor) -> torch.Tensor:
+        return (returns - self.ret_mean) / self.ret_var.sqrt()
+
+    @torch.no_grad()
+    def update_normalizer(self, returns: torch.Tensor) -> None:
+        """Merge a batch of return targets into the running mean/variance (Chan et al.)."""
+        n = float(returns.numel())
+        if n == 0:
+            return
+        mean, var = returns.mean(), returns.var(unbiased=False)
+        total = self.ret_count + n
+        delta = mean - self.ret_mean
+        new_mean = self.ret_mean + delta * n / total
+        m2 = self.ret_var * self.ret_count + var * n + delta ** 2 * self.ret_count * n / total
+        self.ret_mean.copy_(new_mean)
+        self.ret_var.copy_((m2 / total).clamp_min(1e-4))
+        self.ret_count.copy_(total)
 
 
 __all__ = ["ActionSpec", "Architecture", "Policy", "Critic", "mlp"]

@@ -30,6 +30,14 @@ class PPOConfig:
     normalize_advantage: bool = True
     clip_value: bool = False
     per_agent_clip: bool = False  # clip ε/M per agent: sufficient for the centralised trust region (paper §4)
+    # "ratio": the clipped surrogate min(ρA, clip(ρ)A) (Eq. 2). "log": the same trust region applied to
+    # A·log π (gradient A·∇log π where PPO's is ρ·A·∇log π); it does not vanish when the behaviour policy
+    # (π_sub, or an exploring mixture) takes actions the current, saturated policy almost never takes.
+    surrogate: str = "ratio"
+    # Weight of the anchor term -log π(a*|s*) on (s*, a*) pairs of a reference policy (keeps π close to
+    # it where it was already safe: the "minimal change" of Type-2, paper §4.2). 0 = no anchor.
+    anchor_coef: float = 0.0
+    value_norm: bool = True  # learn values on a running-normalised return scale (MAPPO's ValueNorm)
 
 
 @dataclass
@@ -57,14 +65,20 @@ def make_optimizer(policy: Policy, critic: Critic, lr: float) -> torch.optim.Opt
 
 def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer, samples: Samples,
                cfg: PPOConfig, generator: torch.Generator, n_agents: int = 1,
-               update_actor: bool = True, update_critic: bool = True) -> dict[str, float]:
-    """Clipped-surrogate epochs over shuffled minibatches; returns mean losses."""
+               update_actor: bool = True, update_critic: bool = True,
+               anchor: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, float]:
+    """Clipped-surrogate epochs over shuffled minibatches; returns mean losses.
+
+    ``anchor`` = (features, actions) of a reference policy, used when ``cfg.anchor_coef`` > 0.
+    """
     N = len(samples)
     if N == 0:
         return {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_frac": 0.0, "samples": 0}
     eps = cfg.clip / n_agents if cfg.per_agent_clip else cfg.clip
-    params = [p for g in optimizer.param_groups for p in g["params"]]
-    stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_frac": []}
+    if update_critic and cfg.value_norm:
+        critic.update_normalizer(samples.returns)
+    stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_frac": [], "anchor_loss": []}
+    use_anchor = anchor is not None and cfg.anchor_coef > 0 and len(anchor[0]) > 0
     mb = max(1, min(cfg.minibatch_size, N))
     for _ in range(cfg.epochs):
         order = torch.randperm(N, generator=generator)
@@ -78,20 +92,30 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
                 adv = samples.advantages[idx]
                 if cfg.normalize_advantage and len(idx) > 1:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                surrogate = torch.min(ratio * adv, ratio.clamp(1 - eps, 1 + eps) * adv)
+                if cfg.surrogate == "log":
+                    outside = ((adv > 0) & (ratio > 1 + eps)) | ((adv < 0) & (ratio < 1 - eps))
+                    surrogate = torch.where(outside, torch.zeros_like(logp), adv * logp)
+                else:
+                    surrogate = torch.min(ratio * adv, ratio.clamp(1 - eps, 1 + eps) * adv)
                 entropy = policy.entropy_features(samples.features[idx]).mean()
                 policy_loss = -surrogate.mean()
                 loss = loss + policy_loss - cfg.ent_coef * entropy
+                if use_anchor:
+                    pick = torch.randint(0, len(anchor[0]), (len(idx),), generator=generator)
+                    anchor_loss = -policy.log_prob_features(anchor[0][pick], anchor[1][pick]).mean()
+                    loss = loss + cfg.anchor_coef * anchor_loss
+                    stats["anchor_loss"].append(anchor_loss.item())
                 with torch.no_grad():
                     stats["policy_loss"].append(policy_loss.item())
                     stats["entropy"].append(entropy.item())
                     stats["approx_kl"].append(((ratio - 1) - log_ratio).mean().item())
                     stats["clip_frac"].append(((ratio - 1).abs() > eps).float().mean().item())
             if update_critic:
-                v = critic(samples.critic_features[idx])
-                ret = samples.returns[idx]
+                # on the normalised scale (identity when value_norm is off and the stats are untouched)
+                v = critic.normalized(samples.critic_features[idx])
+                ret = critic.normalize(samples.returns[idx])
                 if cfg.clip_value:
-                    old = samples.old_values[idx]
+                    old = critic.normalize(samples.old_values[idx])
                     v_clip = old + (v - old).clamp(-cfg.clip, cfg.clip)
                     value_loss = 0.5 * torch.max((v - ret) ** 2, (v_clip - ret) ** 2).mean()
                 else:
@@ -100,7 +124,9 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
                 stats["value_loss"].append(value_loss.item())
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            # actor and critic clipped apart: a large value loss must not shrink the policy step
+            nn.utils.clip_grad_norm_(list(policy.parameters()), cfg.max_grad_norm)
+            nn.utils.clip_grad_norm_(list(critic.parameters()), cfg.max_grad_norm)
             optimizer.step()
     out = {k: float(np.mean(v)) if v else 0.0 for k, v in stats.items()}
     out["samples"] = N

@@ -150,8 +150,14 @@ RewardShaping = Callable[[Episodes], np.ndarray]
 def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.random.Generator,
                      generator: torch.Generator | None = None, deterministic: bool = False,
                      critic: Critic | None = None, specs: Sequence[Spec] = (),
-                     reward_shaping: RewardShaping | None = None) -> Episodes:
-    """Roll out B episodes in lock-step until all are done (at most ``env.horizon`` steps)."""
+                     reward_shaping: RewardShaping | None = None, epsilon: float = 0.0,
+                     epsilon_steps: int = 0) -> Episodes:
+    """Roll out B episodes in lock-step until all are done (at most ``env.horizon`` steps).
+
+    ``epsilon`` > 0 explores: each agent acts uniformly at random with probability ε, in
+    the first ``epsilon_steps`` steps of the episode only when that is > 0 (Type-2 explores
+    the decision at the saddle state, then follows the policy).
+    """
     B, M = env.num_envs, env.n_agents
     obs, params, seeds = start(env, rng)
     obs_l, state_l, act_l, logp_l, rew_l, active_l = [obs], [env.state()], [], [], [], [env.active()]
@@ -160,8 +166,9 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
     done = np.zeros(B, dtype=bool)
     success = np.zeros(B, dtype=bool)
     truncated = np.zeros(B, dtype=bool)
-    for _ in range(env.horizon):
-        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator)
+    for t in range(env.horizon):
+        eps = epsilon if (epsilon_steps <= 0 or t < epsilon_steps) else 0.0
+        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=eps)
         obs, reward, step_done, info = env.step(actions.astype(np.int64) if policy.arch.action.kind == "discrete" else actions)
         live = ~done
         lengths += live
