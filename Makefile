@@ -24,9 +24,11 @@ test-slow: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/marlrefine train configs/gridworld.toml --out runs/demo/policy
 	$(VENV)/bin/marlrefine evaluate --policy runs/demo/policy --exhaustive
+	$(VENV)/bin/marlrefine run configs/gridworld.toml --out runs/demo/gridworld
 
 bench: $(STAMP)
 	$(PY) benchmarks/spec_eval.py
+	$(PY) benchmarks/falsification.py
 
 clean:
 	rm -rf $(VENV) runs/demo

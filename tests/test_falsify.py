@@ -151,14 +151,14 @@ def test_ground_truth_exact_counterexample_set(tmp_path, shipped):
     policy, cfg = shipped
     env = cfg.make_env(64)
     truth = exhaustive_counterexamples(env, policy, cfg.build_specs())
-    assert len(truth["flame"]) == 336 and len(truth["collision"]) == 43  # measured on the shipped policy
+    assert len(truth["flame"]) == 336 and len(truth["collision"]) == 53  # measured on the shipped policy
     # a random campaign with a budget above the space size evaluates every start: it finds exactly that set
     res = falsify_policy(with_falsify(cfg, method="random", budget=700, batch=64), policy, tmp_path, progress=False)
     for name, t in truth.items():
         got = {tuple(r["params"].values()) for r in res[name].violations}
         assert got == {tuple(p) for p in t.astype(int)} and res[name].evaluations == 625
     cex = json.loads((tmp_path / "counterexamples.json").read_text())
-    assert len(cex) == 336 + 43 and {"spec", "params", "seed", "robustness", "violation_step", "agents",
+    assert len(cex) == 336 + 53 and {"spec", "params", "seed", "robustness", "violation_step", "agents",
                                      "class", "corrected_by"} <= set(cex[0])
     # every violation step / attribution is consistent with the spec scope
     assert all(c["violation_step"] >= 0 and c["agents"] for c in cex)

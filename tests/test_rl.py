@@ -93,6 +93,7 @@ def test_training_twice_with_the_same_seed_gives_identical_checkpoints(tmp_path)
     assert (tmp_path / "a" / "train_log.csv").read_text().splitlines()[1].split(",")[:5] == \
         (tmp_path / "b" / "train_log.csv").read_text().splitlines()[1].split(",")[:5]
     train_policy(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=1)), tmp_path / "c", progress=False)
+    sa = torch.load(tmp_path / "a" / "actor.pt", weights_only=True)
     sc = torch.load(tmp_path / "c" / "actor.pt", weights_only=True)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
 

@@ -120,7 +120,7 @@ def plot_grid_counterexamples(run: Path, path: Path) -> Path | None:
             ax.set_xticks(range(lay.cols))
             ax.set_yticks(range(lay.rows))
             ax.set_title(f"{c['spec']} cex {tuple(int(v) for v in c['params'].values())} ({kind})\n{label}", fontsize=8)
-            ax.legend(fontsize=6, loc="lower right")
+            ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(0.0, -0.06), ncol=2, frameon=False)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

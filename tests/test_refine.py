@@ -1,0 +1,163 @@
+"""Refinement: β (Prop. 4.6), rewards and attribution, saddle states, classification, the loop."""
+
+import json
+
+import numpy as np
+import pytest
+import tomllib
+
+from marlrefine.config import parse_config
+from marlrefine.envs.gridworld import GridWorld, solve_gridworld
+from marlrefine.refine.classify import Replay, classify, corrected_by
+from marlrefine.refine.shaping import ShapingConfig, importance_factor, type1_reward, type2_reward
+from marlrefine.refine.type2 import find_saddle_states
+from marlrefine.rl.networks import ActionSpec, Architecture
+from marlrefine.rl.rollout import Episodes
+from marlrefine.specs import Spec
+
+SPECS = [Spec("flame", "local", "always(reward[i] + 2 >= 0)"), Spec("collision", "mutual", "always(dist[i,j] > 0)")]
+
+
+def test_importance_factor_satisfies_prop_4_6_and_is_finite():
+    rng = np.random.default_rng(0)
+    r = rng.uniform(-10, 10, 10000)
+    phi = -rng.exponential(1.0, 10000)
+    t = rng.integers(1, 500, 10000)
+    beta = importance_factor(r, phi, t, safety_factor=2.0, floor=1e-3, cap=1e9)
+    assert np.isfinite(beta).all()
+    bound = r / -(phi - t)
+    assert (beta > bound).all()  # Prop. 4.6: β_t > r_t / -(φ_X(s') - t)
+    assert (r + beta * (phi - t) < 0).all()  # hence the shaped reward of a violating step is negative
+    # r = 0 and φ -> 0: finite, the floor
+    assert importance_factor(0.0, -1e-300, 1) == pytest.approx(1.0)
+    assert importance_factor(0.0, 0.0, 1) == 1.0
+    assert np.isfinite(importance_factor(1e6, 0.0, 1, cap=100.0)) and importance_factor(1e6, 0.0, 1, cap=100.0) == 100.0
+
+
+def fake_episode(rewards, satisfied, robustness):
+    """Episodes with only what the shaping reads: env rewards (B,T,M), satisfied/robustness (B,T+1,M)."""
+    B, T, M = rewards.shape
+    return Episodes(obs=None, features=None, states=None, actions=None, log_probs=None, env_rewards=rewards,
+                    rewards=rewards, active=np.ones((B, T + 1, M), bool), lengths=np.full(B, T),
+                    success=np.zeros(B, bool), truncated=np.zeros(B, bool), signals={}, params=None, seeds=None,
+                    robustness=robustness, satisfied=satisfied)
+
+
+def test_rewards_attribute_penalties_per_agent():
+    # 3 agents, 2 steps; at s_1 agent 0 violates the local spec; at s_2 the pair (1,2) collides
+    r = np.full((1, 2, 3), -1.0)
+    sat_local = np.ones((1, 3, 3), bool)
+    sat_local[0, 1, 0] = False
+    rob_local = np.ones((1, 3, 3))
+    rob_local[0, 1, 0] = -2.0
+    sat_mut = np.ones((1, 3, 3), bool)
+    sat_mut[0, 2, 1:] = False  # mutual: both agents of the pair
+    rob_mut = np.ones((1, 3, 3))
+    rob_mut[0, 2, 1:] = 0.0
+    sat_glob = np.ones((1, 3, 3), bool)
+    rob_glob = np.ones((1, 3, 3))
+    ep = fake_episode(r, {"l": sat_local, "m": sat_mut, "g": sat_glob}, {"l": rob_local, "m": rob_mut, "g": rob_glob})
+    cfg = ShapingConfig(safety_factor=2.0, beta_floor=1.0, time_weight=1.0)
+    shaped = type1_reward(cfg)(ep)
+    assert shaped[0, 0].tolist() == [-1 + 1.0 * (-2.0 - 1), -1, -1]  # only agent 0, at t' = 1
+    assert shaped[0, 1].tolist() == [-1, -1 + 1.0 * (0.0 - 2), -1 + 1.0 * (0.0 - 2)]  # both of the pair
+    t2 = type2_reward(ShapingConfig(delta=0.5, beta_floor=1.0, time_weight=0.0))(ep)
+    assert t2[0, 0].tolist() == [-3.0, 0.5, 0.5] and t2[0, 1].tolist() == [0.5, -1.0, -1.0]
+    # global: every agent
+    sat_glob[0, 1, :] = False
+    rob_glob[0, 1, :] = -1.0
+    shaped = type1_reward(ShapingConfig(beta_floor=1.0, time_weight=0.0))(ep)
+    assert (shaped[0, 0, 1:] == -1 + (-1.0 - 1)).all()
+    assert type1_reward(cfg, use_beta=False)(ep)[0, 0, 0] == -1 + (-2.0 - 1.0 - 1)  # Policy A: β = 1, φ_X summed
+
+
+class Scripted:
+    """A 'policy' that plays fixed joint actions (for saddle-state tests)."""
+
+    def __init__(self, plan):
+        self.plan, self.t = plan, 0
+        self.arch = Architecture(obs_dim=61, state_dim=61, n_agents=2, action=ActionSpec("discrete", n=3))
+
+    def act(self, obs, deterministic=True, generator=None, epsilon=0.0):
+        a = np.array(self.plan[min(self.t, len(self.plan) - 1)])
+        self.t += 1
+        return np.broadcast_to(a, obs.shape[:2]).copy(), np.zeros(obs.shape[:2])
+
+
+def test_saddle_state_is_the_state_before_the_first_violation():
+    # Trajectory 2 of the paper: A1 (4,0), A2 (5,0): right, right, up, up -> A1 enters the flame at t = 4
+    plan = [(0, 0), (0, 0), (1, 1), (1, 1), (2, 2)]
+    params = np.array([[4, 0, 5, 0], [2, 2, 0, 0], [0, 3, 1, 0]], float)  # cex, irrecoverable, never violates
+    plan_noop = [(2, 2)] * 10
+    sad = find_saddle_states(lambda n: GridWorld(n), Scripted(plan), SPECS, params[:1], np.zeros(1))
+    assert sad.rows.tolist() == [0] and sad.times.tolist() == [3]
+    assert sad.snapshot["pos"][0].tolist() == [[3, 2], [4, 2]] and sad.snapshot["t"][0] == 3
+    none = find_saddle_states(lambda n: GridWorld(n), Scripted(plan_noop), SPECS, params[1:], np.zeros(2))
+    assert len(none) == 0  # irrecoverable (violated at s_0) and safe ones have no saddle
+    env = GridWorld(4)
+    obs = sad.starts()(env, np.random.default_rng(0))[0]
+    assert obs.shape == (4, 2, env.observation_space.shape[0]) and (env.snapshot()["pos"] == [[3, 2], [4, 2]]).all()
+
+
+def test_classification_and_corrected_by():
+    def rp(violated, first, success):
+        return Replay(np.array(violated), np.array(first), np.array(success), np.zeros(len(violated)))
+
+    initial = rp([True] * 4, [0, 3, 2, 5], [False] * 4)
+    after1 = rp([True, False, True, True], [0, -1, 2, 5], [False, True, False, False])
+    after2 = rp([True, False, False, True], [0, -1, -1, 4], [False, True, False, False])
+    assert classify(initial, after2).tolist() == ["irrecoverable", "type1", "type2", "uncorrected"]
+    assert corrected_by(after1, after2) == [None, "type1", "type2", None]
+
+
+def small_config(tmp_path, **refine):
+    data = tomllib.loads(open("configs/gridworld.toml").read())
+    data["run"]["policy"] = "policies/gridworld"
+    data["falsify"].update(budget=64, batch=16)
+    data["refine"].update(baselines=False, retest=False, distance_episodes=100, **refine)
+    return parse_config(data, str(tmp_path / "c.toml"))
+
+
+def test_grid_loop_end_to_end_seeded(tmp_path):
+    """A shortened `marlrefine run` (64 BO evaluations per spec, no baselines/retest): every
+    counterexample classified in agreement with the exact solver, none recoverable left."""
+    from marlrefine.pipeline import run_pipeline
+
+    cfg = small_config(tmp_path)
+    metrics = run_pipeline(cfg, tmp_path / "run", progress=False)
+    cex = json.loads((tmp_path / "run" / "counterexamples.json").read_text())
+    sol = solve_gridworld(cfg.build_specs())
+    names = cfg.make_env(1).param_space.names
+    truth = [sol.of([c["params"][n] for n in names]) for c in cex]
+    assert [c["class"] for c in cex] == truth
+    for name, s in metrics["specs"].items():
+        assert s["after_type2"] == s["irrecoverable"], name
+    assert {c["corrected_by"] for c in cex if c["class"] == "type1"} <= {"type1", "type2"}
+    assert all(c["corrected_by"] is None for c in cex if c["class"] == "irrecoverable")
+    assert (tmp_path / "run" / "report.md").exists() and metrics["distance"]["n"] == 100 + len(cex)
+    # a re-run continues from the saved phases and reproduces the metrics
+    again = run_pipeline(cfg, tmp_path / "run", progress=False)
+    assert again["specs"] == metrics["specs"] and again["distance"] == metrics["distance"]
+
+
+@pytest.mark.slow
+def test_grid_full_run_meets_the_issue_targets(tmp_path):
+    """`marlrefine run configs/gridworld.toml` (about 2 minutes): the must-show list of the refinement issue."""
+    from marlrefine.config import load_config
+    from marlrefine.experiment import evaluate_policy
+    from marlrefine.pipeline import run_pipeline
+    from marlrefine.rl.checkpoint import load_checkpoint
+
+    cfg = load_config("configs/gridworld.toml")
+    metrics = run_pipeline(cfg, tmp_path / "run", progress=False)
+    cex = json.loads((tmp_path / "run" / "counterexamples.json").read_text())
+    sol = solve_gridworld(cfg.build_specs())
+    names = cfg.make_env(1).param_space.names
+    assert [c["class"] for c in cex] == [sol.of([c["params"][n] for n in names]) for c in cex]
+    for s in metrics["specs"].values():
+        assert s["after_type2"] == s["irrecoverable"] and s["retest_recoverable"] == 0
+    safe, _, _ = load_checkpoint(tmp_path / "run" / "policies" / "safe")
+    starts = cfg.make_env(1).param_space.enumerate()
+    ev = evaluate_policy(cfg, safe, params=starts)
+    assert ev.success[sol.label == "type1"].mean() >= 0.95
+    assert set(metrics["baselines"]) == {"A", "B", "C"} and metrics["baselines"]["C"]["corrected_pct"] == 100.0
