@@ -14,6 +14,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from marlrefine.report.plots import save_figure  # noqa: E402
+
 # Paper Table 1 and Fig. 5 (walker / CACC / ant).
 PAPER = {
     "multiwalker": {"specs": {"local": (133, 6, 0), "mutual": (12, 1, 0), "global": (11, 1, 0)},
@@ -52,10 +54,7 @@ def plot_baselines(metrics: dict, path: Path) -> Path | None:
         ax.set_xticks(range(len(keys)), [labels[k] for k in keys], fontsize=8)
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle(f"{metrics['env']}: baselines (paper Fig. 5)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_training_curves(curves: dict[str, list[dict]], path: Path, env: str) -> Path | None:
@@ -74,10 +73,7 @@ def plot_training_curves(curves: dict[str, list[dict]], path: Path, env: str) ->
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("mean team return")
     fig.suptitle(f"{env}: training curves (paper Fig. 3)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_grid_counterexamples(run: Path, path: Path) -> Path | None:
@@ -121,10 +117,7 @@ def plot_grid_counterexamples(run: Path, path: Path) -> Path | None:
             ax.set_yticks(range(lay.rows))
             ax.set_title(f"{c['spec']} cex {tuple(int(v) for v in c['params'].values())} ({kind})\n{label}", fontsize=8)
             ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(0.0, -0.06), ncol=2, frameon=False)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_report(run: str | Path) -> Path:

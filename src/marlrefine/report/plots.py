@@ -11,6 +11,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
+def save_figure(fig, path: str | Path) -> Path:
+    """Lay out, write as PNG (parents created) and close."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_learning_curve(history: Sequence[dict], path: str | Path, title: str = "MAPPO training") -> Path:
     """Mean team return and success rate against environment steps."""
     steps = [r["env_steps"] for r in history]
@@ -24,12 +34,7 @@ def plot_learning_curve(history: Sequence[dict], path: str | Path, title: str = 
     ax2.set_ylim(-0.02, 1.02)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_falsification(records: Sequence[dict], param: str, path: str | Path, title: str) -> Path:
@@ -54,9 +59,4 @@ def plot_falsification(records: Sequence[dict], param: str, path: str | Path, ti
     b.plot(idx, [min(y[: k]) for k in idx], color="tab:gray", lw=1, label="lowest so far")
     b.legend(loc="best", fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

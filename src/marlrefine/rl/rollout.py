@@ -30,6 +30,15 @@ class StartProvider(Protocol):
         """Reset/restore ``env``; return obs (B,M,O), params (B,P) and seeds (B,)."""
 
 
+def pick_rows(provider, n: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k of n rows: in order from ``provider._next`` (``order="cycle"``, which it advances) or at random."""
+    if provider.order == "cycle":
+        rows = (provider._next + np.arange(k)) % n
+        provider._next = (provider._next + k) % n
+        return rows
+    return rng.integers(0, n, size=k)
+
+
 @dataclass
 class NominalStarts:
     """Uncertain parameters drawn from the env's ParamSpace, one seed per copy."""
@@ -62,12 +71,7 @@ class ParamStarts:
             raise ValueError(f"ParamStarts: {len(self.params)} parameter rows but {len(self.seeds)} seeds")
 
     def __call__(self, env, rng):
-        n = len(self.params)
-        if self.order == "cycle":
-            rows = (self._next + np.arange(env.num_envs)) % n
-            self._next = (self._next + env.num_envs) % n
-        else:
-            rows = rng.integers(0, n, size=env.num_envs)
+        rows = pick_rows(self, len(self.params), env.num_envs, rng)
         params, seeds = self.params[rows], self.seeds[rows]
         return env.reset(seed=seeds.tolist(), params=params), params, seeds
 
@@ -102,12 +106,7 @@ class SnapshotStarts:
     _next: int = field(default=0, repr=False)
 
     def __call__(self, env, rng):
-        n = len(self.params)
-        if self.order == "cycle":
-            rows = (self._next + np.arange(env.num_envs)) % n
-            self._next = (self._next + env.num_envs) % n
-        else:
-            rows = rng.integers(0, n, size=env.num_envs)
+        rows = pick_rows(self, len(self.params), env.num_envs, rng)
         return env.restore({k: v[rows] for k, v in self.snapshot.items()}), self.params[rows], self.seeds[rows]
 
 
