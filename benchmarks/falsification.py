@@ -11,7 +11,6 @@ Usage: python benchmarks/falsification.py [--seeds 10] [--budget 100] [--batch 8
 """
 
 import argparse
-import dataclasses
 import statistics
 import tempfile
 import time
@@ -44,7 +43,7 @@ def main() -> None:
     print(f"policy {args.policy}; {len(space.enumerate())} valid starts; exact counterexamples: "
           + ", ".join(f"{k} {len(v)}" for k, v in truth.items()))
     print(f"{args.seeds} seeds x budget {args.budget}, batch {args.batch}\n")
-    header = f"| spec | method | recall (distinct) | falsification rate | evals to first: mean | median | seconds/campaign |"
+    header = "| spec | method | recall (distinct) | falsification rate | evals to first: mean | median | seconds/campaign |"
     print(header)
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:

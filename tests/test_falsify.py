@@ -17,7 +17,7 @@ from marlrefine.envs.base import ParamSpace
 from marlrefine.experiment import falsify_policy, load_policy
 from marlrefine.falsify import BOFalsifier, BOFitWarning, make_falsifier
 from marlrefine.falsify.campaign import exhaustive_counterexamples
-from marlrefine.falsify.store import EvaluationStore, StoreError
+from marlrefine.falsify.store import StoreError
 
 POLICY = "policies/gridworld"
 

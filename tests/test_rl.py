@@ -44,7 +44,7 @@ def test_discrete_log_probs_normalised():
 
 
 def test_gae_matches_hand_computation_and_masks_finished_agents():
-    B, T, M = 1, 3, 2
+    T = 3
     rewards = np.array([[[1.0, 1.0], [1.0, 0.0], [1.0, 0.0]]])
     active = np.array([[[1, 1], [1, 0], [1, 0], [0, 0]]], dtype=bool)  # agent 1 finishes after step 0
     values = np.array([[[0.5, 0.5], [0.5, 9.0], [0.5, 9.0], [2.0, 9.0]]])

@@ -15,6 +15,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from typing import TYPE_CHECKING
+
 from marlrefine.config import Config, parse_config
 from marlrefine.envs.base import VecEnv
 from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
@@ -23,6 +25,9 @@ from marlrefine.rl.networks import ActionSpec, Architecture, Critic, Policy
 from marlrefine.rl.evaluate import Outcomes, rollout_outcomes
 from marlrefine.rl.rollout import NominalStarts
 from marlrefine.specs import Spec
+
+if TYPE_CHECKING:
+    from marlrefine.falsify.campaign import CampaignResult
 
 
 def architecture_for(env: VecEnv, cfg: Config) -> Architecture:

@@ -97,23 +97,12 @@ class Signal:
             )
         # Resolve integer indices first, then lay the remaining i/j axes out as
         # the scope expects: local (B,T,M), mutual (B,T,M,M) with axes (i, j).
-        sym = []
-        for pos, ix in enumerate(self.index):
-            if isinstance(ix, int):
-                m = arr.shape[2]
-                if not -m <= ix < m:
-                    raise SpecError(
-                        f"spec '{ctx.spec.name}': index {ix} of '{self}' at column {self.col} "
-                        f"is out of range for {m} agents"
-                    )
-        idx: list = [slice(None), slice(None)]
-        for ix in self.index:
-            if isinstance(ix, int):
-                idx.append(ix)
-            else:
-                idx.append(slice(None))
-                sym.append(ix)
-        out = arr[tuple(idx)]
+        bad = [ix for ix in self.index if isinstance(ix, int) and not -arr.shape[2] <= ix < arr.shape[2]]
+        if bad:
+            raise SpecError(f"spec '{ctx.spec.name}': index {bad[0]} of '{self}' at column {self.col} "
+                            f"is out of range for {arr.shape[2]} agents")
+        sym = [ix for ix in self.index if isinstance(ix, str)]
+        out = arr[(slice(None), slice(None)) + tuple(ix if isinstance(ix, int) else slice(None) for ix in self.index)]
         if ctx.scope == "global":
             return out
         if ctx.scope == "local":

@@ -138,7 +138,7 @@ def write_report(run: str | Path) -> Path:
                   f"nominal return kept {metrics['return_kept'] if metrics['return_kept'] is None else round(metrics['return_kept'], 3)} "
                   f"({metrics['return_new']:.3f} / {metrics['return_old']:.3f}); refinement steps: "
                   f"sub {metrics['steps']['sub']}, update {metrics['steps']['update']}, type-2 {metrics['steps']['type2']}.",
-              "", f"Classes under π_safe: " + ", ".join(f"{k} {v}" for k, v in metrics["classes"].items()) + "."]
+              "", "Classes under π_safe: " + ", ".join(f"{k} {v}" for k, v in metrics["classes"].items()) + "."]
     if env in PAPER:
         p = PAPER[env]
         lines += ["", "Paper (Table 1): " + "; ".join(f"{k} {v[0]} / {v[1]} / {'–' if v[2] is None else v[2]}"
