@@ -12,7 +12,12 @@ def _gridworld(num_envs: int, **options: Any) -> VecEnv:
     return GridWorld(num_envs, **options)
 
 
-REGISTRY: dict[str, Callable[..., VecEnv]] = {"gridworld": _gridworld}
+def _cacc(num_envs: int, **options: Any) -> VecEnv:
+    from marlrefine.envs.cacc import CACC
+    return CACC(num_envs, **options)
+
+
+REGISTRY: dict[str, Callable[..., VecEnv]] = {"gridworld": _gridworld, "cacc": _cacc}
 
 
 def make_env(env_id: str, num_envs: int = 1, **options: Any) -> VecEnv:

@@ -1,0 +1,267 @@
+"""Cooperative adaptive cruise control: a platoon of three cars (paper §5, supplement App. A).
+
+The authors never published this environment; this is our reference version.
+Each car (0 front, 1 middle, 2 rear) is a kinematic bicycle model (Kong et al.
+2015) following one way-point path with two curves, all B copies stepped
+together in numpy.
+
+Constants (and why):
+
+* ``DT = 0.1`` s, ``HORIZON = 570`` steps (57 s, the paper's horizon).
+* Bicycle: ``L_F = L_R = 1.4`` m (a mid-size car, CoG in the middle), ``CAR_LENGTH = 4.5`` m.
+  β = atan(L_R/(L_F+L_R)·tan δ); ẋ = v cos(ψ+β); ẏ = v sin(ψ+β); ψ̇ = v/L_R·sin β; v̇ = a;
+  explicit Euler; speed clipped to [0, V_MAX = 20] m/s (no reversing).
+* Actions per car: acceleration a ∈ [-3, 2] m/s² (comfortable braking / throttle), steering
+  δ ∈ [-0.4, 0.4] rad (about 23°, enough for the 40 m curve radius at the target speed).
+* Path: 120 m straight, a 90° left curve of radius 40 m, 120 m straight, a 90° right curve of
+  radius 40 m, 300 m straight (≈ 665 m; the platoon covers ≈ 460 m at the target speed), sampled
+  every ``PATH_STEP = 0.5`` m. ``path_error`` is the distance to the nearest path point, searched in
+  a window around the previous one.
+* Start: the front car at arc length 40 m, the others ``SPACING = 10`` m behind each other
+  (5.5 m bumper to bumper), all at ``V_TARGET = 8`` m/s on the path heading.
+  Uncertain parameters: ``mid_offset`` ∈ (0, 5) m and ``rear_offset`` ∈ (0, 3) m move the middle /
+  rear car forward (towards the car ahead), ``mid_speed``, ``rear_speed`` ∈ (-1, 1) m/s add to
+  their initial speed.
+* Gaps are along the path, bumper to bumper: gap = |s_i - s_j| - CAR_LENGTH (≤ 0 is contact).
+  A collision (any gap ≤ 0) ends the episode.
+* Reward per car and step: -|lateral error| - 0.1·|V_TARGET - v| + 0.05·(min(gap ahead, 10) +
+  min(gap behind, 10))/10 (the bounded gap term; a missing neighbour counts as 10 m),
+  and -COLLISION_COST = -100 to every car on a collision.
+* Observation per car (10): signed lateral error, heading error, v/10, (V_TARGET - v)/10,
+  gap ahead/10, gap behind/10 (missing neighbour: 5), speed of the car ahead and behind /10
+  (missing: own speed), path heading change 10 m ahead (rad) and path curvature there (×10).
+* Task success (``info["success"]``): the horizon is reached without a collision (route driven).
+
+Signals: ``path_error[i]``, ``gap[i,j]``, ``speed[i]``, ``min_gap``, ``min_speed``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+
+from marlrefine.envs.base import EnvError, ParamSpace, VecEnv
+
+DT, HORIZON = 0.1, 570
+L_F = L_R = 1.4
+CAR_LENGTH = 4.5
+A_MIN, A_MAX, STEER_MAX, V_MAX = -3.0, 2.0, 0.4, 20.0
+V_TARGET, SPACING, FRONT_START = 8.0, 10.0, 40.0
+PATH_STEP = 0.5
+COLLISION_COST = 100.0
+GAP_BOUND = 10.0
+LOOKAHEAD = 10.0
+
+
+def make_path(step: float = PATH_STEP) -> tuple[np.ndarray, np.ndarray]:
+    """Way-points (N,2) and headings (N,) of the road: straight, left curve, straight, right curve, straight."""
+    pieces = [("straight", 120.0), ("arc", 40.0, np.pi / 2), ("straight", 120.0), ("arc", 40.0, -np.pi / 2),
+              ("straight", 300.0)]
+    pts, heads = [np.zeros(2)], [0.0]
+    for piece in pieces:
+        x, h = pts[-1], heads[-1]
+        if piece[0] == "straight":
+            n = int(round(piece[1] / step))
+            for k in range(1, n + 1):
+                pts.append(x + k * step * np.array([np.cos(h), np.sin(h)]))
+                heads.append(h)
+        else:
+            radius, turn = piece[1], piece[2]
+            n = int(round(radius * abs(turn) / step))
+            centre = x + radius * np.sign(turn) * np.array([-np.sin(h), np.cos(h)])
+            for k in range(1, n + 1):
+                hk = h + turn * k / n
+                pts.append(centre + radius * np.sign(turn) * np.array([np.sin(hk), -np.cos(hk)]))
+                heads.append(hk)
+    return np.array(pts), np.array(heads)
+
+
+def bicycle_step(state: np.ndarray, accel: np.ndarray, steer: np.ndarray, dt: float = DT) -> np.ndarray:
+    """One Euler step of the kinematic bicycle model (Kong et al. 2015) on state (..., 4) = x, y, ψ, v."""
+    x, y, psi, v = np.moveaxis(state, -1, 0)
+    beta = np.arctan(L_R / (L_F + L_R) * np.tan(steer))
+    x = x + v * np.cos(psi + beta) * dt
+    y = y + v * np.sin(psi + beta) * dt
+    psi = psi + v / L_R * np.sin(beta) * dt
+    v = np.clip(v + accel * dt, 0.0, V_MAX)
+    return np.stack([x, y, psi, v], axis=-1)
+
+
+def wrap(angle: np.ndarray) -> np.ndarray:
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+class CACC(VecEnv):
+    env_id = "cacc"
+    n_agents = 3
+
+    def __init__(self, num_envs: int = 1, horizon: int = HORIZON):
+        if num_envs < 1 or horizon < 1:
+            raise EnvError("cacc: num_envs and horizon must be >= 1")
+        self.num_envs, self.horizon = num_envs, int(horizon)
+        self.agent_names = ("front", "middle", "rear")
+        self.path, self.path_heading = make_path()
+        d = np.diff(self.path_heading)
+        self.path_curvature = np.append(d / PATH_STEP, 0.0)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(10,), dtype=np.float32)
+        self.action_space = spaces.Box(np.array([A_MIN, -STEER_MAX], np.float32),
+                                       np.array([A_MAX, STEER_MAX], np.float32), dtype=np.float32)
+        self.state_dim = 3 * 10
+        self.param_space = ParamSpace(["mid_offset", "rear_offset", "mid_speed", "rear_speed"],
+                                      [0, 0, -1, -1], [5, 3, 1, 1])
+        self.signal_shapes = {"path_error": "agent", "gap": "pair", "speed": "agent", "min_gap": "global",
+                              "min_speed": "global"}
+        B = num_envs
+        self._car = np.zeros((B, 3, 4))
+        self._idx = np.zeros((B, 3), dtype=np.int64)
+        self._t = np.zeros(B, dtype=np.int64)
+        self._collided = np.zeros(B, dtype=bool)
+        self._reward = np.zeros((B, 3))
+
+    # -- geometry ------------------------------------------------------------ #
+    def _nearest(self) -> None:
+        """Update each car's nearest path index in a window around the previous one."""
+        window = np.arange(-6, 41)
+        cand = np.clip(self._idx[..., None] + window, 0, len(self.path) - 1)  # (B,3,W)
+        d2 = ((self.path[cand] - self._car[..., None, :2]) ** 2).sum(-1)
+        self._idx = np.take_along_axis(cand, d2.argmin(-1)[..., None], -1)[..., 0]
+
+    def _lateral(self) -> np.ndarray:
+        """Signed lateral error (B,3): left of the path is positive."""
+        p, h = self.path[self._idx], self.path_heading[self._idx]
+        dx, dy = (self._car[..., 0] - p[..., 0]), (self._car[..., 1] - p[..., 1])
+        return -np.sin(h) * dx + np.cos(h) * dy
+
+    def _arc(self) -> np.ndarray:
+        return self._idx * PATH_STEP
+
+    def _gaps(self) -> np.ndarray:
+        s = self._arc()
+        g = np.abs(s[:, :, None] - s[:, None, :]) - CAR_LENGTH
+        g[:, np.arange(3), np.arange(3)] = np.inf
+        return g
+
+    # -- VecEnv --------------------------------------------------------------- #
+    def reset(self, seed=None, params=None) -> np.ndarray:
+        p = self.resolve_params(seed, params)
+        s = np.stack([np.full(self.num_envs, FRONT_START), FRONT_START - SPACING + p[:, 0],
+                      FRONT_START - 2 * SPACING + p[:, 0] + p[:, 1]], axis=1)
+        idx = np.round(s / PATH_STEP).astype(np.int64)
+        v = np.stack([np.full(self.num_envs, V_TARGET), V_TARGET + p[:, 2], V_TARGET + p[:, 3]], axis=1)
+        self._car = np.concatenate([self.path[idx], self.path_heading[idx][..., None], v[..., None]], axis=-1)
+        self._idx = idx
+        self._t = np.zeros(self.num_envs, dtype=np.int64)
+        self._collided = (self._gaps() <= 0).any(axis=(1, 2))
+        self._reward = np.zeros((self.num_envs, 3))
+        return self._obs()
+
+    def episode_done(self) -> np.ndarray:
+        return self._collided | (self._t >= self.horizon)
+
+    def step(self, actions):
+        actions = self.check_actions(actions).astype(np.float64)
+        live = ~self.episode_done()
+        accel = np.clip(actions[..., 0], A_MIN, A_MAX)
+        steer = np.clip(actions[..., 1], -STEER_MAX, STEER_MAX)
+        new = bicycle_step(self._car, accel, steer)
+        self._car = np.where(live[:, None, None], new, self._car)
+        self._nearest()
+        self._t = self._t + live
+        gaps = self._gaps()
+        hit = (gaps <= 0).any(axis=(1, 2)) & live
+        self._collided |= hit
+        lat = np.abs(self._lateral())
+        v = self._car[..., 3]
+        ahead, behind = self._neighbour_gaps(gaps)
+        reward = (-lat - 0.1 * np.abs(V_TARGET - v)
+                  + 0.05 * (np.minimum(ahead, GAP_BOUND) + np.minimum(behind, GAP_BOUND)) / GAP_BOUND)
+        reward = reward - COLLISION_COST * hit[:, None]
+        self._reward = np.where(live[:, None], reward, 0.0)
+        done = self.episode_done()
+        success = done & ~self._collided
+        return self._obs(), self._reward.copy(), done, {"success": success, "truncated": success,
+                                                         "active": self.active()}
+
+    def _neighbour_gaps(self, gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gap to the car ahead and behind in the platoon order (missing neighbour: GAP_BOUND)."""
+        B = self.num_envs
+        ahead = np.stack([np.full(B, GAP_BOUND), gaps[:, 1, 0], gaps[:, 2, 1]], axis=1)
+        behind = np.stack([gaps[:, 0, 1], gaps[:, 1, 2], np.full(B, GAP_BOUND)], axis=1)
+        return ahead, behind
+
+    def active(self) -> np.ndarray:
+        return np.repeat(~self.episode_done()[:, None], 3, axis=1)
+
+    def signals(self) -> dict[str, np.ndarray]:
+        gaps = self._gaps()
+        finite = np.where(np.isinf(gaps), np.nan, gaps)
+        speed = self._car[..., 3].copy()
+        return {"path_error": np.abs(self._lateral()), "gap": np.where(np.isinf(gaps), 1e3, gaps),
+                "speed": speed, "min_gap": np.nanmin(finite.reshape(self.num_envs, -1), axis=1),
+                "min_speed": speed.min(axis=1)}
+
+    def _obs(self) -> np.ndarray:
+        lat = self._lateral()
+        head_err = wrap(self._car[..., 2] - self.path_heading[self._idx])
+        v = self._car[..., 3]
+        ahead, behind = self._neighbour_gaps(self._gaps())
+        v_ahead = np.stack([v[:, 0], v[:, 0], v[:, 1]], axis=1)
+        v_behind = np.stack([v[:, 1], v[:, 2], v[:, 2]], axis=1)
+        la = np.clip(self._idx + int(LOOKAHEAD / PATH_STEP), 0, len(self.path) - 1)
+        turn = wrap(self.path_heading[la] - self._car[..., 2])
+        curv = self.path_curvature[la] * 10
+        obs = np.stack([lat, head_err, v / 10, (V_TARGET - v) / 10, np.minimum(ahead, 50) / 10,
+                        np.minimum(behind, 50) / 10, v_ahead / 10, v_behind / 10, turn, curv], axis=-1)
+        return obs.astype(np.float32)
+
+    def state(self) -> np.ndarray:
+        return self._obs().reshape(self.num_envs, -1)
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        return {"car": self._car.copy(), "idx": self._idx.copy(), "t": self._t.copy(),
+                "collided": self._collided.copy(), "reward": self._reward.copy()}
+
+    def restore(self, snapshot: dict[str, np.ndarray]) -> np.ndarray:
+        try:
+            car = np.asarray(snapshot["car"], dtype=np.float64)
+            idx, t = np.asarray(snapshot["idx"]), np.asarray(snapshot["t"])
+            collided, reward = np.asarray(snapshot["collided"]), np.asarray(snapshot["reward"])
+        except KeyError as e:
+            raise EnvError(f"cacc snapshot lacks {e}; pass what snapshot() returned") from None
+        if car.shape != self._car.shape:
+            raise EnvError(f"cacc snapshot is for {car.shape[0]} envs, this env has {self.num_envs}")
+        self._car, self._idx, self._t = car.copy(), idx.copy(), t.copy()
+        self._collided, self._reward = collided.copy(), reward.copy()
+        return self._obs()
+
+    # -- rendering ------------------------------------------------------------ #
+    def render_frame(self, index: int = 0, size: int = 480) -> np.ndarray:
+        """Top view (H,W,3 uint8) of copy ``index``: road, way-points, the three cars."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(size / 100, size / 100), dpi=100)
+        ax.plot(self.path[:, 0], self.path[:, 1], color="0.75", lw=6, zorder=0)
+        ax.plot(self.path[::20, 0], self.path[::20, 1], ".", color="0.4", ms=2)
+        centre = self._car[index, 1, :2]
+        for m, color in enumerate(("tab:blue", "tab:green", "tab:red")):
+            x, y, psi, _ = self._car[index, m]
+            dx, dy = np.cos(psi) * CAR_LENGTH / 2, np.sin(psi) * CAR_LENGTH / 2
+            ax.plot([x - dx, x + dx], [y - dy, y + dy], color=color, lw=5, solid_capstyle="butt")
+        ax.set_xlim(centre[0] - 30, centre[0] + 30)
+        ax.set_ylim(centre[1] - 30, centre[1] + 30)
+        ax.set_aspect("equal")
+        ax.set_title(f"t = {self._t[index] * DT:.1f} s", fontsize=8)
+        ax.axis("off")
+        fig.canvas.draw()
+        img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+        plt.close(fig)
+        return img
+
+
+def as_parallel_env(**options):
+    """The platoon as a PettingZoo ParallelEnv (one copy)."""
+    from marlrefine.envs.pettingzoo import VecEnvParallel
+    return VecEnvParallel(lambda n: CACC(n, **options))

@@ -1,0 +1,96 @@
+"""CACC platoon: bicycle model, snapshot/restore, PettingZoo API, signals on a constructed collision."""
+
+import math
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test
+
+from marlrefine.config import load_config
+from marlrefine.envs import EnvError, make_env
+from marlrefine.envs.cacc import CACC, CAR_LENGTH, DT, L_F, L_R, as_parallel_env, bicycle_step, make_path
+
+
+def test_bicycle_step_matches_hand_computation():
+    state = np.array([1.0, 2.0, 0.3, 5.0])
+    a, delta = 1.5, 0.2
+    beta = math.atan(L_R / (L_F + L_R) * math.tan(delta))
+    want = [1.0 + 5.0 * math.cos(0.3 + beta) * DT, 2.0 + 5.0 * math.sin(0.3 + beta) * DT,
+            0.3 + 5.0 / L_R * math.sin(beta) * DT, 5.0 + 1.5 * DT]
+    np.testing.assert_allclose(bicycle_step(state, a, delta), want, rtol=1e-12)
+    # straight ahead, braking never reverses
+    np.testing.assert_allclose(bicycle_step(np.array([0, 0, 0, 0.1]), -3.0, 0.0), [0.01, 0, 0, 0.0])
+
+
+def test_path_has_curves_and_constant_spacing():
+    pts, heads = make_path()
+    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    np.testing.assert_allclose(steps, 0.5, atol=5e-3)  # arcs: n chords of about 0.5 m
+    assert heads.max() == pytest.approx(np.pi / 2) and heads[-1] == pytest.approx(0.0, abs=1e-9)
+
+
+def drive(env, steps, rng):
+    out = []
+    for _ in range(steps):
+        a = rng.uniform(env.action_space.low, env.action_space.high, size=(env.num_envs, 3, 2)).astype(np.float32)
+        out.append(env.step(a))
+    return out
+
+
+def test_snapshot_restore_exact_and_deterministic():
+    env = CACC(8)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    drive(env, 20, rng)
+    snap = env.snapshot()
+    state = rng.bit_generator.state
+    first = drive(env, 30, rng)
+    env.restore(snap)
+    rng.bit_generator.state = state
+    second = drive(env, 30, rng)
+    for (o1, r1, d1, _), (o2, r2, d2, _) in zip(first, second):
+        assert np.array_equal(o1, o2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
+    a, b = CACC(2), CACC(2)
+    p = np.array([[2.0, 1.0, 0.5, -0.5], [0.0, 0.0, 0.0, 0.0]])
+    assert np.array_equal(a.reset(params=p), b.reset(params=p))
+
+
+def test_parallel_env_passes_pettingzoo_api_test():
+    parallel_api_test(as_parallel_env(horizon=60), num_cycles=80)
+
+
+def test_signals_and_specs_on_a_constructed_collision():
+    cfg = load_config("configs/cacc.toml")
+    specs = {s.name: s for s in cfg.build_specs()}
+    env = CACC(2)
+    env.reset(params=np.array([[5.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]]))  # middle car 0.5 m behind the front
+    sig0 = env.signals()
+    assert sig0["gap"][0, 0, 1] == pytest.approx(10.0 - 5.0 - CAR_LENGTH) and sig0["min_gap"][0] == pytest.approx(0.5)
+    trace = [sig0]
+    # front brakes hard, middle accelerates: contact within a few steps, and the episode ends
+    act = np.zeros((2, 3, 2), np.float32)
+    act[:, 0, 0], act[:, 1, 0] = -3.0, 2.0
+    for _ in range(10):
+        _, r, done, info = env.step(act)
+        trace.append(env.signals())
+        if done[0]:
+            break
+    assert done[0] and not info["success"][0] and not done[1]
+    assert (r[0] < -99).all()  # the collision cost reaches every car
+    S = {k: np.stack([s[k] for s in trace], 1) for k in trace[0]}
+    assert not specs["collision"].satisfied(S)[0] and specs["collision"].satisfied(S)[1]
+    att = specs["collision"].agent_satisfied(S)[0, -1]
+    assert att.tolist() == [False, False, True]  # front and middle touched, rear did not
+    assert specs["path"].satisfied(S).all() and specs["moving"].satisfied(S).all()
+    # a stopped platoon with positive gaps violates the global spec
+    stopped = {**S, "min_speed": np.zeros_like(S["min_speed"]), "min_gap": np.ones_like(S["min_gap"])}
+    assert not specs["moving"].satisfied(stopped).any()
+
+
+def test_bad_params_and_actions():
+    env = make_env("cacc", 2)
+    with pytest.raises(EnvError, match="mid_offset"):
+        env.reset(params=np.array([[6.0, 0, 0, 0], [0, 0, 0, 0]]))
+    env.reset(seed=0)
+    with pytest.raises(EnvError, match=r"actions must have shape \(2, 3, 2\)"):
+        env.step(np.zeros((2, 3), np.float32))
