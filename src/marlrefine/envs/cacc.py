@@ -22,7 +22,8 @@ Constants (and why):
   Uncertain parameters: ``mid_offset`` ∈ (0, 5) m and ``rear_offset`` ∈ (0, 3) m move the middle /
   rear car forward (towards the car ahead), ``mid_speed``, ``rear_speed`` ∈ (-1, 1) m/s add to
   their initial speed.
-* Gaps are along the path, bumper to bumper: gap = |s_i - s_j| - CAR_LENGTH (≤ 0 is contact).
+* Gaps are along the path, bumper to bumper: gap = |s_i - s_j| - CAR_LENGTH (≤ 0 is contact),
+  s = the nearest way-point's arc length plus the projection of the offset onto its heading.
   A collision (any gap ≤ 0) ends the episode.
 * Reward per car and step: -|lateral error| - 0.1·|V_TARGET - v| + 0.05·(min(gap ahead, 10) +
   min(gap behind, 10))/10 (the bounded gap term; a missing neighbour counts as 10 m),
@@ -133,7 +134,10 @@ class CACC(VecEnv):
         return -np.sin(h) * dx + np.cos(h) * dy
 
     def _arc(self) -> np.ndarray:
-        return self._idx * PATH_STEP
+        """Arc length along the path (B,3): the nearest way-point plus the projection onto its heading."""
+        p, h = self.path[self._idx], self.path_heading[self._idx]
+        dx, dy = (self._car[..., 0] - p[..., 0]), (self._car[..., 1] - p[..., 1])
+        return self._idx * PATH_STEP + np.cos(h) * dx + np.sin(h) * dy
 
     def _gaps(self) -> np.ndarray:
         s = self._arc()

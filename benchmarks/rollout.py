@@ -1,0 +1,82 @@
+"""Environment and training throughput (env steps per second, one env step = B copies x 1 step counted as B).
+
+For each env: raw stepping with random actions at B = 1, 64, 1024; a policy rollout
+(collect_episodes with a fresh 64-64 policy, B = 64); MAPPO training (collection + PPO
+update, B = 64, the env's config). Ratios rollout/raw and training/raw use raw at B = 64.
+
+Usage: python benchmarks/rollout.py [--seconds 3]
+"""
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+import torch
+
+from marlrefine.config import load_config
+from marlrefine.experiment import architecture_for, new_networks
+from marlrefine.rl.mappo import MAPPOTrainer
+from marlrefine.rl.rollout import NominalStarts, collect_episodes
+
+
+def raw_steps_per_second(cfg, B: int, seconds: float) -> float:
+    env = cfg.make_env(B)
+    rng = np.random.default_rng(0)
+    space = env.action_space
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        env.reset(seed=int(rng.integers(1 << 30)))
+        for _ in range(env.horizon):
+            if hasattr(space, "n"):
+                a = rng.integers(0, space.n, size=(B, env.n_agents))
+            else:
+                a = rng.uniform(space.low, space.high, size=(B, env.n_agents) + space.shape).astype(np.float32)
+            live = ~env.episode_done()
+            env.step(a)
+            steps += int(live.sum())
+            if env.episode_done().all():
+                break
+    return steps / (time.perf_counter() - t0)
+
+
+def rollout_steps_per_second(cfg, B: int, seconds: float) -> float:
+    env = cfg.make_env(B)
+    policy, critic = new_networks(architecture_for(env, cfg), 0)
+    rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        ep = collect_episodes(env, policy, NominalStarts(), rng, gen, critic=critic, specs=cfg.build_specs())
+        steps += ep.num_steps
+    return steps / (time.perf_counter() - t0)
+
+
+def training_steps_per_second(cfg, B: int, iterations: int) -> float:
+    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1)
+    env = cfg.make_env(B)
+    policy, critic = new_networks(architecture_for(env, cfg), 0)
+    trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
+    t0 = time.perf_counter()
+    trainer.train(None, progress=False)
+    return trainer.env_steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--iterations", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | MAPPO training B=64 | rollout/raw | training/raw |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name in ("gridworld", "cacc"):
+        cfg = load_config(f"configs/{name}.toml")
+        raw = {B: raw_steps_per_second(cfg, B, args.seconds) for B in (1, 64, 1024)}
+        roll = rollout_steps_per_second(cfg, 64, args.seconds)
+        train = training_steps_per_second(cfg, 64, args.iterations)
+        print(f"| {name} | {raw[1]:,.0f} | {raw[64]:,.0f} | {raw[1024]:,.0f} | {roll:,.0f} | {train:,.0f} | "
+              f"{roll / raw[64]:.2f} | {train / raw[64]:.3f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
