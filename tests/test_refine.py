@@ -161,3 +161,17 @@ def test_grid_full_run_meets_the_issue_targets(tmp_path):
     ev = evaluate_policy(cfg, safe, params=starts)
     assert ev.success[sol.label == "type1"].mean() >= 0.95
     assert set(metrics["baselines"]) == {"A", "B", "C"} and metrics["baselines"]["C"]["corrected_pct"] == 100.0
+
+
+def test_loop_with_no_counterexample_completes(tmp_path):
+    """A spec the policy never violates: every phase runs on an empty set and reports zeros."""
+    from marlrefine.pipeline import run_pipeline
+
+    data = tomllib.loads(open("configs/gridworld.toml").read())
+    data["specs"] = [{"name": "inside", "scope": "local", "formula": "always(row[i] >= 0)"}]
+    data["falsify"].update(budget=16, batch=8)
+    data["refine"].update(distance_episodes=50)
+    m = run_pipeline(parse_config(data, "c.toml"), tmp_path / "run", progress=False)
+    assert m["specs"]["inside"]["found"] == 0 and m["specs"]["inside"]["retest_found"] == 0
+    assert m["distance"] == {"mean": 0.0, "std": 0.0, "n": 50}  # π_safe is π_old
+    assert json.loads((tmp_path / "run" / "counterexamples.json").read_text()) == []

@@ -238,7 +238,6 @@ def run_pipeline(cfg: Config, path: str | Path, progress: bool = True) -> dict:
     run = Run(path, cfg, progress)
     (run.path / "config.toml").write_text(cfg.to_toml())
     seconds: dict[str, float] = {}
-    t0 = time.perf_counter()
     old, old_critic, old_dir = obtain_policy(run)
     seconds["train"] = (run.done("train") or {}).get("seconds", 0.0)
     t0 = time.perf_counter()

@@ -11,14 +11,15 @@ Constants (and why):
 * Bicycle: ``L_F = L_R = 1.4`` m (a mid-size car, CoG in the middle), ``CAR_LENGTH = 4.5`` m.
   β = atan(L_R/(L_F+L_R)·tan δ); ẋ = v cos(ψ+β); ẏ = v sin(ψ+β); ψ̇ = v/L_R·sin β; v̇ = a;
   explicit Euler; speed clipped to [0, V_MAX = 20] m/s (no reversing).
-* Actions per car: acceleration a ∈ [-3, 2] m/s² (comfortable braking / throttle), steering
+* Actions per car: acceleration a ∈ [a_min = -3, 2] m/s² (comfortable braking / throttle), steering
   δ ∈ [-0.4, 0.4] rad (about 23°, enough for the 40 m curve radius at the target speed).
 * Path: 120 m straight, a 90° left curve of radius 40 m, 120 m straight, a 90° right curve of
   radius 40 m, 300 m straight (≈ 665 m; the platoon covers ≈ 460 m at the target speed), sampled
   every ``PATH_STEP = 0.5`` m. ``path_error`` is the distance to the nearest path point, searched in
   a window around the previous one.
 * Start: the front car at arc length 40 m, the others ``SPACING = 10`` m behind each other
-  (5.5 m bumper to bumper), all at ``V_TARGET = 8`` m/s on the path heading.
+  (5.5 m bumper to bumper), all at ``v_target`` (default ``V_TARGET = 8``) m/s on the path heading.
+  ``v_target`` and ``a_min`` are env options (a faster, weaker-braking platoon is harder).
   Uncertain parameters: ``mid_offset`` ∈ (0, 5) m and ``rear_offset`` ∈ (0, 3) m move the middle /
   rear car forward (towards the car ahead), ``mid_speed``, ``rear_speed`` ∈ (-1, 1) m/s add to
   their initial speed.
@@ -96,16 +97,20 @@ class CACC(VecEnv):
     env_id = "cacc"
     n_agents = 3
 
-    def __init__(self, num_envs: int = 1, horizon: int = HORIZON):
+    def __init__(self, num_envs: int = 1, horizon: int = HORIZON, v_target: float = V_TARGET,
+                 a_min: float = A_MIN):
         if num_envs < 1 or horizon < 1:
             raise EnvError("cacc: num_envs and horizon must be >= 1")
+        if not (0 < v_target < V_MAX) or not a_min < 0:
+            raise EnvError(f"cacc: need 0 < v_target < {V_MAX} and a_min < 0")
         self.num_envs, self.horizon = num_envs, int(horizon)
+        self.v_target, self.a_min = float(v_target), float(a_min)
         self.agent_names = ("front", "middle", "rear")
         self.path, self.path_heading = make_path()
         d = np.diff(self.path_heading)
         self.path_curvature = np.append(d / PATH_STEP, 0.0)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(10,), dtype=np.float32)
-        self.action_space = spaces.Box(np.array([A_MIN, -STEER_MAX], np.float32),
+        self.action_space = spaces.Box(np.array([self.a_min, -STEER_MAX], np.float32),
                                        np.array([A_MAX, STEER_MAX], np.float32), dtype=np.float32)
         self.state_dim = 3 * 10
         self.param_space = ParamSpace(["mid_offset", "rear_offset", "mid_speed", "rear_speed"],
@@ -151,7 +156,8 @@ class CACC(VecEnv):
         s = np.stack([np.full(self.num_envs, FRONT_START), FRONT_START - SPACING + p[:, 0],
                       FRONT_START - 2 * SPACING + p[:, 0] + p[:, 1]], axis=1)
         idx = np.round(s / PATH_STEP).astype(np.int64)
-        v = np.stack([np.full(self.num_envs, V_TARGET), V_TARGET + p[:, 2], V_TARGET + p[:, 3]], axis=1)
+        vt = self.v_target
+        v = np.stack([np.full(self.num_envs, vt), vt + p[:, 2], vt + p[:, 3]], axis=1)
         self._car = np.concatenate([self.path[idx], self.path_heading[idx][..., None], v[..., None]], axis=-1)
         self._idx = idx
         self._t = np.zeros(self.num_envs, dtype=np.int64)
@@ -165,7 +171,7 @@ class CACC(VecEnv):
     def step(self, actions):
         actions = self.check_actions(actions).astype(np.float64)
         live = ~self.episode_done()
-        accel = np.clip(actions[..., 0], A_MIN, A_MAX)
+        accel = np.clip(actions[..., 0], self.a_min, A_MAX)
         steer = np.clip(actions[..., 1], -STEER_MAX, STEER_MAX)
         new = bicycle_step(self._car, accel, steer)
         self._car = np.where(live[:, None, None], new, self._car)
@@ -177,7 +183,7 @@ class CACC(VecEnv):
         lat = np.abs(self._lateral())
         v = self._car[..., 3]
         ahead, behind = self._neighbour_gaps(gaps)
-        reward = (-lat - 0.1 * np.abs(V_TARGET - v)
+        reward = (-lat - 0.1 * np.abs(self.v_target - v)
                   + 0.05 * (np.minimum(ahead, GAP_BOUND) + np.minimum(behind, GAP_BOUND)) / GAP_BOUND)
         reward = reward - COLLISION_COST * hit[:, None]
         self._reward = np.where(live[:, None], reward, 0.0)
@@ -214,7 +220,7 @@ class CACC(VecEnv):
         la = np.clip(self._idx + int(LOOKAHEAD / PATH_STEP), 0, len(self.path) - 1)
         turn = wrap(self.path_heading[la] - self._car[..., 2])
         curv = self.path_curvature[la] * 10
-        obs = np.stack([lat, head_err, v / 10, (V_TARGET - v) / 10, np.minimum(ahead, 50) / 10,
+        obs = np.stack([lat, head_err, v / 10, (self.v_target - v) / 10, np.minimum(ahead, 50) / 10,
                         np.minimum(behind, 50) / 10, v_ahead / 10, v_behind / 10, turn, curv], axis=-1)
         return obs.astype(np.float32)
 

@@ -118,11 +118,11 @@ class BOFalsifier(Falsifier):
         finite = np.isfinite(Y)
         cap = np.abs(Y[finite]).max() if finite.any() else 1.0
         Y = np.where(finite, Y, np.sign(Y) * 2 * cap)  # vacuous +inf (never in window) -> a large finite value
-        models = [SingleTaskGP(X, torch.as_tensor(Y[:, k:k + 1], dtype=torch.float64),
-                               outcome_transform=Standardize(m=1)) for k in range(Y.shape[1])]
-        model = ModelListGP(*models)
-        with warnings.catch_warnings():
+        with warnings.catch_warnings():  # constant outcomes (e.g. a spec never close to failing) are fine
             warnings.simplefilter("ignore")
+            models = [SingleTaskGP(X, torch.as_tensor(Y[:, k:k + 1], dtype=torch.float64),
+                                   outcome_transform=Standardize(m=1)) for k in range(Y.shape[1])]
+            model = ModelListGP(*models)
             fit_gpytorch_mll(SumMarginalLogLikelihood(model.likelihood, model))
         return model, Y
 
