@@ -78,6 +78,9 @@ class Scripted:
         self.plan, self.t = plan, 0
         self.arch = Architecture(obs_dim=61, state_dim=61, n_agents=2, action=ActionSpec("discrete", n=3))
 
+    def features(self, obs):
+        return np.asarray(obs, np.float32)
+
     def act(self, obs, deterministic=True, generator=None, epsilon=0.0):
         a = np.array(self.plan[min(self.t, len(self.plan) - 1)])
         self.t += 1

@@ -179,10 +179,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     cfg = load_config(args.config or run / "config.toml")
     if args.policy:
         cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, policy=args.policy))
-    (run / "phases").mkdir(exist_ok=True)
-    if not (run / "phases" / "falsify.json").exists():
-        (run / "phases" / "falsify.json").write_text('{"seconds": 0.0}\n')  # counterexamples given
-    metrics = run_pipeline(cfg, run, progress=not args.quiet)
+    metrics = run_pipeline(cfg, run, progress=not args.quiet, falsify=False)
     _print_summary(metrics, run)
     return 0
 

@@ -5,11 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
-
 from marlrefine.envs.base import VecEnv
+from marlrefine.rl.evaluate import rollout_batches
 from marlrefine.rl.networks import Policy
-from marlrefine.rl.rollout import Episodes, ParamStarts, collect_episodes
+from marlrefine.rl.rollout import Episodes
 
 
 @dataclass
@@ -26,29 +25,21 @@ def _padded_states(ep: Episodes, T: int) -> np.ndarray:
     return np.take_along_axis(ep.states, idx[..., None], axis=1)
 
 
-@torch.no_grad()
-def rollouts(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray) -> list[Episodes]:
-    start = ParamStarts(params, seeds, order="cycle")
-    rng = np.random.default_rng(0)
-    return [collect_episodes(env, policy, start, rng, deterministic=True) for _ in range(0, len(params), env.num_envs)]
-
-
 def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, seeds: np.ndarray) -> Distance:
     """D_v(π_old || π_new), Eq. 7: per start, sqrt(Σ_t ||s_t - s'_t||²) over the global states
     visited by both policies from the same start and seed (deterministic actions); mean ± std."""
     n = len(params)
     per = []
-    for ea, eb in zip(rollouts(env, old, params, seeds), rollouts(env, new, params, seeds)):
+    for (ea, keep), (eb, _) in zip(rollout_batches(env, old, params, seeds), rollout_batches(env, new, params, seeds)):
         T = int(max(ea.lengths.max(), eb.lengths.max())) + 1
         d = _padded_states(ea, T) - _padded_states(eb, T)
-        per.append(np.sqrt((d.astype(np.float64) ** 2).sum(axis=(1, 2))))
-    per = np.concatenate(per)[:n]
+        per.append(np.sqrt((d.astype(np.float64) ** 2).sum(axis=(1, 2)))[keep])
+    per = np.concatenate(per)
     return Distance(float(per.mean()), float(per.std()), n, per)
 
 
 def mean_return(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray) -> float:
-    n = len(params)
-    return float(np.concatenate([ep.returns() for ep in rollouts(env, policy, params, seeds)])[:n].mean())
+    return float(np.concatenate([ep.returns()[keep] for ep, keep in rollout_batches(env, policy, params, seeds)]).mean())
 
 
 def corrected_pct(violated_after: np.ndarray, recoverable: np.ndarray) -> float:

@@ -233,8 +233,11 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
     return out
 
 
-def run_pipeline(cfg: Config, path: str | Path, progress: bool = True) -> dict:
-    """The whole loop; returns the metrics (also written to ``metrics.json``) and writes the report."""
+def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: bool = True) -> dict:
+    """The whole loop; returns the metrics (also written to ``metrics.json``) and writes the report.
+
+    ``falsify=False`` refines the counterexamples already in ``path/counterexamples.json``.
+    """
     run = Run(path, cfg, progress)
     (run.path / "config.toml").write_text(cfg.to_toml())
     seconds: dict[str, float] = {}
@@ -242,8 +245,9 @@ def run_pipeline(cfg: Config, path: str | Path, progress: bool = True) -> dict:
     seconds["train"] = (run.done("train") or {}).get("seconds", 0.0)
     t0 = time.perf_counter()
     if run.done("falsify") is None:
-        falsify_policy(cfg, old, run.path, progress=progress)
-        run.finish("falsify", {"seconds": time.perf_counter() - t0})
+        if falsify:
+            falsify_policy(cfg, old, run.path, progress=progress)
+        run.finish("falsify", {"seconds": time.perf_counter() - t0, "given": not falsify})
     seconds["falsify"] = run.done("falsify")["seconds"]
     refined = refine_counterexamples(run, old, old_critic)
     t1, t2 = run.done("type1"), run.done("type2")

@@ -396,6 +396,17 @@ class _Parser:
         return Signal(name, index, getattr(node, "col_offset", 0) + 1)
 
 
+def earliest_violation(first_steps) -> np.ndarray:
+    """Element-wise earliest of several first-violation arrays (-1 = never violated)."""
+    out = None
+    for f in first_steps:
+        f = np.asarray(f)
+        out = f.copy() if out is None else np.where((f >= 0) & ((out < 0) | (f < out)), f, out)
+    if out is None:
+        raise ValueError("earliest_violation needs at least one array")
+    return out
+
+
 def _signals_in(node: object) -> set[str]:
     if isinstance(node, Signal):
         return {node.name}

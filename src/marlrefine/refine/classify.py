@@ -16,7 +16,7 @@ import numpy as np
 from marlrefine.envs.base import VecEnv
 from marlrefine.rl.evaluate import rollout_outcomes
 from marlrefine.rl.networks import Policy
-from marlrefine.specs import Spec
+from marlrefine.specs import Spec, earliest_violation
 
 CLASSES = ("type1", "type2", "irrecoverable", "uncorrected")
 
@@ -39,12 +39,8 @@ def replay(env: VecEnv, policy: Policy, specs: list[Spec], params: np.ndarray, s
         e = np.empty(0)
         return Replay(e.astype(bool), e.astype(int), e.astype(bool), e)
     out = rollout_outcomes(env, policy, specs, params, seeds, deterministic=True)
-    violated = np.zeros(len(params), dtype=bool)
-    first = np.full(len(params), -1)
-    for s in out.specs.values():
-        violated |= s.violated
-        f = s.first_violation
-        first = np.where((f >= 0) & ((first < 0) | (f < first)), f, first)
+    violated = np.any([s.violated for s in out.specs.values()], axis=0)
+    first = earliest_violation(s.first_violation for s in out.specs.values())
     return Replay(violated, first, out.success, out.returns)
 
 

@@ -14,10 +14,11 @@ import torch
 
 from marlrefine.envs.base import VecEnv
 from marlrefine.refine.shaping import ShapingConfig, type2_reward
+from marlrefine.rl.evaluate import spec_outcome
 from marlrefine.rl.mappo import MAPPOTrainer, TrainConfig
 from marlrefine.rl.networks import Critic, Policy
 from marlrefine.rl.rollout import NominalStarts, ParamStarts, SnapshotStarts, collect_episodes
-from marlrefine.specs import Spec
+from marlrefine.specs import Spec, earliest_violation
 
 
 @dataclass
@@ -61,24 +62,10 @@ def find_saddle_states(make_env, policy: Policy, specs: list[Spec], params: np.n
     fail, or fail at the initial state (irrecoverable), have none."""
     params = np.asarray(params, float)
     env: VecEnv = make_env(len(params))
-    obs, _, _ = ParamStarts(params, seeds, order="cycle")(env, np.random.default_rng(0))
-    snaps, sig = [env.snapshot()], [env.signals()]
-    done = np.zeros(len(params), dtype=bool)
-    lengths = np.zeros(len(params), dtype=np.int64)
-    for _ in range(env.horizon):
-        actions, _ = policy.act(obs, deterministic=deterministic)
-        obs, _, step_done, _ = env.step(actions)
-        lengths += ~done
-        done |= step_done
-        snaps.append(env.snapshot())
-        sig.append(env.signals())
-        if done.all():
-            break
-    signals = {k: np.stack([s[k] for s in sig], 1) for k in sig[0]}
-    first = np.full(len(params), -1)
-    for spec in specs:
-        f = spec.first_violation(signals, lengths + 1)
-        first = np.where((f >= 0) & ((first < 0) | (f < first)), f, first)
+    ep = collect_episodes(env, policy, ParamStarts(params, seeds, order="cycle"), np.random.default_rng(0),
+                          deterministic=deterministic, specs=specs, snapshots=True)
+    first = earliest_violation(spec_outcome(s, ep).first_violation for s in specs)
+    snaps = ep.snapshots
     rows = np.flatnonzero(first >= 1)
     times = first[rows] - 1
     snapshot = {k: np.stack([snaps[t][k][b] for b, t in zip(rows, times)]) for k in snaps[0]} if len(rows) else {}

@@ -56,18 +56,26 @@ def spec_outcome(spec: Spec, ep: Episodes) -> SpecOutcome:
                        violated, first, agents)
 
 
-def rollout_outcomes(env: VecEnv, policy: Policy, specs: Sequence[Spec], params: np.ndarray, seeds: np.ndarray,
-                     deterministic: bool = True, generator: torch.Generator | None = None) -> Outcomes:
-    """Roll out one episode per parameter row, ``env.num_envs`` at a time (the last batch padded)."""
+def rollout_batches(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray,
+                    deterministic: bool = True, generator: torch.Generator | None = None,
+                    specs: Sequence[Spec] = ()) -> list[tuple[Episodes, slice]]:
+    """One episode per parameter row, ``env.num_envs`` at a time; each batch with the slice
+    of its rows that are real (the last batch is padded by cycling)."""
     params = env.param_space.check_shape(params)
     seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
     n, B = len(params), env.num_envs
     start = ParamStarts(params, seeds, order="cycle")
-    rng = np.random.default_rng(0)  # unused by ParamStarts(cycle); kept for the signature
-    parts: list[tuple[Episodes, slice]] = []
-    for lo in range(0, n, B):
-        ep = collect_episodes(env, policy, start, rng, generator, deterministic=deterministic, specs=specs)
-        parts.append((ep, slice(0, min(B, n - lo))))
+    rng = np.random.default_rng(0)  # ParamStarts(cycle) draws nothing from it
+    return [(collect_episodes(env, policy, start, rng, generator, deterministic=deterministic, specs=specs),
+             slice(0, min(B, n - lo))) for lo in range(0, n, B)]
+
+
+def rollout_outcomes(env: VecEnv, policy: Policy, specs: Sequence[Spec], params: np.ndarray, seeds: np.ndarray,
+                     deterministic: bool = True, generator: torch.Generator | None = None) -> Outcomes:
+    """Roll out one episode per parameter row and evaluate every spec on it."""
+    params = env.param_space.check_shape(params)
+    seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+    parts = rollout_batches(env, policy, params, seeds, deterministic, generator, specs)
     cat = np.concatenate
     outs = {}
     for s in specs:

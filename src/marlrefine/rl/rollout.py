@@ -131,6 +131,7 @@ class Episodes:
     robustness: dict[str, np.ndarray] = field(default_factory=dict)  # spec -> (B,T+1,M)
     satisfied: dict[str, np.ndarray] = field(default_factory=dict)  # spec -> (B,T+1,M) bool
     values: np.ndarray | None = None  # (B,T+1,M)
+    snapshots: list[dict] | None = None  # env.snapshot() of s_0 .. s_T, when asked for
 
     @property
     def num_steps(self) -> int:
@@ -150,17 +151,19 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
                      generator: torch.Generator | None = None, deterministic: bool = False,
                      critic: Critic | None = None, specs: Sequence[Spec] = (),
                      reward_shaping: RewardShaping | None = None, epsilon: float = 0.0,
-                     epsilon_steps: int = 0) -> Episodes:
+                     epsilon_steps: int = 0, snapshots: bool = False) -> Episodes:
     """Roll out B episodes in lock-step until all are done (at most ``env.horizon`` steps).
 
     ``epsilon`` > 0 explores: each agent acts uniformly at random with probability ε, in
     the first ``epsilon_steps`` steps of the episode only when that is > 0 (Type-2 explores
-    the decision at the saddle state, then follows the policy).
+    the decision at the saddle state, then follows the policy). ``snapshots`` keeps
+    ``env.snapshot()`` of every state (saddle-state search).
     """
     B, M = env.num_envs, env.n_agents
     obs, params, seeds = start(env, rng)
     obs_l, state_l, act_l, logp_l, rew_l, active_l = [obs], [env.state()], [], [], [], [env.active()]
     sig_l = [env.signals()]
+    snap_l = [env.snapshot()] if snapshots else None
     lengths = np.zeros(B, dtype=np.int64)
     done = np.zeros(B, dtype=bool)
     success = np.zeros(B, dtype=bool)
@@ -182,6 +185,8 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
         rew_l.append(np.where(live[:, None], reward, 0.0))
         active_l.append(env.active())
         sig_l.append(env.signals())
+        if snapshots:
+            snap_l.append(env.snapshot())
         if done.all():
             break
     obs_a = np.stack(obs_l, 1)
@@ -194,6 +199,7 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
         actions=np.stack(act_l, 1), log_probs=np.stack(logp_l, 1).astype(np.float32),
         env_rewards=np.stack(rew_l, 1), rewards=np.stack(rew_l, 1), active=active, lengths=lengths,
         success=success, truncated=truncated, signals=signals, params=params, seeds=np.asarray(seeds),
+        snapshots=snap_l,
     )
     for spec in specs:
         ep.robustness[spec.name] = spec.agent_robustness(signals, lengths + 1, n_agents=M)
