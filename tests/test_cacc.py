@@ -8,7 +8,8 @@ from pettingzoo.test import parallel_api_test
 
 from marlrefine.config import load_config
 from marlrefine.envs import EnvError, make_env
-from marlrefine.envs.cacc import CACC, CAR_LENGTH, DT, L_F, L_R, as_parallel_env, bicycle_step, make_path
+from marlrefine.envs.cacc import (ACCEL_LAG, CACC, CAR_LENGTH, DT, L_F, L_R, STEER_LAG, actuator_step,
+                                  as_parallel_env, bicycle_step, make_path)
 
 
 def test_bicycle_step_matches_hand_computation():
@@ -20,6 +21,44 @@ def test_bicycle_step_matches_hand_computation():
     np.testing.assert_allclose(bicycle_step(state, a, delta), want, rtol=1e-12)
     # straight ahead, braking never reverses
     np.testing.assert_allclose(bicycle_step(np.array([0, 0, 0, 0.1]), -3.0, 0.0), [0.01, 0, 0, 0.0])
+
+
+def test_actuator_lags_by_hand_and_the_env_applies_them():
+    assert actuator_step(0.0, -3.0, 0.5) == pytest.approx(-3.0 * DT / 0.5)  # 0.2 of the way per 0.1 s step
+    assert actuator_step(1.0, -3.0, 0.0) == -3.0  # no lag: the command acts at once
+    env = CACC(1)
+    env.reset(params=np.zeros((1, 4)))
+    v0 = env.signals()["speed"][0].copy()
+    act = np.zeros((1, 3, 2), np.float32)
+    act[0, :, 0] = -3.0
+    env.step(act)
+    a1 = -3.0 * DT / ACCEL_LAG
+    np.testing.assert_allclose(env.signals()["speed"][0], v0 + a1 * DT)
+    env.step(act)
+    a2 = a1 + (-3.0 - a1) * DT / ACCEL_LAG
+    np.testing.assert_allclose(env.signals()["speed"][0], v0 + (a1 + a2) * DT)
+    obs = env.step(act)[0]
+    assert obs[0, 0, 10] == pytest.approx((a2 + (-3.0 - a2) * DT / ACCEL_LAG) / 3, rel=1e-6)
+    assert STEER_LAG > 0 and obs[0, 0, 11] == 0.0  # no steering commanded
+
+
+def test_full_braking_just_avoids_the_worst_start():
+    """Middle car 0.5 m behind the front car and 1 m/s faster: braking at once leaves ~6 cm."""
+    env = CACC(1)
+    env.reset(params=np.array([[5.0, 0.0, 1.0, 0.0]]))
+    act = np.zeros((1, 3, 2), np.float32)
+    act[0, 1:, 0] = -3.0
+    gaps = []
+    for _ in range(30):
+        env.step(act)
+        gaps.append(env.signals()["gap"][0, 0, 1])
+    assert 0.0 < min(gaps) < 0.1
+    late = CACC(1)  # two steps of hesitation and it collides
+    late.reset(params=np.array([[5.0, 0.0, 1.0, 0.0]]))
+    for k in range(30):
+        act[0, 1, 0] = 0.0 if k < 2 else -3.0
+        done = late.step(act)[2]
+    assert done[0]
 
 
 def test_path_has_curves_and_constant_spacing():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import tomllib
 
-from marlrefine.config import parse_config
+from marlrefine.config import load_config, parse_config
 from marlrefine.envs.gridworld import GridWorld, solve_gridworld
 from marlrefine.refine.classify import Replay, classify, corrected_by
 from marlrefine.refine.shaping import ShapingConfig, importance_factor, type1_reward, type2_reward
@@ -178,3 +178,28 @@ def test_loop_with_no_counterexample_completes(tmp_path):
     assert m["specs"]["inside"]["found"] == 0 and m["specs"]["inside"]["retest_found"] == 0
     assert m["distance"] == {"mean": 0.0, "std": 0.0, "n": 50}  # π_safe is π_old
     assert json.loads((tmp_path / "run" / "counterexamples.json").read_text()) == []
+
+
+def test_sub_policy_stops_once_converged_and_trains_on_otherwise():
+    import torch
+
+    from marlrefine.experiment import architecture_for, new_networks
+    from marlrefine.refine.type1 import train_sub_policy
+    from marlrefine.rl.mappo import TrainConfig
+
+    env = GridWorld(8)
+    params = np.array([[5, 0, 5, 1]], float)
+    calls = []
+
+    def converged_at_second_check(policy):
+        calls.append(len(calls))
+        return len(calls) == 2
+
+    torch.manual_seed(0)
+    sub, critic = new_networks(architecture_for(env, load_config("configs/gridworld.toml")), 0)
+    cfg = TrainConfig(iterations=20, num_envs=8, checkpoint_every=3)
+    tr = train_sub_policy(env, sub, critic, SPECS, params, np.zeros(1), cfg, ShapingConfig(), progress=False,
+                          converged=converged_at_second_check)
+    assert len(tr.history) == 6 and len(calls) == 2
+    tr = train_sub_policy(env, sub, critic, SPECS, params, np.zeros(1), cfg, ShapingConfig(), progress=False)
+    assert len(tr.history) == 20

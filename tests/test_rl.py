@@ -11,6 +11,7 @@ from gymnasium import spaces
 from marlrefine.config import load_config
 from marlrefine.experiment import architecture_for, evaluate_policy, load_policy, new_networks, train_policy
 from marlrefine.rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from marlrefine.rl.mappo import read_log
 from marlrefine.rl.networks import ActionSpec, Architecture, Critic, Policy
 from marlrefine.rl.ppo import PPOConfig, Samples, make_optimizer, ppo_update
 from marlrefine.rl.rollout import Episodes, ParamStarts, collect_episodes, gae
@@ -96,6 +97,25 @@ def test_training_twice_with_the_same_seed_gives_identical_checkpoints(tmp_path)
     sa = torch.load(tmp_path / "a" / "actor.pt", weights_only=True)
     sc = torch.load(tmp_path / "c" / "actor.pt", weights_only=True)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_continued_training_starts_from_the_checkpoint_and_keeps_one_log(tmp_path):
+    cfg = small_cfg()
+    train_policy(cfg, tmp_path / "a", progress=False)
+    first = read_log(tmp_path / "a" / "train_log.csv")
+    more = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, iterations=2, seed=5))
+    _, _, meta = train_policy(more, tmp_path / "b", progress=False, init=tmp_path / "a")
+    rows = read_log(tmp_path / "b" / "train_log.csv")
+    assert rows[:len(first)] == first and len(rows) == len(first) + 2
+    assert [r["iteration"] for r in rows] == list(range(1, len(rows) + 1))
+    assert rows[-1]["env_steps"] > first[-1]["env_steps"] and meta["steps"] == rows[-1]["env_steps"]
+    assert meta["iterations"] == len(rows) and not (tmp_path / "b" / "train_log_continued.csv").exists()
+    # continuing = starting from the checkpoint's weights: zero more iterations leaves them as they are
+    none = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, iterations=0))
+    train_policy(none, tmp_path / "c", progress=False, init=tmp_path / "a")
+    sa = torch.load(tmp_path / "a" / "actor.pt", weights_only=True)
+    sc = torch.load(tmp_path / "c" / "actor.pt", weights_only=True)
+    assert all(torch.equal(sa[k], sc[k]) for k in sa)
 
 
 def test_grid_policy_reaches_goal_from_95pct_of_reachable_starts(tmp_path):

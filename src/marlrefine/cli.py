@@ -46,7 +46,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(cfg, train=train)
     out = Path(args.out or f"runs/{Path(args.config).stem}/policy")
     command = "marlrefine " + " ".join(sys.argv[1:]) if argv_is_cli() else None
-    _, _, meta = train_policy(cfg, out, progress=not args.quiet, command=command)
+    _, _, meta = train_policy(cfg, out, progress=not args.quiet, command=command, init=args.init)
     print(f"trained {meta['iterations']} iterations, {meta['steps']} env steps in {meta['train_seconds']} s; "
           f"final mean return {meta['mean_return']:.3f}, success {meta['success_rate']:.1%}")
     print(f"checkpoint: {out}/ (actor.pt, critic.pt, meta.json, train_log.csv, learning_curve.png, config.toml)")
@@ -64,6 +64,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from marlrefine.experiment import evaluate_policy, load_policy
 
     policy, _, cfg, meta = load_policy(args.policy)
+    if args.config:  # the specs (and env options) of another config, e.g. to calibrate thresholds
+        from marlrefine.config import ConfigError, load_config
+        other = load_config(args.config)
+        if other.env.id != cfg.env.id:
+            raise ConfigError(f"policy '{args.policy}' was trained on '{cfg.env.id}', the config is for '{other.env.id}'")
+        cfg = other
     env = cfg.make_env(1)
     params = env.param_space.enumerate() if args.exhaustive else None
     ev = evaluate_policy(cfg, policy, params=params, episodes=args.episodes, seed=args.seed,
@@ -79,10 +85,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     table.add_row("mean episode length", f"{ev.lengths.mean():.1f}")
     for name, v in ev.violated.items():
         table.add_row(f"violation rate '{name}'", f"{v.mean():.1%} ({int(v.sum())}/{n})")
+        q = np.percentile(ev.specs[name].robustness, [1, 10, 50])
+        table.add_row(f"  robustness p1 / p10 / median", f"{q[0]:.3g} / {q[1]:.3g} / {q[2]:.3g}")
     result = {"policy": str(args.policy), "episodes": n, "exhaustive": bool(args.exhaustive),
               "deterministic": not args.stochastic, "mean_return": float(ev.returns.mean()),
               "std_return": float(ev.returns.std()), "success_rate": float(ev.success.mean()),
-              "violation_rate": {k: float(v.mean()) for k, v in ev.violated.items()}}
+              "violation_rate": {k: float(v.mean()) for k, v in ev.violated.items()},
+              "robustness_percentiles_1_10_50": {k: np.percentile(s.robustness, [1, 10, 50]).tolist()
+                                                 for k, s in ev.specs.items()}}
     if args.exhaustive and hasattr(env, "exact_solution"):
         sol = env.exact_solution(cfg.build_specs())
         key = {tuple(p): k for k, p in enumerate(sol.params)}
@@ -208,11 +218,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, help="override train.seed")
     t.add_argument("--iterations", type=int, help="override train.iterations")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--init", help="continue from this checkpoint (weights, value normaliser, log)")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("evaluate", help="mean return, task success and violation rate per spec")
     e.add_argument("--policy", required=True, help="checkpoint directory")
     e.add_argument("--episodes", type=int, default=100, help="nominal episodes (default 100)")
+    e.add_argument("--config", help="evaluate the specs of this config instead of the policy's own")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--exhaustive", action="store_true", help="every valid start (integer parameter spaces only)")
     e.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic mode")

@@ -90,6 +90,17 @@ class RefineConfig:
     seed: int = 0
     num_envs: int = 64
     sub_iterations: int = 60  # Alg. 1: PPO iterations of π_sub on the counterexample starts
+    # Every k iterations replay the counterexamples under π_sub (deterministic) and stop once none
+    # fails any more (0: always train sub_iterations)
+    sub_check_every: int = 0
+    # π_sub's initial weights: "fresh" (new networks) or "old" (a copy of π_old and V_old, so Alg. 1
+    # fine-tunes the behaviour near the counterexamples; needed where a fresh policy cannot learn the
+    # task in sub_iterations, e.g. a 570-step platoon)
+    sub_init: str = "fresh"
+    # Episodes of the refinement trainers (Alg. 1-3 and Policy A) are cut after this many steps,
+    # the value bootstrapped there (0: the env's horizon). Counterexamples that fail early only
+    # need the first seconds corrected; every check (replay, retest, D_v, return) uses the full horizon.
+    refine_horizon: int = 0
     update_rounds: int = 10  # Alg. 2: collect-with-π_sub + update-π_old rounds
     update_rollouts: int = 2  # batches of num_envs episodes per round
     type2_iterations: int = 300  # Alg. 3: PPO iterations of π_safe from saddle states
@@ -120,6 +131,7 @@ class RefineConfig:
 @dataclass(frozen=True)
 class RunConfig:
     policy: str = ""  # load π_old from this checkpoint instead of training it
+    replay_every: int = 4  # GIF replays (envs that render): a frame every k steps; 0 = no replays
 
 
 @dataclass(frozen=True)
@@ -142,8 +154,8 @@ class Config:
     def build_specs(self) -> list[Spec]:
         return [Spec(s.name, s.scope, s.formula) for s in self.specs]
 
-    def make_env(self, num_envs: int | None = None) -> VecEnv:
-        return make_env(self.env.id, num_envs or self.train.num_envs, **self.env.options)
+    def make_env(self, num_envs: int | None = None, **overrides) -> VecEnv:
+        return make_env(self.env.id, num_envs or self.train.num_envs, **{**self.env.options, **overrides})
 
     def to_dict(self) -> dict:
         return {
@@ -227,6 +239,12 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
                      ("refine.update_ppo", cfg.refine.update_ppo), ("refine.type2_ppo", cfg.refine.type2_ppo)):
         if p.surrogate not in ("ratio", "log"):
             raise ConfigError(f"{where}.surrogate must be 'ratio' or 'log', got '{p.surrogate}'")
+    if cfg.refine.sub_check_every < 0:
+        raise ConfigError(f"refine.sub_check_every must be >= 0 (0 = no early stop), got {cfg.refine.sub_check_every}")
+    if cfg.refine.refine_horizon < 0:
+        raise ConfigError(f"refine.refine_horizon must be >= 0 (0 = the env's horizon), got {cfg.refine.refine_horizon}")
+    if cfg.refine.sub_init not in ("fresh", "old"):
+        raise ConfigError(f"refine.sub_init must be 'fresh' or 'old', got '{cfg.refine.sub_init}'")
     if cfg.refine.type2_critic not in ("fresh", "copy"):
         raise ConfigError(f"refine.type2_critic must be 'fresh' or 'copy', got '{cfg.refine.type2_critic}'")
     if cfg.policy.critic not in ("central", "local"):

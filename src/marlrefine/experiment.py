@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 from marlrefine.config import Config, parse_config
 from marlrefine.envs.base import VecEnv
 from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
-from marlrefine.rl.mappo import MAPPOTrainer
+from marlrefine.rl.mappo import MAPPOTrainer, read_log, write_log
 from marlrefine.rl.networks import ActionSpec, Architecture, Critic, Policy
 from marlrefine.rl.evaluate import Outcomes, rollout_outcomes
 from marlrefine.rl.rollout import NominalStarts
@@ -44,11 +44,13 @@ def new_networks(arch: Architecture, seed: int) -> tuple[Policy, Critic]:
     return Policy(arch), Critic(arch)
 
 
-def train_policy(cfg: Config, out: str | Path, progress: bool = True,
-                 command: str | None = None) -> tuple[Policy, Critic, dict]:
+def train_policy(cfg: Config, out: str | Path, progress: bool = True, command: str | None = None,
+                 init: str | Path | None = None) -> tuple[Policy, Critic, dict]:
     """Train π_old with MAPPO from nominal starts; write the checkpoint, log, curve and config to ``out``.
 
-    ``command`` (the command line that reproduces the run) is kept in meta.json.
+    ``command`` (the command line that reproduces the run) is kept in meta.json. ``init`` continues
+    from a checkpoint of the same architecture: its weights, value normaliser and training log
+    (the new iterations are appended, so the log and curve cover the whole training).
     """
     out = Path(out)
     command = command or f"marlrefine train {cfg.source or 'CONFIG'} --out {out}"
@@ -56,23 +58,37 @@ def train_policy(cfg: Config, out: str | Path, progress: bool = True,
     (out / "config.toml").write_text(cfg.to_toml())
     env = cfg.make_env()
     arch = architecture_for(env, cfg)
-    policy, critic = new_networks(arch, cfg.train.seed)
+    earlier: list[dict] = []
+    if init is not None:
+        policy, critic, init_meta = load_checkpoint(init, expect=arch)
+        earlier = read_log(Path(init) / "train_log.csv")
+        command = f"{init_meta.get('command', '')} && {command}".lstrip(" &")
+    else:
+        policy, critic = new_networks(arch, cfg.train.seed)
     trainer = MAPPOTrainer(env, policy, critic, cfg.train, NominalStarts())
     t0 = time.perf_counter()
+    steps0 = int(earlier[-1]["env_steps"]) if earlier else 0
 
     def meta() -> dict:
         last = trainer.history[-1] if trainer.history else {}
         return {"env": {"id": cfg.env.id, "options": cfg.env.options}, "config": cfg.to_dict(), "command": command,
-                "steps": trainer.env_steps, "iterations": len(trainer.history),
+                "steps": steps0 + trainer.env_steps, "iterations": len(earlier) + len(trainer.history),
                 "mean_return": last.get("mean_return"), "success_rate": last.get("success_rate"),
                 "train_seconds": round(time.perf_counter() - t0, 2), "torch": torch.__version__,
                 "python": platform.python_version()}
 
-    history = trainer.train(out / "train_log.csv", progress=progress, label=f"train {cfg.env.id}",
+    log = out / ("train_log.csv" if init is None else "train_log_continued.csv")
+    history = trainer.train(log, progress=progress, label=f"train {cfg.env.id}",
                             on_checkpoint=lambda tr: save_checkpoint(out, policy, critic, meta()))
     if not history:  # iterations = 0: still leave a loadable checkpoint
         save_checkpoint(out, policy, critic, meta())
-    else:
+    if earlier:  # one log for the whole training: the earlier rows, then these with offsets
+        k0 = int(earlier[-1]["iteration"])
+        history = earlier + [{**row, "iteration": k0 + row["iteration"], "env_steps": steps0 + row["env_steps"]}
+                             for row in history]
+        write_log(out / "train_log.csv", history)
+        log.unlink(missing_ok=True)
+    if history:
         from marlrefine.report.plots import plot_learning_curve
         plot_learning_curve(history, out / "learning_curve.png", f"MAPPO on {cfg.env.id}")
     return policy, critic, meta()

@@ -9,6 +9,7 @@ and continues with the phase that was in flight.
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import replace
@@ -102,7 +103,7 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
     params, seeds = _cex_arrays(cex, names)
     n = len(cex)
     eval_env = cfg.make_env(max(1, min(64, n)))
-    train_env = cfg.make_env(rc.num_envs)
+    train_env = cfg.make_env(rc.num_envs, **({"horizon": rc.refine_horizon} if rc.refine_horizon else {}))
     seconds: dict[str, float] = {}
 
     def timed(name, fn):
@@ -119,11 +120,21 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
 
     # -- Type-1: π_sub (Alg. 1), then the ratio update of π_old (Alg. 2) ----- #
     if (t1 := run.done("type1")) is None:
-        sub, sub_critic = new_networks(run.arch, rc.seed + 1)
+        if rc.sub_init == "old":
+            sub, sub_critic = copy.deepcopy(old), copy.deepcopy(old_critic)
+        else:
+            sub, sub_critic = new_networks(run.arch, rc.seed + 1)
         if len(p_rec):
+            sub_cfg = rc.train_config(rc.sub_iterations, cfg.train)
+            if rc.sub_check_every:
+                sub_cfg = replace(sub_cfg, checkpoint_every=rc.sub_check_every)
+
+            def sub_converged(policy) -> bool:
+                return not replay(eval_env, policy, specs, p_rec, s_rec).violated.any()
+
             trainer = timed("type1_sub", lambda: train_sub_policy(
-                train_env, sub, sub_critic, specs, p_rec, s_rec, rc.train_config(rc.sub_iterations, cfg.train),
-                rc.shaping, run.progress, run.path / "logs" / "sub.csv"))
+                train_env, sub, sub_critic, specs, p_rec, s_rec, sub_cfg, rc.shaping, run.progress,
+                run.path / "logs" / "sub.csv", converged=sub_converged if rc.sub_check_every else None))
             sub_steps = trainer.env_steps
             updated, updated_critic, stats = timed("type1_update", lambda: update_policy(
                 train_env, old, old_critic, sub, sub_critic, specs, p_rec, s_rec, rc.shaping, rc.update_ppo,
@@ -135,6 +146,7 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
         run.save_policy("updated", updated, updated_critic, steps=update_steps)
         after1 = replay(eval_env, updated, specs, params, seeds)
         t1 = run.finish("type1", {"steps_sub": sub_steps, "steps_update": update_steps, "positive_samples": positive,
+                                  "sub_iterations": len(trainer.history) if len(p_rec) else 0,
                                   "seconds": dict(seconds), "after": _replay_dict(after1)})
     updated, updated_critic = run.load_policy("updated")
     after1 = _replay_from(t1["after"])
@@ -200,13 +212,15 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
     if baselines is None and rc.baselines:
         res = {}
         a_iters = rc.baseline_a_iterations or cfg.train.iterations
-        pol_a, crit_a = new_networks(run.arch, rc.seed + 3)
+        # Policy A starts where π_sub does (fresh, or π_old with sub_init = "old")
+        pol_a, crit_a = ((copy.deepcopy(old), copy.deepcopy(old_critic)) if rc.sub_init == "old"
+                         else new_networks(run.arch, rc.seed + 3))
         t0 = time.perf_counter()
         steps_a = 0
         if len(p_rec):
             tr = MAPPOTrainer(train_env, pol_a, crit_a, rc.train_config(a_iters, cfg.train),
                               MixedStarts(p_rec, s_rec, 0.5), specs, type1_reward(rc.shaping, use_beta=False))
-            tr.train(run.path / "logs" / "baseline_a.csv", progress=run.progress, label="baseline A (from scratch)")
+            tr.train(run.path / "logs" / "baseline_a.csv", progress=run.progress, label="baseline A (penalty without β)")
             steps_a = tr.env_steps
         run.save_policy("A", pol_a, crit_a, steps=steps_a)
         res["A"] = {"steps": steps_a, "seconds": time.perf_counter() - t0,
@@ -277,11 +291,42 @@ def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: 
                                    "return_old": r_old, "return_new": r_new,
                                    "seconds": time.perf_counter() - t0})
     seconds["measure"] = m["seconds"]
+    if (rp := run.done("replays")) is None:
+        t0 = time.perf_counter()
+        rp = run.finish("replays", {"replays": write_replays(run, old, safe), "seconds": time.perf_counter() - t0})
+    seconds["replays"] = rp["seconds"]
     metrics = build_metrics(run, refined, m, seconds, old_dir)
+    metrics["replays"] = rp["replays"]
     (run.path / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     from marlrefine.report.markdown import write_report
     write_report(run.path)
     return metrics
+
+
+def write_replays(run: Run, old, safe) -> list[dict]:
+    """One GIF per spec: a counterexample under π_old (left) and π_safe (right), paper Fig. 3 e-h."""
+    from marlrefine.envs import make_env
+    from marlrefine.report.replays import can_render, episode_frames, pick_counterexample, side_by_side, write_gif
+
+    cfg = run.cfg
+    probe = cfg.make_env(1)
+    if cfg.run.replay_every < 1 or not can_render(probe):
+        return []
+    env = make_env(cfg.env.id, 1, **{**cfg.env.options, "render_mode": "rgb_array"})
+    cex = json.loads((run.path / "counterexamples.json").read_text())
+    out = []
+    for spec in cfg.build_specs():
+        c = pick_counterexample(cex, spec.name)
+        if c is None:
+            continue
+        (params,), (seed,) = _cex_arrays([c], probe.param_space.names)
+        frames = side_by_side(episode_frames(env, old, params, seed, cfg.run.replay_every),
+                              episode_frames(env, safe, params, seed, cfg.run.replay_every))
+        rel = Path("figures") / f"replay_{spec.name}.gif"
+        write_gif(run.path / rel, frames)
+        out.append({"spec": spec.name, "path": rel.as_posix(), "class": c.get("class"), "params": c["params"],
+                    "seed": int(seed), "frames": len(frames)})
+    return out
 
 
 def build_metrics(run: Run, refined: dict, measured: dict, seconds: dict, old_dir: Path) -> dict:

@@ -17,7 +17,12 @@ def _cacc(num_envs: int, **options: Any) -> VecEnv:
     return CACC(num_envs, **options)
 
 
-REGISTRY: dict[str, Callable[..., VecEnv]] = {"gridworld": _gridworld, "cacc": _cacc}
+def _multiwalker(num_envs: int, **options: Any) -> VecEnv:
+    from marlrefine.envs.multiwalker import Multiwalker
+    return Multiwalker(num_envs, **options)
+
+
+REGISTRY: dict[str, Callable[..., VecEnv]] = {"gridworld": _gridworld, "cacc": _cacc, "multiwalker": _multiwalker}
 
 
 def make_env(env_id: str, num_envs: int = 1, **options: Any) -> VecEnv:

@@ -11,13 +11,23 @@ Constants (and why):
 * Bicycle: ``L_F = L_R = 1.4`` m (a mid-size car, CoG in the middle), ``CAR_LENGTH = 4.5`` m.
   β = atan(L_R/(L_F+L_R)·tan δ); ẋ = v cos(ψ+β); ẏ = v sin(ψ+β); ψ̇ = v/L_R·sin β; v̇ = a;
   explicit Euler; speed clipped to [0, V_MAX = 20] m/s (no reversing).
-* Actions per car: acceleration a ∈ [a_min = -3, 2] m/s² (comfortable braking / throttle), steering
-  δ ∈ [-0.4, 0.4] rad (about 23°, enough for the 40 m curve radius at the target speed).
-* Path: 120 m straight, a 90° left curve of radius 40 m, 120 m straight, a 90° right curve of
-  radius 40 m, 300 m straight (≈ 665 m; the platoon covers ≈ 460 m at the target speed), sampled
+* Actuators: the commanded acceleration and steering reach the car through first-order lags,
+  ȧ = (a_cmd - a)/τ_a with ``ACCEL_LAG`` τ_a = 0.5 s (the engine/brake time constant of the
+  longitudinal models in Rajamani, *Vehicle Dynamics and Control*, ch. 5-7) and δ̇ = (δ_cmd - δ)/τ_δ
+  with ``STEER_LAG`` τ_δ = 0.2 s (a steering actuator). Without them a kinematic car can brake at full
+  force in the very step it sees danger, and no start in the paper's ranges is hard; with them a
+  middle car that starts 0.5 m behind the front car and 1 m/s faster has just enough room to stop
+  (≈ 0.43 m of closing at full braking) — the corner of the parameter space where a policy that
+  has not learned to react at once collides. Options ``accel_lag`` / ``steer_lag`` (0 = instant).
+  The car state is (x, y, ψ, v, a, δ); a and δ start at 0.
+* Actions per car: commanded acceleration ∈ [a_min = -3, 2] m/s² (comfortable braking / throttle),
+  steering ∈ [-0.4, 0.4] rad (about 23°, enough for the 30 m curve radius at the target speed).
+* Path: 120 m straight, a 90° left curve of radius 30 m, 120 m straight, a 90° right curve of
+  radius 30 m, 300 m straight (≈ 634 m; the platoon covers ≈ 460 m at the target speed), sampled
   every ``PATH_STEP = 0.5`` m. ``path_error`` is the distance to the nearest path point, searched in
   a window around the previous one.
-* Start: the front car at arc length 40 m, the others ``SPACING = 10`` m behind each other
+* Start: the front car at arc length ``FRONT_START = 95`` m (the first curve begins 25 m, about
+  3 s, ahead, so the cars enter it while still settling their gaps), the others ``SPACING = 10`` m behind each other
   (5.5 m bumper to bumper), all at ``v_target`` (default ``V_TARGET = 8``) m/s on the path heading.
   ``v_target`` and ``a_min`` are env options (a faster, weaker-braking platoon is harder).
   Uncertain parameters: ``mid_offset`` ∈ (0, 5) m and ``rear_offset`` ∈ (0, 3) m move the middle /
@@ -29,9 +39,10 @@ Constants (and why):
 * Reward per car and step: -|lateral error| - 0.1·|V_TARGET - v| + 0.05·(min(gap ahead, 10) +
   min(gap behind, 10))/10 (the bounded gap term; a missing neighbour counts as 10 m),
   and -COLLISION_COST = -100 to every car on a collision.
-* Observation per car (10): signed lateral error, heading error, v/10, (V_TARGET - v)/10,
+* Observation per car (12): signed lateral error, heading error, v/10, (V_TARGET - v)/10,
   gap ahead/10, gap behind/10 (missing neighbour: 5), speed of the car ahead and behind /10
-  (missing: own speed), path heading change 10 m ahead (rad) and path curvature there (×10).
+  (missing: own speed), path heading change 10 m ahead (rad), path curvature there (×10), and the
+  actuator state a/3, δ/0.4.
 * Task success (``info["success"]``): the horizon is reached without a collision (route driven).
 
 Signals: ``path_error[i]``, ``gap[i,j]``, ``speed[i]``, ``min_gap``, ``min_speed``.
@@ -48,7 +59,9 @@ DT, HORIZON = 0.1, 570
 L_F = L_R = 1.4
 CAR_LENGTH = 4.5
 A_MIN, A_MAX, STEER_MAX, V_MAX = -3.0, 2.0, 0.4, 20.0
-V_TARGET, SPACING, FRONT_START = 8.0, 10.0, 40.0
+V_TARGET, SPACING, FRONT_START = 8.0, 10.0, 95.0
+ACCEL_LAG, STEER_LAG = 0.5, 0.2
+CURVE_RADIUS = 30.0
 PATH_STEP = 0.5
 COLLISION_COST = 100.0
 GAP_BOUND = 10.0
@@ -57,7 +70,8 @@ LOOKAHEAD = 10.0
 
 def make_path(step: float = PATH_STEP) -> tuple[np.ndarray, np.ndarray]:
     """Way-points (N,2) and headings (N,) of the road: straight, left curve, straight, right curve, straight."""
-    pieces = [("straight", 120.0), ("arc", 40.0, np.pi / 2), ("straight", 120.0), ("arc", 40.0, -np.pi / 2),
+    pieces = [("straight", 120.0), ("arc", CURVE_RADIUS, np.pi / 2), ("straight", 120.0),
+              ("arc", CURVE_RADIUS, -np.pi / 2),
               ("straight", 300.0)]
     pts, heads = [np.zeros(2)], [0.0]
     for piece in pieces:
@@ -78,8 +92,16 @@ def make_path(step: float = PATH_STEP) -> tuple[np.ndarray, np.ndarray]:
     return np.array(pts), np.array(heads)
 
 
+def actuator_step(actual: np.ndarray, command: np.ndarray, lag: float, dt: float = DT) -> np.ndarray:
+    """One Euler step of a first-order lag with time constant ``lag`` (0: the command acts at once)."""
+    if lag <= 0:
+        return np.asarray(command, dtype=np.float64)
+    return actual + (command - actual) * min(dt / lag, 1.0)
+
+
 def bicycle_step(state: np.ndarray, accel: np.ndarray, steer: np.ndarray, dt: float = DT) -> np.ndarray:
-    """One Euler step of the kinematic bicycle model (Kong et al. 2015) on state (..., 4) = x, y, ψ, v."""
+    """One Euler step of the kinematic bicycle model (Kong et al. 2015) on state (..., 4) = x, y, ψ, v,
+    with ``accel`` and ``steer`` the acceleration and steering angle acting on the car."""
     x, y, psi, v = np.moveaxis(state, -1, 0)
     beta = np.arctan(L_R / (L_F + L_R) * np.tan(steer))
     x = x + v * np.cos(psi + beta) * dt
@@ -98,27 +120,33 @@ class CACC(VecEnv):
     n_agents = 3
 
     def __init__(self, num_envs: int = 1, horizon: int = HORIZON, v_target: float = V_TARGET,
-                 a_min: float = A_MIN):
+                 a_min: float = A_MIN, accel_lag: float = ACCEL_LAG, steer_lag: float = STEER_LAG,
+                 render_mode: str | None = None):
         if num_envs < 1 or horizon < 1:
             raise EnvError("cacc: num_envs and horizon must be >= 1")
         if not (0 < v_target < V_MAX) or not a_min < 0:
             raise EnvError(f"cacc: need 0 < v_target < {V_MAX} and a_min < 0")
+        if accel_lag < 0 or steer_lag < 0:
+            raise EnvError("cacc: accel_lag and steer_lag are time constants in s; use >= 0 (0 = no lag)")
         self.num_envs, self.horizon = num_envs, int(horizon)
         self.v_target, self.a_min = float(v_target), float(a_min)
+        self.accel_lag, self.steer_lag = float(accel_lag), float(steer_lag)
+        self.render_mode = render_mode  # frames come from render_frame() whatever the mode
         self.agent_names = ("front", "middle", "rear")
         self.path, self.path_heading = make_path()
         d = np.diff(self.path_heading)
         self.path_curvature = np.append(d / PATH_STEP, 0.0)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(10,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(12,), dtype=np.float32)
         self.action_space = spaces.Box(np.array([self.a_min, -STEER_MAX], np.float32),
                                        np.array([A_MAX, STEER_MAX], np.float32), dtype=np.float32)
-        self.state_dim = 3 * 10
+        self.state_dim = 3 * 12
         self.param_space = ParamSpace(["mid_offset", "rear_offset", "mid_speed", "rear_speed"],
                                       [0, 0, -1, -1], [5, 3, 1, 1])
         self.signal_shapes = {"path_error": "agent", "gap": "pair", "speed": "agent", "min_gap": "global",
                               "min_speed": "global"}
         B = num_envs
         self._car = np.zeros((B, 3, 4))
+        self._actuator = np.zeros((B, 3, 2))  # acting acceleration, steering angle
         self._idx = np.zeros((B, 3), dtype=np.int64)
         self._t = np.zeros(B, dtype=np.int64)
         self._collided = np.zeros(B, dtype=bool)
@@ -155,11 +183,15 @@ class CACC(VecEnv):
         p = self.resolve_params(seed, params)
         s = np.stack([np.full(self.num_envs, FRONT_START), FRONT_START - SPACING + p[:, 0],
                       FRONT_START - 2 * SPACING + p[:, 0] + p[:, 1]], axis=1)
-        idx = np.round(s / PATH_STEP).astype(np.int64)
+        below = np.floor(s / PATH_STEP).astype(np.int64)
+        frac = (s / PATH_STEP - below)[..., None]  # exact placement between way-points (the start is straight)
+        xy = self.path[below] + frac * (self.path[below + 1] - self.path[below])
         vt = self.v_target
         v = np.stack([np.full(self.num_envs, vt), vt + p[:, 2], vt + p[:, 3]], axis=1)
-        self._car = np.concatenate([self.path[idx], self.path_heading[idx][..., None], v[..., None]], axis=-1)
-        self._idx = idx
+        self._car = np.concatenate([xy, self.path_heading[below][..., None], v[..., None]], axis=-1)
+        self._idx = below
+        self._nearest()
+        self._actuator = np.zeros((self.num_envs, 3, 2))
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._collided = (self._gaps() <= 0).any(axis=(1, 2))
         self._reward = np.zeros((self.num_envs, 3))
@@ -173,8 +205,11 @@ class CACC(VecEnv):
         live = ~self.episode_done()
         accel = np.clip(actions[..., 0], self.a_min, A_MAX)
         steer = np.clip(actions[..., 1], -STEER_MAX, STEER_MAX)
-        new = bicycle_step(self._car, accel, steer)
+        acting = np.stack([actuator_step(self._actuator[..., 0], accel, self.accel_lag),
+                           actuator_step(self._actuator[..., 1], steer, self.steer_lag)], axis=-1)
+        new = bicycle_step(self._car, acting[..., 0], acting[..., 1])
         self._car = np.where(live[:, None, None], new, self._car)
+        self._actuator = np.where(live[:, None, None], acting, self._actuator)
         self._nearest()
         self._t = self._t + live
         gaps = self._gaps()
@@ -221,19 +256,22 @@ class CACC(VecEnv):
         turn = wrap(self.path_heading[la] - self._car[..., 2])
         curv = self.path_curvature[la] * 10
         obs = np.stack([lat, head_err, v / 10, (self.v_target - v) / 10, np.minimum(ahead, 50) / 10,
-                        np.minimum(behind, 50) / 10, v_ahead / 10, v_behind / 10, turn, curv], axis=-1)
+                        np.minimum(behind, 50) / 10, v_ahead / 10, v_behind / 10, turn, curv,
+                        self._actuator[..., 0] / 3, self._actuator[..., 1] / STEER_MAX], axis=-1)
         return obs.astype(np.float32)
 
     def state(self) -> np.ndarray:
         return self._obs().reshape(self.num_envs, -1)
 
     def snapshot(self) -> dict[str, np.ndarray]:
-        return {"car": self._car.copy(), "idx": self._idx.copy(), "t": self._t.copy(),
+        return {"car": self._car.copy(), "actuator": self._actuator.copy(), "idx": self._idx.copy(),
+                "t": self._t.copy(),
                 "collided": self._collided.copy(), "reward": self._reward.copy()}
 
     def restore(self, snapshot: dict[str, np.ndarray]) -> np.ndarray:
         try:
             car = np.asarray(snapshot["car"], dtype=np.float64)
+            actuator = np.asarray(snapshot["actuator"], dtype=np.float64)
             idx, t = np.asarray(snapshot["idx"]), np.asarray(snapshot["t"])
             collided, reward = np.asarray(snapshot["collided"]), np.asarray(snapshot["reward"])
         except KeyError as e:
@@ -241,11 +279,12 @@ class CACC(VecEnv):
         if car.shape != self._car.shape:
             raise EnvError(f"cacc snapshot is for {car.shape[0]} envs, this env has {self.num_envs}")
         self._car, self._idx, self._t = car.copy(), idx.copy(), t.copy()
+        self._actuator = actuator.copy()
         self._collided, self._reward = collided.copy(), reward.copy()
         return self._obs()
 
     # -- rendering ------------------------------------------------------------ #
-    def render_frame(self, index: int = 0, size: int = 480) -> np.ndarray:
+    def render_frame(self, index: int = 0, size: int = 400, half_width: float = 20.0) -> np.ndarray:
         """Top view (H,W,3 uint8) of copy ``index``: road, way-points, the three cars."""
         import matplotlib
 
@@ -260,10 +299,12 @@ class CACC(VecEnv):
             x, y, psi, _ = self._car[index, m]
             dx, dy = np.cos(psi) * CAR_LENGTH / 2, np.sin(psi) * CAR_LENGTH / 2
             ax.plot([x - dx, x + dx], [y - dy, y + dy], color=color, lw=5, solid_capstyle="butt")
-        ax.set_xlim(centre[0] - 30, centre[0] + 30)
-        ax.set_ylim(centre[1] - 30, centre[1] + 30)
+        ax.set_xlim(centre[0] - half_width, centre[0] + half_width)
+        ax.set_ylim(centre[1] - half_width, centre[1] + half_width)
         ax.set_aspect("equal")
-        ax.set_title(f"t = {self._t[index] * DT:.1f} s", fontsize=8)
+        gap = self._gaps()[index]
+        ax.set_title(f"t = {self._t[index] * DT:.1f} s   gaps {gap[1, 0]:.2f} / {gap[2, 1]:.2f} m"
+                     + ("   COLLISION" if self._collided[index] else ""), fontsize=8)
         ax.axis("off")
         fig.canvas.draw()
         img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()

@@ -65,3 +65,312 @@ class VecEnvParallel(ParallelEnv):
                terminations, truncations, infos)
         self.agents = [a for a in live if not (terminations[a] or truncations[a])]
         return out
+
+
+class _Copies:
+    """The simulator side of :class:`ParallelEnvVec`: ``len(envs)`` PettingZoo envs and the
+    buffers they write (in the parent process, or in a worker over shared memory)."""
+
+    def __init__(self, envs: list, buffers: dict[str, np.ndarray], agent_names: tuple[str, ...], horizon: int,
+                 signals, signal_shapes, set_params, success, state, act_dtype):
+        self.envs, self.buf, self.agent_names, self.horizon = envs, buffers, agent_names, horizon
+        self.signals_fn, self.signal_names = signals, list(signal_shapes)
+        self.set_params, self.success_fn, self.state_fn, self.act_dtype = set_params, success, state, act_dtype
+
+    def _write_obs(self, b: int, obs: dict) -> None:
+        self.buf["obs"][b] = 0.0
+        for m, a in enumerate(self.agent_names):
+            if a in obs:
+                self.buf["obs"][b, m] = np.asarray(obs[a], np.float32).reshape(-1)
+
+    def _write_signals(self, b: int) -> None:
+        raw = self.signals_fn(self.envs[b])
+        missing = set(self.signal_names) - set(raw)
+        if missing:
+            raise EnvError(f"the signal function did not return {sorted(missing)}")
+        for k in self.signal_names:
+            self.buf["sig_" + k][b] = np.asarray(raw[k], np.float64)
+
+    def _active(self, b: int) -> None:
+        self.buf["active"][b] = [a in self.envs[b].agents for a in self.agent_names]
+
+    def reset_one(self, b: int) -> None:
+        env = self.envs[b]
+        obs, _ = env.reset(seed=int(self.buf["seeds"][b]))
+        if self.set_params is not None and self.buf["has_params"][b]:
+            fresh = self.set_params(env, self.buf["params"][b].copy())
+            obs = obs if fresh is None else fresh
+        self._write_obs(b, obs)
+        self._active(b)
+        self.buf["t"][b], self.buf["done"][b], self.buf["success"][b] = 0, not env.agents, False
+        self.buf["reward"][b] = 0.0
+        self._write_signals(b)
+
+    def step_one(self, b: int, joint: np.ndarray) -> None:
+        env = self.envs[b]
+        acts = {a: joint[m].astype(self.act_dtype) for m, a in enumerate(self.agent_names) if a in env.agents}
+        obs, rew, term, trunc, _ = env.step(acts)
+        self.buf["t"][b] += 1
+        self.buf["reward"][b] = [float(rew.get(a, 0.0)) for a in self.agent_names]
+        self._write_obs(b, obs)
+        self._active(b)
+        t = int(self.buf["t"][b])
+        by_horizon = t >= self.horizon or (bool(trunc) and all(trunc.values()) and not any(term.values()))
+        if not env.agents or t >= self.horizon:
+            self.buf["done"][b], self.buf["active"][b] = True, False
+            self.buf["success"][b] = bool(self.success_fn(env, bool(by_horizon)))
+        self._write_signals(b)
+
+    # commands, over all copies of this shard; each leaves the critic state computed too, so a
+    # step costs one round trip to the workers
+    def reset(self) -> None:
+        for b in range(len(self.envs)):
+            self.reset_one(b)
+        self.state()
+
+    def step(self) -> None:
+        for b in np.flatnonzero(~self.buf["done"]):
+            self.step_one(b, self.buf["actions"][b])
+        self.state()
+
+    def restore(self) -> None:
+        for b in range(len(self.envs)):
+            self.reset_one(b)
+            for k in range(int(self.buf["restore_t"][b])):
+                if self.buf["done"][b]:
+                    break
+                self.step_one(b, self.buf["log"][b, k])
+        self.state()
+
+    def state(self) -> None:
+        for b, env in enumerate(self.envs):
+            self.buf["state"][b] = (self.buf["obs"][b].reshape(-1) if self.state_fn is None
+                                    else np.asarray(self.state_fn(env), np.float32).reshape(-1))
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _shared(shape: tuple, dtype) -> np.ndarray:
+    """A zeroed array in shared memory (inherited by forked workers)."""
+    import multiprocessing as mp
+
+    dtype = np.dtype(dtype)
+    raw = mp.RawArray("b", max(1, int(np.prod(shape)) * dtype.itemsize))
+    return np.frombuffer(raw, dtype=dtype, count=int(np.prod(shape))).reshape(shape)
+
+
+def _worker(conn, copies_factory) -> None:
+    """Run shard commands sent as bytes; reply b"ok" or the error text (no pickling)."""
+    try:
+        copies = copies_factory()
+        conn.send_bytes(b"ok")
+    except Exception as e:  # noqa: BLE001 - reported to the parent in one line
+        conn.send_bytes(f"{type(e).__name__}: {e}".encode())
+        return
+    while True:
+        cmd = conn.recv_bytes().decode()
+        if cmd == "close":
+            copies.close()
+            conn.send_bytes(b"ok")
+            return
+        try:
+            getattr(copies, cmd)()
+            conn.send_bytes(b"ok")
+        except Exception as e:  # noqa: BLE001
+            conn.send_bytes(f"{type(e).__name__}: {e}".encode())
+
+
+class ParallelEnvVec(VecEnv):
+    """B copies of any PettingZoo ``ParallelEnv`` as a :class:`VecEnv` (stepped in a loop).
+
+    ``make_env()`` builds one copy. ``set_params(env, params_row)`` is called right after
+    ``env.reset(seed=...)`` to impose the uncertain initial conditions (edit the simulator) and
+    returns the fresh first observations ``{agent: obs}`` (or None to keep reset's).
+    ``signals(env)`` returns the spec signals of one copy: scalars (global), (M,) (agent) or
+    (M,M) (pair) arrays, as ``signal_shapes`` declares. ``success(env, ended_by_horizon)`` says
+    whether a finished episode completed the task (default: it reached the horizon).
+    ``state(env)`` gives the centralised critic's input (default: every agent's observation,
+    concatenated; pass ``lambda env: env.state()`` to use the env's own global state).
+
+    Agents that leave ``env.agents`` are masked (zero obs and reward, ``active`` False); a copy
+    is done when no agent is left or after ``horizon`` steps. Signals of a finished copy stay
+    frozen at its last state. ``snapshot()`` records (seed, params, actions so far) and
+    ``restore()`` rebuilds the state by exact replay, so stepping must be deterministic given
+    the seed (PettingZoo's SISL and MaMuJoCo envs are).
+
+    ``n_workers > 1`` shards the copies: the first shard is stepped in this process, the others
+    in forked worker processes that share the arrays with it (no pickling). Every copy is its
+    own simulator, so the results do not depend on ``n_workers``.
+    """
+
+    def __init__(self, make_env: Callable[[], ParallelEnv], num_envs: int, param_space, horizon: int,
+                 signals: Callable[[ParallelEnv], dict[str, Any]], signal_shapes: dict[str, str],
+                 set_params: Callable[[ParallelEnv, np.ndarray], dict | None] | None = None,
+                 success: Callable[[ParallelEnv, bool], bool] | None = None,
+                 state: Callable[[ParallelEnv], np.ndarray] | None = None, env_id: str = "pettingzoo",
+                 n_workers: int = 1):
+        if num_envs < 1 or horizon < 1 or n_workers < 1:
+            raise EnvError(f"{env_id}: num_envs, horizon and n_workers must be >= 1")
+        self.env_id, self.num_envs, self.horizon = env_id, int(num_envs), int(horizon)
+        self.param_space, self.signal_shapes = param_space, dict(signal_shapes)
+        probe = make_env()
+        self.agent_names = tuple(probe.possible_agents)
+        self.n_agents = M = len(self.agent_names)
+        self.observation_space = probe.observation_space(self.agent_names[0])
+        self.action_space = probe.action_space(self.agent_names[0])
+        for a in self.agent_names[1:]:
+            if probe.observation_space(a).shape != self.observation_space.shape or \
+                    probe.action_space(a).shape != self.action_space.shape:
+                raise EnvError(f"{env_id}: agents need equal observation and action spaces for a shared policy; "
+                               f"'{a}' differs from '{self.agent_names[0]}'")
+        act_shape = tuple(self.action_space.shape or ())
+        act_dtype = self.action_space.dtype if act_shape else np.int64
+        obs_dim = int(np.prod(self.observation_space.shape))
+        probe.reset(seed=0)
+        state_dim = M * obs_dim if state is None else int(np.asarray(state(probe)).size)
+        self.state_dim = state_dim
+        B, P = self.num_envs, param_space.dim
+        pair = {"global": (), "agent": (M,), "pair": (M, M)}
+        self.n_workers = min(int(n_workers), B)
+        alloc = _shared if self.n_workers > 1 else (lambda shape, dtype: np.zeros(shape, dtype))
+        spec = {"obs": ((B, M, obs_dim), np.float32), "reward": ((B, M), np.float64), "active": ((B, M), bool),
+                "done": ((B,), bool), "success": ((B,), bool), "t": ((B,), np.int64), "seeds": ((B,), np.int64),
+                "params": ((B, P), np.float64), "has_params": ((B,), bool), "actions": ((B, M) + act_shape, act_dtype),
+                "restore_t": ((B,), np.int64), "log": ((B, self.horizon, M) + act_shape, act_dtype),
+                "state": ((B, state_dim), np.float32)}
+        spec.update({"sig_" + k: ((B,) + pair[v], np.float64) for k, v in self.signal_shapes.items()})
+        self._buf = {k: alloc(shape, dtype) for k, (shape, dtype) in spec.items()}
+        self._buf["done"][:] = True
+        self._log = np.zeros_like(self._buf["log"])  # the current episode's actions (snapshots share it)
+        success = success or (lambda env, by_horizon: by_horizon)
+        self._shards = np.array_split(np.arange(B), self.n_workers)
+
+        def copies(idx, envs=None):
+            view = {k: v[idx[0]: idx[-1] + 1] for k, v in self._buf.items()}
+            envs = envs if envs is not None else [make_env() for _ in idx]
+            return _Copies(envs, view, self.agent_names, self.horizon, signals, self.signal_shapes, set_params,
+                           success, state, act_dtype)
+
+        # shard 0 is stepped here, shards 1.. in forked workers (n_workers processes in all)
+        self._conns, self._procs = [], []
+        if self.n_workers > 1:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("fork")
+            for idx in self._shards[1:]:
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker, args=(child, lambda idx=idx: copies(idx)), daemon=True)
+                proc.start()
+                self._conns.append(parent)
+                self._procs.append(proc)
+        first = self._shards[0]
+        self._local = copies(first, [probe] + [make_env() for _ in range(len(first) - 1)])
+        self._gather()
+
+    @property
+    def envs(self) -> list:
+        """The PettingZoo envs of the copies (n_workers = 1 only: otherwise most live in the workers)."""
+        if self._conns:
+            raise EnvError(f"{self.env_id}: the envs live in {self.n_workers} processes; use n_workers=1")
+        return self._local.envs
+
+    # -- shards ------------------------------------------------------------- #
+    def _gather(self) -> None:
+        errors = [msg for msg in (c.recv_bytes().decode() for c in self._conns) if msg != "ok"]
+        if errors:
+            raise EnvError(f"{self.env_id} worker: {errors[0]}")
+
+    def _run(self, cmd: str) -> None:
+        for c in self._conns:
+            c.send_bytes(cmd.encode())
+        try:
+            getattr(self._local, cmd)()
+        finally:
+            self._gather()
+
+    def close(self) -> None:
+        self._local.close()
+        for c in self._conns:
+            c.send_bytes(b"close")
+            c.recv_bytes()
+        for p in getattr(self, "_procs", []):
+            p.join(timeout=5)
+        self._conns = []
+
+    def __del__(self):
+        try:
+            if self._conns:
+                self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    # -- VecEnv --------------------------------------------------------------- #
+    def reset(self, seed=None, params=None) -> np.ndarray:
+        p = self.resolve_params(seed, params)
+        if seed is None:
+            seeds = np.zeros(self.num_envs, np.int64)
+        else:
+            seeds = np.broadcast_to(np.asarray(seed, np.int64), (self.num_envs,)).copy()
+            if np.isscalar(seed):
+                seeds = seeds + np.arange(self.num_envs)
+        self._buf["seeds"][:], self._buf["params"][:], self._buf["has_params"][:] = seeds, p, True
+        self._log = np.zeros_like(self._log)  # a fresh log: earlier snapshots keep theirs
+        self._run("reset")
+        return self._buf["obs"].copy()
+
+    def step(self, actions):
+        actions = self.check_actions(actions)
+        b = self._buf
+        live = ~b["done"]
+        b["actions"][:] = actions
+        self._log[live, b["t"][live]] = actions[live]
+        self._run("step")
+        reward = np.where(live[:, None], b["reward"], 0.0)
+        done = b["done"].copy()
+        truncated = done & (b["t"] >= self.horizon)
+        return b["obs"].copy(), reward, done, {"success": b["success"] & done, "truncated": truncated,
+                                               "active": b["active"].copy()}
+
+    def episode_done(self) -> np.ndarray:
+        return self._buf["done"].copy()
+
+    def active(self) -> np.ndarray:
+        return self._buf["active"].copy()
+
+    def signals(self) -> dict[str, np.ndarray]:
+        return {k: self._buf["sig_" + k].copy() for k in self.signal_shapes}
+
+    def state(self) -> np.ndarray:
+        return self._buf["state"].copy()  # computed by the shards after every reset/step/restore
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        # the action log is shared, not copied: a step writes only past every snapshot's t,
+        # and reset/restore start a new log
+        b = self._buf
+        return {"seed": b["seeds"].copy(), "params": b["params"].copy(), "t": b["t"].copy(), "actions": self._log}
+
+    def restore(self, snapshot: dict[str, np.ndarray]) -> np.ndarray:
+        try:
+            seeds, params = np.asarray(snapshot["seed"]), np.asarray(snapshot["params"], np.float64)
+            t, actions = np.asarray(snapshot["t"]), np.asarray(snapshot["actions"])
+        except KeyError as e:
+            raise EnvError(f"{self.env_id} snapshot lacks {e}; pass what snapshot() returned") from None
+        if seeds.shape != (self.num_envs,):
+            raise EnvError(f"{self.env_id} snapshot is for {seeds.shape[0]} envs, this env has {self.num_envs}")
+        b = self._buf
+        b["seeds"][:], b["params"][:], b["has_params"][:], b["restore_t"][:] = seeds, params, True, t
+        b["log"][:] = actions
+        self._log = actions.copy()
+        self._run("restore")
+        return b["obs"].copy()
+
+    def render_frame(self, index: int = 0) -> np.ndarray:
+        """RGB frame (H,W,3) of copy ``index``; the factory must build envs with render_mode="rgb_array"."""
+        if index >= len(self._local.envs):
+            raise EnvError(f"{self.env_id}: copy {index} lives in a worker; render with n_workers=1")
+        frame = self._local.envs[index].render()
+        if frame is None:
+            raise EnvError(f"{self.env_id}: render() gave no frame; build the env with render_mode='rgb_array'")
+        return np.asarray(frame)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -39,11 +40,14 @@ class UpdateStats:
 
 def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, specs: list[Spec], params: np.ndarray,
                      seeds: np.ndarray, train: TrainConfig, shaping: ShapingConfig, progress: bool = True,
-                     log_path=None, label: str = "type-1 sub-policy") -> MAPPOTrainer:
-    """Alg. 1: train the (fresh) π_sub, V_sub in place from the counterexample starts."""
+                     log_path=None, label: str = "type-1 sub-policy",
+                     converged: Callable[[Policy], bool] | None = None) -> MAPPOTrainer:
+    """Alg. 1: train π_sub, V_sub in place from the counterexample starts; with ``converged``
+    (checked every ``train.checkpoint_every`` iterations) stop once it returns True."""
     trainer = MAPPOTrainer(env, policy, critic, train, ParamStarts(params, seeds, order="random"), specs,
                            type1_reward(shaping))
-    trainer.train(log_path, progress=progress, label=label)
+    trainer.train(log_path, progress=progress, label=label,
+                  on_checkpoint=None if converged is None else (lambda tr: converged(tr.policy)))
     return trainer
 
 

@@ -4,7 +4,6 @@ pictures of counterexamples before and after refinement."""
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from marlrefine.report.plots import save_figure  # noqa: E402
+from marlrefine.rl.mappo import read_log  # noqa: E402
 
 # Paper Table 1 and Fig. 5 (walker / CACC / ant).
 PAPER = {
@@ -25,13 +25,6 @@ PAPER = {
     "ant": {"specs": {"local": (115, 10, 0), "global": (70, 22, 10)},
             "distance": "5.093 ± 1.574", "corrected": {"A": 15, "B": 33, "C": 94.5}, "steps": "4M"},
 }
-
-
-def _read_log(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with open(path) as fh:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
 def plot_baselines(metrics: dict, path: Path) -> Path | None:
@@ -154,8 +147,8 @@ def write_report(run: str | Path) -> Path:
         if plot_baselines(metrics, fig / "baselines.png"):
             lines += ["", "![baselines](figures/baselines.png)"]
     old_log = Path(metrics["policy"]) / "train_log.csv"
-    curves = {"π_old (MAPPO)": _read_log(old_log), "π_sub (Type-1)": _read_log(run / "logs" / "sub.csv"),
-              "π_safe (Type-2)": _read_log(run / "logs" / "type2.csv")}
+    curves = {"π_old (MAPPO)": read_log(old_log), "π_sub (Type-1)": read_log(run / "logs" / "sub.csv"),
+              "π_safe (Type-2)": read_log(run / "logs" / "type2.csv")}
     if plot_training_curves(curves, fig / "training_curves.png", env):
         lines += ["", "## Training (paper Fig. 3)", "", "![training](figures/training_curves.png)"]
     lines += ["", "## Falsification before and after (paper Fig. 4)", ""]
@@ -166,6 +159,11 @@ def write_report(run: str | Path) -> Path:
                 lines.append(f"![{name} {label}]({p.as_posix()})")
     if env == "gridworld" and plot_grid_counterexamples(run, fig / "grid_counterexamples.png"):
         lines += ["", "## Counterexamples before and after", "", "![grid](figures/grid_counterexamples.png)"]
+    if metrics.get("replays"):
+        lines += ["", "## Replays: π_old (left) and π_safe (right) from the same counterexample (paper Fig. 3 e-h)", ""]
+        for r in metrics["replays"]:
+            p = ", ".join(f"{k} {v:.3g}" for k, v in r["params"].items())
+            lines += [f"**{r['spec']}** ({r['class']}; {p}; seed {r['seed']})", "", f"![{r['spec']}]({r['path']})", ""]
     lines += ["", "## Time (s)", "", "| phase | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in metrics["seconds"].items()]
     (run / "report.md").write_text("\n".join(lines) + "\n")

@@ -44,6 +44,23 @@ class TrainConfig:
         return asdict(self)
 
 
+def read_log(path: str | Path) -> list[dict]:
+    """A training log CSV (LOG_FIELDS) as rows of numbers; [] when the file does not exist."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        return [{k: int(float(v)) if k in ("iteration", "env_steps", "episodes") else float(v) for k, v in row.items()}
+                for row in csv.DictReader(fh)]
+
+
+def write_log(path: str | Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows({f: (round(v, 6) if isinstance(v, float) else v) for f, v in row.items()} for row in rows)
+
+
 def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) -> Samples:
     """Flatten the active (b, t, m) entries of a batch into PPO samples."""
     adv, ret = gae(ep, gamma, lam)
@@ -112,7 +129,9 @@ class MAPPOTrainer:
         return row
 
     def train(self, log_path: str | Path | None = None, progress: bool = True, label: str = "MAPPO",
-              on_checkpoint: Callable[["MAPPOTrainer"], None] | None = None) -> list[dict]:
+              on_checkpoint: Callable[["MAPPOTrainer"], bool | None] | None = None) -> list[dict]:
+        """Run ``cfg.iterations`` iterations; ``on_checkpoint`` is called every ``checkpoint_every``
+        and at the end, and training stops early when it returns True (e.g. converged)."""
         from marlrefine.progress import progress_bar
 
         writer, fh = None, None
@@ -130,7 +149,8 @@ class MAPPOTrainer:
                         fh.flush()
                     bar.advance(f"return {row['mean_return']:.2f}  success {row['success_rate']:.0%}")
                     if on_checkpoint is not None and (k % self.cfg.checkpoint_every == 0 or k == self.cfg.iterations):
-                        on_checkpoint(self)
+                        if on_checkpoint(self):
+                            break
         finally:
             if fh is not None:
                 fh.close()

@@ -1,0 +1,100 @@
+"""Multiwalker training throughput: marlrefine MAPPO against Stable-Baselines3 PPO + SuperSuit.
+
+Both sides train a shared 64-64 policy on the same env (PettingZoo SISL multiwalker_v9, 2 walkers,
+observation noise off) with the same batch: B parallel copies, n_steps per copy per update,
+10 epochs, minibatch 1024 agent samples. SB3 sees the env the way PettingZoo's own SB3 tutorial
+builds it: ``pettingzoo_env_to_vec_env_v1`` (one vector slot per agent, parameter sharing) and
+``concat_vec_envs_v1`` over B copies in this process (num_cpus=0). Throughput is counted in agent
+steps per second (one env step of 2 walkers = 2), collection and updates included; raw random-action
+stepping of one PettingZoo env is printed beside them.
+
+Usage: python benchmarks/multiwalker_training.py [--envs 16] [--steps 500] [--iterations 3]
+Needs the ``bench`` extra (pip install -e ".[bench]").
+"""
+
+import argparse
+import dataclasses
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from marlrefine.config import load_config
+from marlrefine.experiment import architecture_for, new_networks
+from marlrefine.rl.mappo import MAPPOTrainer
+from marlrefine.rl.rollout import NominalStarts
+
+
+def pettingzoo_env(horizon):
+    from pettingzoo.sisl import multiwalker_v9
+    return multiwalker_v9.parallel_env(n_walkers=2, position_noise=0.0, angle_noise=0.0, max_cycles=horizon,
+                                       remove_on_fall=False)
+
+
+def raw_agent_steps_per_second(horizon: int, seconds: float) -> float:
+    env = pettingzoo_env(horizon)
+    rng = np.random.default_rng(0)
+    steps, t0 = 0, time.perf_counter()
+    env.reset(seed=0)
+    while time.perf_counter() - t0 < seconds:
+        actions = {a: rng.uniform(-1, 1, 4).astype(np.float32) for a in env.agents}
+        env.step(actions)
+        steps += len(actions)
+        if not env.agents:
+            env.reset(seed=int(rng.integers(1 << 30)))
+    return steps / (time.perf_counter() - t0)
+
+
+def ours_agent_steps_per_second(B: int, horizon: int, iterations: int) -> float:
+    cfg = load_config("configs/multiwalker.toml")
+    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1)
+    env = cfg.make_env(B)
+    env_horizon = env.horizon
+    assert env_horizon == horizon, f"configs/multiwalker.toml has horizon {env_horizon}, the benchmark {horizon}"
+    policy, critic = new_networks(architecture_for(env, cfg), 0)
+    trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
+    t0 = time.perf_counter()
+    trainer.train(None, progress=False)
+    seconds = time.perf_counter() - t0
+    return trainer.env_steps * env.n_agents / seconds
+
+
+def sb3_agent_steps_per_second(B: int, horizon: int, iterations: int) -> float:
+    import supersuit as ss
+    from stable_baselines3 import PPO
+
+    vec = ss.pettingzoo_env_to_vec_env_v1(pettingzoo_env(horizon))
+    vec = ss.concat_vec_envs_v1(vec, B, num_cpus=0, base_class="stable_baselines3")
+    n_steps = horizon  # per vector slot: B x 2 x horizon agent samples per update, as ours collects
+    model = PPO("MlpPolicy", vec, n_steps=n_steps, batch_size=1024, n_epochs=10, learning_rate=6e-4,
+                clip_range=0.3, gamma=0.99, gae_lambda=0.95, ent_coef=0.0, seed=0, verbose=0,
+                policy_kwargs={"net_arch": [64, 64], "activation_fn": torch.nn.ReLU}, device="cpu")
+    total = iterations * n_steps * vec.num_envs
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=total)
+    seconds = time.perf_counter() - t0
+    vec.close()
+    return model.num_timesteps / seconds
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=500, help="episode horizon = SB3 n_steps")
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=5.0)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore")
+    raw = raw_agent_steps_per_second(args.steps, args.seconds)
+    ours = ours_agent_steps_per_second(args.envs, args.steps, args.iterations)
+    sb3 = sb3_agent_steps_per_second(args.envs, args.steps, args.iterations)
+    print(f"multiwalker, B = {args.envs}, {args.iterations} updates, agent steps/s (one process, 1 torch thread)")
+    print("| raw PettingZoo (random actions) | marlrefine MAPPO | SB3 PPO + SuperSuit | ours / SB3 | ours / raw |")
+    print("|---|---|---|---|---|")
+    print(f"| {raw:,.0f} | {ours:,.0f} | {sb3:,.0f} | {ours / sb3:.2f} | {ours / raw:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""Multiwalker on the generic PettingZoo adapter: tilt edits, exact replay, the API test, the README example."""
+
+import math
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test
+
+from marlrefine.config import load_config
+from marlrefine.envs import EnvError, make_env
+from marlrefine.envs.multiwalker import HULL_LENGTH, _base, as_parallel_env
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def random_actions(n, B, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.uniform(-1, 1, (B, 2, 4)).astype(np.float32) for _ in range(n)]
+
+
+def test_tilt_rotates_the_whole_walker_and_refreshes_the_observation():
+    env = make_env("multiwalker", 2, angle_bound=0.3)
+    flat = env.reset(seed=[5, 5], params=np.zeros((2, 6)))
+    tilted = env.reset(seed=[5, 5], params=np.array([[0.25, 0.5, -0.2, -0.1, 0, 0]] * 2))
+    sig = env.signals()
+    np.testing.assert_allclose(sig["hull_angle"][0], [0.25, -0.1], atol=1e-12)
+    # the observation starts with the hull angle and the hull velocity (PettingZoo's scaling)
+    assert tilted[0, 0, 0] == pytest.approx(0.25) and tilted[0, 1, 0] == pytest.approx(-0.1)
+    assert tilted[0, 0, 2] == pytest.approx(0.3 * 0.5 * (600 / 30) / 50, rel=1e-5)
+    # legs turned with the hull: joint angles (obs 4, 6, 9, 11) are unchanged
+    np.testing.assert_allclose(tilted[0, :, [4, 6, 9, 11]], flat[0, :, [4, 6, 9, 11]], atol=1e-5)
+    walker = _base(env.envs[0]).walkers[0]
+    for leg in walker.legs:
+        assert leg.linearVelocity[0] == pytest.approx(0.5) and leg.linearVelocity[1] == pytest.approx(-0.2)
+    # hulls start 10 terrain steps apart: gap = 140/30 - 64/30
+    assert sig["gap"][0, 0, 1] == pytest.approx(140 / 30 - HULL_LENGTH, abs=1e-6)
+    assert sig["fallen"][0] == 0.0 and sig["package_height"][0] == 0.0
+
+
+def test_replay_from_a_snapshot_is_exact_and_episodes_are_deterministic():
+    p = np.array([[0.2, 0.5, 0, -0.2, 0, 0.5], [0.0] * 6, [-0.3, -1, -1, 0.3, 1, 1]])
+    acts = random_actions(120, 3)
+    runs = []
+    for _ in range(2):
+        env = make_env("multiwalker", 3, angle_bound=0.3)
+        env.reset(seed=[1, 2, 3], params=p)
+        out = []
+        for t, a in enumerate(acts):
+            out.append(env.step(a)[:3])
+            if t == 40:
+                snap = {k: np.array(v, copy=True) for k, v in env.snapshot().items()}
+        runs.append(out)
+    for (o1, r1, d1), (o2, r2, d2) in zip(*runs):
+        assert np.array_equal(o1, o2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
+    other = make_env("multiwalker", 3, angle_bound=0.3)
+    other.reset(seed=[7, 7, 7])
+    obs = other.restore(snap)
+    assert np.array_equal(obs, runs[0][40][0])
+    for t in range(41, 120):
+        o, r, d, _ = other.step(acts[t])
+        assert np.array_equal(o, runs[0][t][0]) and np.array_equal(r, runs[0][t][1])
+
+
+def test_parallel_env_passes_pettingzoo_api_test():
+    parallel_api_test(as_parallel_env(horizon=40), num_cycles=60)
+
+
+def test_fall_ends_the_episode_and_the_signals_freeze():
+    env = make_env("multiwalker", 1, angle_bound=0.3, horizon=300)
+    env.reset(seed=0, params=np.array([[0.3, -1, -1, -0.3, 1, -1]]))
+    for a in random_actions(300, 1, seed=3):
+        _, r, done, info = env.step(a)
+        if done[0]:
+            break
+    assert done[0] and not info["success"][0] and env.signals()["fallen"][0] == 1.0
+    frozen = env.signals()
+    env.step(np.zeros((1, 2, 4), np.float32))
+    assert all(np.array_equal(frozen[k], v) for k, v in env.signals().items())
+    assert not env.active().any()
+
+
+def test_config_specs_parse_and_bad_params_fail_in_one_line():
+    cfg = load_config(ROOT / "configs/multiwalker.toml")
+    assert {s.name for s in cfg.build_specs()} == {"fall", "collision", "package"}
+    env = make_env("multiwalker", 1, angle_bound=0.3)
+    with pytest.raises(EnvError, match="hull_angle0"):
+        env.reset(params=np.array([[1.0, 0, 0, 0, 0, 0]]))
+    with pytest.raises(EnvError, match="angle_bound"):
+        make_env("multiwalker", 1, angle_bound=-1.0)
+    assert math.isclose(env.param_space.high[0], 0.3)
+
+
+def test_readme_custom_env_example_runs_and_is_the_one_shown():
+    example = (ROOT / "examples/custom_env.py").read_text()
+    readme = (ROOT / "README.md").read_text()
+    body = example.split('"""', 2)[2].strip()
+    assert body in readme, "README's custom-env example is out of date with examples/custom_env.py"
+    out = subprocess.run([sys.executable, str(ROOT / "examples/custom_env.py")], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "obs (4, 2, 2) done [True, True, True, True]" in out.stdout
+
+
+def test_sharded_copies_give_identical_results_for_any_n_workers():
+    p = np.array([[0.2, 0.5, 0, -0.2, 0, 0.5], [0.0] * 6, [-0.3, -1, -1, 0.3, 1, 1]])
+    acts = random_actions(80, 3, seed=1)
+    runs = []
+    for n_workers in (1, 2, 3):
+        env = make_env("multiwalker", 3, angle_bound=0.3, n_workers=n_workers)
+        out = [env.reset(seed=[1, 2, 3], params=p), env.state()]
+        for t, a in enumerate(acts):
+            o, r, d, info = env.step(a)
+            out += [o, r, d, info["active"], *env.signals().values()]
+            if t == 30:
+                snap = {k: np.array(v, copy=True) for k, v in env.snapshot().items()}
+        out.append(env.state())
+        out.append(env.restore(snap))
+        out += list(env.signals().values())
+        env.close()
+        runs.append(out)
+    for other in runs[1:]:
+        assert len(other) == len(runs[0]) and all(np.array_equal(x, y) for x, y in zip(runs[0], other))

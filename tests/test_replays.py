@@ -1,0 +1,39 @@
+"""GIF replays: the rendered episode is the evaluated one, frames join side by side, the GIF is written."""
+
+import numpy as np
+
+from marlrefine.envs import make_env
+from marlrefine.experiment import architecture_for, new_networks
+from marlrefine.config import load_config
+from marlrefine.report.replays import episode_frames, pick_counterexample, side_by_side, write_gif
+
+
+def test_episode_frames_side_by_side_and_gif(tmp_path):
+    cfg = load_config("configs/cacc.toml")
+    env = make_env("cacc", 1, horizon=12, render_mode="rgb_array")
+    policy, _ = new_networks(architecture_for(env, cfg), 0)
+    p = np.array([2.0, 1.0, 0.5, -0.5])
+    a = episode_frames(env, policy, p, 3, every=4)
+    assert len(a) == 1 + 3 and a[0].ndim == 3 and a[0].dtype == np.uint8
+    # the env is left at the end of the rendered episode: the same state a plain rollout reaches
+    ref = make_env("cacc", 1, horizon=12)
+    from marlrefine.rl.rollout import ParamStarts, collect_episodes
+    ep = collect_episodes(ref, policy, ParamStarts(p[None], np.array([3]), order="cycle"), np.random.default_rng(0),
+                          None, deterministic=True)
+    assert np.array_equal(env.signals()["speed"], ref.signals()["speed"]) and ep.lengths[0] == 12
+    b = a[:2]
+    joined = side_by_side(a, b)
+    assert len(joined) == 4 and joined[0].shape == (a[0].shape[0], 2 * a[0].shape[1] + 8, 3)
+    assert np.array_equal(joined[3][:, -b[0].shape[1]:], b[-1])  # the shorter side holds its last frame
+    gif = write_gif(tmp_path / "r.gif", joined, max_width=400)
+    import imageio.v2 as imageio
+    frames = imageio.mimread(gif)
+    assert len(frames) == 4 and frames[0].shape[1] <= 400
+
+
+def test_pick_counterexample_prefers_a_corrected_one():
+    cex = [{"spec": "s", "class": "irrecoverable"}, {"spec": "s", "class": "uncorrected"},
+           {"spec": "s", "class": "type2"}, {"spec": "t", "class": "type1"}]
+    assert pick_counterexample(cex, "s")["class"] == "type2"
+    assert pick_counterexample(cex[:2], "s")["class"] == "uncorrected"
+    assert pick_counterexample(cex, "u") is None
