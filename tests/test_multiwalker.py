@@ -123,3 +123,34 @@ def test_sharded_copies_give_identical_results_for_any_n_workers():
         runs.append(out)
     for other in runs[1:]:
         assert len(other) == len(runs[0]) and all(np.array_equal(x, y) for x, y in zip(runs[0], other))
+
+
+def test_replaying_a_stored_counterexample_twice_gives_identical_trajectories():
+    import json
+
+    import torch
+
+    from marlrefine.experiment import architecture_for, new_networks
+    from marlrefine.rl.rollout import ParamStarts, collect_episodes
+
+    cfg = load_config(ROOT / "configs/multiwalker.toml")
+    stored = json.loads(json.dumps({"params": {"hull_angle0": 0.29, "vx0": -0.7, "vy0": 0.4, "hull_angle1": -0.1,
+                                               "vx1": 0.9, "vy1": -0.3}, "seed": 123}))
+    names = make_env("multiwalker", 1).param_space.names
+    params = np.array([[stored["params"][n] for n in names]])
+    runs = []
+    for n_workers in (1, 2):
+        env = make_env("multiwalker", 2, horizon=150, angle_bound=0.3, n_workers=n_workers)
+        torch.manual_seed(0)
+        policy, _ = new_networks(architecture_for(env, cfg), 0)
+        for _ in range(2):
+            ep = collect_episodes(env, policy, ParamStarts(np.repeat(params, 2, 0), np.array([stored["seed"]] * 2),
+                                                           order="cycle"),
+                                  np.random.default_rng(0), None, deterministic=True, specs=cfg.build_specs())
+            runs.append(ep)
+        env.close()
+    first = runs[0]
+    for ep in runs[1:]:
+        assert np.array_equal(ep.obs, first.obs) and np.array_equal(ep.env_rewards, first.env_rewards)
+        assert all(np.array_equal(ep.signals[k], first.signals[k]) for k in first.signals)
+        assert np.array_equal(ep.lengths, first.lengths)

@@ -176,3 +176,44 @@ def test_param_starts_and_deterministic_rollout_repeat():
     assert np.array_equal(runs[0].params, [[1, 0, 2, 1], [4, 0, 5, 0]] * 2)
     assert np.array_equal(runs[0].actions, runs[1].actions) and np.array_equal(runs[0].values, runs[1].values)
     assert runs[0].robustness["flame"].shape == (4, runs[0].actions.shape[1] + 1, 2)
+
+
+def test_ppo_update_survives_outlier_ratios_and_skips_non_finite_minibatches():
+    arch = Architecture(obs_dim=3, n_agents=2, action=ActionSpec("box", 0, (-1.0, -1.0), (1.0, 1.0)), hidden=(8,),
+                        agent_id=False, critic="local", state_dim=6)
+    torch.manual_seed(0)
+    pol, crit = Policy(arch), Critic(arch)
+    n = 64
+    feats = torch.randn(n, 3)
+    actions = torch.full((n, 2), 1.0 - 1e-7)  # saturated: the recomputed log-prob is far from the behaviour one
+    base = dict(features=feats, critic_features=torch.randn(n, 3), actions=actions,
+                behaviour_log_prob=torch.full((n,), -50.0), advantages=torch.randn(n), returns=torch.randn(n),
+                old_values=torch.zeros(n))
+    for dual in (0.0, 3.0):
+        p2 = Policy(arch)
+        p2.load_state_dict(pol.state_dict())
+        out = ppo_update(p2, crit, make_optimizer(p2, crit, 1e-3), Samples(**base), PPOConfig(dual_clip=dual),
+                         torch.Generator().manual_seed(0))
+        assert all(torch.isfinite(v).all() for v in p2.state_dict().values()) and np.isfinite(out["policy_loss"])
+    bad = Samples(**{**base, "advantages": torch.full((n,), float("nan"))})
+    p3 = Policy(arch)
+    p3.load_state_dict(pol.state_dict())
+    out = ppo_update(p3, crit, make_optimizer(p3, crit, 1e-3), bad, PPOConfig(normalize_advantage=False),
+                     torch.Generator().manual_seed(0))
+    assert out["skipped_minibatches"] > 0
+    assert all(torch.equal(a, b) for a, b in zip(p3.state_dict().values(), pol.state_dict().values()))
+
+
+def test_param_starts_jitter_stays_near_the_rows_and_valid():
+    from marlrefine.envs import make_env
+
+    env = make_env("cacc", 200)
+    row = np.array([[4.9, 2.9, 0.95, -0.95]])
+    start = ParamStarts(row, np.zeros(1, np.int64), order="random", jitter=0.05)
+    _, params, _ = start(env, np.random.default_rng(0))
+    span = env.param_space.high - env.param_space.low
+    moved = ~(params == row).all(axis=1)
+    assert 0.3 < moved.mean() < 0.7  # about half of the copies move
+    assert (np.abs(params - row) <= 0.05 * span + 1e-12).all() and env.param_space.valid(params).all()
+    _, again, _ = start(env, np.random.default_rng(0))
+    assert np.array_equal(params, again)

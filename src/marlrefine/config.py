@@ -93,6 +93,10 @@ class RefineConfig:
     # Every k iterations replay the counterexamples under π_sub (deterministic) and stop once none
     # fails any more (0: always train sub_iterations)
     sub_check_every: int = 0
+    # Alg. 1-2 (and Policy B) starts: half of the episodes from a counterexample moved by up to this
+    # fraction of each parameter's range, so the fix covers its neighbourhood, where a retest
+    # searches (0: the counterexamples exactly, as the paper)
+    neighbourhood: float = 0.0
     # π_sub's initial weights: "fresh" (new networks) or "old" (a copy of π_old and V_old, so Alg. 1
     # fine-tunes the behaviour near the counterexamples; needed where a fresh policy cannot learn the
     # task in sub_iterations, e.g. a 570-step platoon)
@@ -239,6 +243,11 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
                      ("refine.update_ppo", cfg.refine.update_ppo), ("refine.type2_ppo", cfg.refine.type2_ppo)):
         if p.surrogate not in ("ratio", "log"):
             raise ConfigError(f"{where}.surrogate must be 'ratio' or 'log', got '{p.surrogate}'")
+        if p.dual_clip and p.dual_clip <= 1:
+            raise ConfigError(f"{where}.dual_clip must be 0 (off) or > 1 (e.g. 3), got {p.dual_clip}")
+    if not 0 <= cfg.refine.neighbourhood <= 1:
+        raise ConfigError(f"refine.neighbourhood is a fraction of each parameter's range in [0, 1], "
+                          f"got {cfg.refine.neighbourhood}")
     if cfg.refine.sub_check_every < 0:
         raise ConfigError(f"refine.sub_check_every must be >= 0 (0 = no early stop), got {cfg.refine.sub_check_every}")
     if cfg.refine.refine_horizon < 0:

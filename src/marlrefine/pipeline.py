@@ -134,11 +134,13 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
 
             trainer = timed("type1_sub", lambda: train_sub_policy(
                 train_env, sub, sub_critic, specs, p_rec, s_rec, sub_cfg, rc.shaping, run.progress,
-                run.path / "logs" / "sub.csv", converged=sub_converged if rc.sub_check_every else None))
+                run.path / "logs" / "sub.csv", converged=sub_converged if rc.sub_check_every else None,
+                jitter=rc.neighbourhood))
             sub_steps = trainer.env_steps
             updated, updated_critic, stats = timed("type1_update", lambda: update_policy(
                 train_env, old, old_critic, sub, sub_critic, specs, p_rec, s_rec, rc.shaping, rc.update_ppo,
-                rc.update_rounds, rc.update_rollouts, cfg.train.gamma, cfg.train.lam, rc.seed + 2, "sub"))
+                rc.update_rounds, rc.update_rollouts, cfg.train.gamma, cfg.train.lam, rc.seed + 2, "sub",
+                jitter=rc.neighbourhood))
             update_steps, positive = stats.env_steps, stats.positive
         else:
             updated, updated_critic, sub_steps, update_steps, positive = old, old_critic, 0, 0, 0
@@ -230,7 +232,8 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
         if len(p_rec):
             pol_b, crit_b, stats_b = update_policy(train_env, old, old_critic, sub, sub_critic, specs, p_rec, s_rec,
                                                    rc.shaping, rc.update_ppo, rc.update_rounds, rc.update_rollouts,
-                                                   cfg.train.gamma, cfg.train.lam, rc.seed + 2, "one")
+                                                   cfg.train.gamma, cfg.train.lam, rc.seed + 2, "one",
+                                                   jitter=rc.neighbourhood)
             steps_b = t1["steps_sub"] + stats_b.env_steps
         else:
             pol_b, crit_b, steps_b = old, old_critic, 0

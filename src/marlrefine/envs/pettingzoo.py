@@ -12,7 +12,7 @@ from typing import Any, Callable
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from marlrefine.envs.base import VecEnv
+from marlrefine.envs.base import EnvError, VecEnv
 
 
 class VecEnvParallel(ParallelEnv):

@@ -41,11 +41,12 @@ class UpdateStats:
 def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, specs: list[Spec], params: np.ndarray,
                      seeds: np.ndarray, train: TrainConfig, shaping: ShapingConfig, progress: bool = True,
                      log_path=None, label: str = "type-1 sub-policy",
-                     converged: Callable[[Policy], bool] | None = None) -> MAPPOTrainer:
-    """Alg. 1: train π_sub, V_sub in place from the counterexample starts; with ``converged``
-    (checked every ``train.checkpoint_every`` iterations) stop once it returns True."""
-    trainer = MAPPOTrainer(env, policy, critic, train, ParamStarts(params, seeds, order="random"), specs,
-                           type1_reward(shaping))
+                     converged: Callable[[Policy], bool] | None = None, jitter: float = 0.0) -> MAPPOTrainer:
+    """Alg. 1: train π_sub, V_sub in place from the counterexample starts (``jitter``: and their
+    neighbourhood, see ParamStarts); with ``converged`` (checked every ``train.checkpoint_every``
+    iterations) stop once it returns True."""
+    trainer = MAPPOTrainer(env, policy, critic, train, ParamStarts(params, seeds, order="random", jitter=jitter),
+                           specs, type1_reward(shaping))
     trainer.train(log_path, progress=progress, label=label,
                   on_checkpoint=None if converged is None else (lambda tr: converged(tr.policy)))
     return trainer
@@ -54,8 +55,9 @@ def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, specs: list[Sp
 def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic,
                   specs: list[Spec], params: np.ndarray, seeds: np.ndarray, shaping: ShapingConfig,
                   ppo: PPOConfig, rounds: int, rollouts: int, gamma: float, lam: float, seed: int,
-                  advantage: str = "sub") -> tuple[Policy, Critic, UpdateStats]:
-    """Alg. 2 on copies of π_old, V_old; ``advantage="sub"`` (ours) or ``"one"`` (Policy B)."""
+                  advantage: str = "sub", jitter: float = 0.0) -> tuple[Policy, Critic, UpdateStats]:
+    """Alg. 2 on copies of π_old, V_old; ``advantage="sub"`` (ours) or ``"one"`` (Policy B);
+    ``jitter`` as in Alg. 1."""
     if advantage not in ("sub", "one"):
         raise ValueError("advantage must be 'sub' (from V_sub, positive only) or 'one' (Policy B)")
     policy, critic = copy.deepcopy(old), copy.deepcopy(old_critic)
@@ -63,7 +65,7 @@ def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub
     optimizer = make_optimizer(policy, critic, ppo.lr)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
-    start = ParamStarts(params, seeds, order="random")
+    start = ParamStarts(params, seeds, order="random", jitter=jitter)
     steps = n_samples = n_positive = 0
     for _ in range(rounds):
         batches = [collect_episodes(env, sub, start, rng, gen, critic=sub_critic, specs=specs,

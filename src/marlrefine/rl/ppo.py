@@ -38,6 +38,9 @@ class PPOConfig:
     # it where it was already safe: the "minimal change" of Type-2, paper §4.2). 0 = no anchor.
     anchor_coef: float = 0.0
     value_norm: bool = True  # learn values on a running-normalised return scale (MAPPO's ValueNorm)
+    # Dual-clip PPO (Ye et al. 2020): with A < 0 the surrogate is at least dual_clip·A, so a huge
+    # ratio on a bad action cannot dominate the step (0 = off; 3 is the usual value)
+    dual_clip: float = 0.0
 
 
 @dataclass
@@ -77,7 +80,8 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
     eps = cfg.clip / n_agents if cfg.per_agent_clip else cfg.clip
     if update_critic and cfg.value_norm:
         critic.update_normalizer(samples.returns)
-    stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_frac": [], "anchor_loss": []}
+    stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_frac": [], "anchor_loss": [],
+             "skipped": []}
     use_anchor = anchor is not None and cfg.anchor_coef > 0 and len(anchor[0]) > 0
     mb = max(1, min(cfg.minibatch_size, N))
     for _ in range(cfg.epochs):
@@ -87,7 +91,9 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
             loss = torch.zeros(())
             if update_actor:
                 logp = policy.log_prob_features(samples.features[idx], samples.actions[idx])
-                log_ratio = logp - samples.behaviour_log_prob[idx]
+                # bounded: a saturated tanh action recomputed in float32 can give a log-prob far from
+                # the behaviour one when the std is small; exp() of that must not overflow
+                log_ratio = (logp - samples.behaviour_log_prob[idx]).clamp(-20.0, 20.0)
                 ratio = log_ratio.exp()
                 adv = samples.advantages[idx]
                 if cfg.normalize_advantage and len(idx) > 1:
@@ -97,6 +103,8 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
                     surrogate = torch.where(outside, torch.zeros_like(logp), adv * logp)
                 else:
                     surrogate = torch.min(ratio * adv, ratio.clamp(1 - eps, 1 + eps) * adv)
+                    if cfg.dual_clip:  # Ye et al. 2020: for A < 0 the objective is bounded below by c·A
+                        surrogate = torch.where(adv < 0, torch.max(surrogate, cfg.dual_clip * adv), surrogate)
                 entropy = policy.entropy_features(samples.features[idx]).mean()
                 policy_loss = -surrogate.mean()
                 loss = loss + policy_loss - cfg.ent_coef * entropy
@@ -123,11 +131,16 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
                 loss = loss + cfg.vf_coef * value_loss
                 stats["value_loss"].append(value_loss.item())
             optimizer.zero_grad()
+            if not torch.isfinite(loss):  # never let one bad minibatch write NaN into the weights
+                stats["skipped"].append(1.0)
+                continue
             loss.backward()
             # actor and critic clipped apart: a large value loss must not shrink the policy step
             nn.utils.clip_grad_norm_(list(policy.parameters()), cfg.max_grad_norm)
             nn.utils.clip_grad_norm_(list(critic.parameters()), cfg.max_grad_norm)
             optimizer.step()
+    skipped = len(stats.pop("skipped"))
     out = {k: float(np.mean(v)) if v else 0.0 for k, v in stats.items()}
+    out["skipped_minibatches"] = skipped
     out["samples"] = N
     return out

@@ -54,12 +54,15 @@ class ParamStarts:
     """Given parameter rows (and seeds), e.g. counterexamples; B rows drawn per call.
 
     ``order="cycle"`` walks the rows in order (evaluation, exhaustive checks);
-    ``"random"`` draws rows uniformly with the rollout rng (training).
+    ``"random"`` draws rows uniformly with the rollout rng (training). ``jitter > 0`` moves
+    half of the drawn rows by up to that fraction of each parameter's range (uniform, kept
+    valid): training on the neighbourhood of each counterexample, not just the point.
     """
 
     params: np.ndarray
     seeds: np.ndarray | None = None
     order: str = "random"
+    jitter: float = 0.0
     _next: int = field(default=0, repr=False)
 
     def __post_init__(self):
@@ -73,6 +76,12 @@ class ParamStarts:
     def __call__(self, env, rng):
         rows = pick_rows(self, len(self.params), env.num_envs, rng)
         params, seeds = self.params[rows], self.seeds[rows]
+        if self.jitter > 0:
+            space = env.param_space
+            noise = rng.uniform(-1.0, 1.0, params.shape) * self.jitter * (space.high - space.low)
+            moved = space.clip(params + noise)
+            keep = (rng.random(len(params)) < 0.5) & space.valid(moved)
+            params = np.where(keep[:, None], moved, params)
         return env.reset(seed=seeds.tolist(), params=params), params, seeds
 
 
