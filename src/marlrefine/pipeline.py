@@ -132,6 +132,10 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
             def sub_converged(policy) -> bool:
                 return not replay(eval_env, policy, specs, p_rec, s_rec).violated.any()
 
+            anchor1 = None
+            if rc.update_ppo.anchor_coef > 0:  # π_old's own safe nominal behaviour
+                anchor1 = safe_behaviour(cfg.make_env(min(256, rc.anchor_episodes)), old, specs, rc.anchor_episodes,
+                                         rc.seed + 7)
             trainer = timed("type1_sub", lambda: train_sub_policy(
                 train_env, sub, sub_critic, specs, p_rec, s_rec, sub_cfg, rc.shaping, run.progress,
                 run.path / "logs" / "sub.csv", converged=sub_converged if rc.sub_check_every else None,
@@ -140,7 +144,7 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
             updated, updated_critic, stats = timed("type1_update", lambda: update_policy(
                 train_env, old, old_critic, sub, sub_critic, specs, p_rec, s_rec, rc.shaping, rc.update_ppo,
                 rc.update_rounds, rc.update_rollouts, cfg.train.gamma, cfg.train.lam, rc.seed + 2, "sub",
-                jitter=rc.neighbourhood))
+                jitter=rc.neighbourhood, anchor=anchor1))
             update_steps, positive = stats.env_steps, stats.positive
         else:
             updated, updated_critic, sub_steps, update_steps, positive = old, old_critic, 0, 0, 0

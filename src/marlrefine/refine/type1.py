@@ -55,9 +55,11 @@ def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, specs: list[Sp
 def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic,
                   specs: list[Spec], params: np.ndarray, seeds: np.ndarray, shaping: ShapingConfig,
                   ppo: PPOConfig, rounds: int, rollouts: int, gamma: float, lam: float, seed: int,
-                  advantage: str = "sub", jitter: float = 0.0) -> tuple[Policy, Critic, UpdateStats]:
+                  advantage: str = "sub", jitter: float = 0.0,
+                  anchor: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[Policy, Critic, UpdateStats]:
     """Alg. 2 on copies of π_old, V_old; ``advantage="sub"`` (ours) or ``"one"`` (Policy B);
-    ``jitter`` as in Alg. 1."""
+    ``jitter`` as in Alg. 1; ``anchor`` (state features, actions) of π_old where it is safe, weighted
+    by ``ppo.anchor_coef``, keeps the update from moving π_old elsewhere (the minimal change)."""
     if advantage not in ("sub", "one"):
         raise ValueError("advantage must be 'sub' (from V_sub, positive only) or 'one' (Policy B)")
     policy, critic = copy.deepcopy(old), copy.deepcopy(old_critic)
@@ -80,7 +82,7 @@ def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub
         n_positive += len(samples)
         policy.train()
         critic.train()
-        ppo_update(policy, critic, optimizer, samples, ppo, gen, n_agents=env.n_agents)
+        ppo_update(policy, critic, optimizer, samples, ppo, gen, n_agents=env.n_agents, anchor=anchor)
         policy.eval()
         critic.eval()
     return policy, critic, UpdateStats(rounds, steps, n_samples, n_positive)
