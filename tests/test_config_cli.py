@@ -81,3 +81,10 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
 def test_console_script_runs():
     r = subprocess.run([sys.executable, "-m", "marlrefine.cli", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and "marlrefine" in r.stdout
+
+
+def test_bad_thread_count_is_a_one_line_error(monkeypatch, capsys):
+    monkeypatch.setenv("MARLREFINE_THREADS", "two")
+    assert main(["evaluate", "--policy", "policies/gridworld", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "MARLREFINE_THREADS must be a positive integer" in err

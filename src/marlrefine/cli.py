@@ -268,6 +268,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        # small MLPs: one torch thread is as fast and does not fight the env workers or a second
+        # job for the cores (two threads per process slowed a concurrent run several-fold here)
+        threads = os.environ.get("MARLREFINE_THREADS", "1")
+        if not threads.isdigit() or int(threads) < 1:
+            from marlrefine.config import ConfigError
+            raise ConfigError(f"MARLREFINE_THREADS must be a positive integer, got '{threads}'")
+        import torch
+        torch.set_num_threads(int(threads))
         return args.func(args)
     except _user_errors() as e:
         print(f"marlrefine: error: {e}", file=sys.stderr)
