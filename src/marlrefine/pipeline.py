@@ -93,6 +93,13 @@ def obtain_policy(run: Run):
     return policy, critic, target
 
 
+def _trainer_start(run: Run, old, old_critic, seed: int):
+    """Initial networks of π_sub and Policy A: fresh ones, or copies of π_old (``sub_init = "old"``)."""
+    if run.cfg.refine.sub_init == "old":
+        return copy.deepcopy(old), copy.deepcopy(old_critic)
+    return new_networks(run.arch, seed)
+
+
 def refine_counterexamples(run: Run, old, old_critic) -> dict:
     """Type-1, recheck, Type-2, recheck, classify and the baselines on ``run/counterexamples.json``."""
     cfg, rc = run.cfg, run.cfg.refine
@@ -120,10 +127,7 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
 
     # -- Type-1: π_sub (Alg. 1), then the ratio update of π_old (Alg. 2) ----- #
     if (t1 := run.done("type1")) is None:
-        if rc.sub_init == "old":
-            sub, sub_critic = copy.deepcopy(old), copy.deepcopy(old_critic)
-        else:
-            sub, sub_critic = new_networks(run.arch, rc.seed + 1)
+        sub, sub_critic = _trainer_start(run, old, old_critic, rc.seed + 1)
         if len(p_rec):
             sub_cfg = rc.train_config(rc.sub_iterations, cfg.train)
             if rc.sub_check_every:
@@ -218,9 +222,7 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
     if baselines is None and rc.baselines:
         res = {}
         a_iters = rc.baseline_a_iterations or cfg.train.iterations
-        # Policy A starts where π_sub does (fresh, or π_old with sub_init = "old")
-        pol_a, crit_a = ((copy.deepcopy(old), copy.deepcopy(old_critic)) if rc.sub_init == "old"
-                         else new_networks(run.arch, rc.seed + 3))
+        pol_a, crit_a = _trainer_start(run, old, old_critic, rc.seed + 3)  # Policy A starts where π_sub does
         t0 = time.perf_counter()
         steps_a = 0
         if len(p_rec):

@@ -97,7 +97,7 @@ class _Copies:
     def reset_one(self, b: int) -> None:
         env = self.envs[b]
         obs, _ = env.reset(seed=int(self.buf["seeds"][b]))
-        if self.set_params is not None and self.buf["has_params"][b]:
+        if self.set_params is not None:
             fresh = self.set_params(env, self.buf["params"][b].copy())
             obs = obs if fresh is None else fresh
         self._write_obs(b, obs)
@@ -143,9 +143,10 @@ class _Copies:
         self.state()
 
     def state(self) -> None:
+        if self.state_fn is None:  # the concatenated observations: read from "obs" directly
+            return
         for b, env in enumerate(self.envs):
-            self.buf["state"][b] = (self.buf["obs"][b].reshape(-1) if self.state_fn is None
-                                    else np.asarray(self.state_fn(env), np.float32).reshape(-1))
+            self.buf["state"][b] = np.asarray(self.state_fn(env), np.float32).reshape(-1)
 
     def close(self) -> None:
         for env in self.envs:
@@ -237,9 +238,9 @@ class ParallelEnvVec(VecEnv):
         alloc = _shared if self.n_workers > 1 else (lambda shape, dtype: np.zeros(shape, dtype))
         spec = {"obs": ((B, M, obs_dim), np.float32), "reward": ((B, M), np.float64), "active": ((B, M), bool),
                 "done": ((B,), bool), "success": ((B,), bool), "t": ((B,), np.int64), "seeds": ((B,), np.int64),
-                "params": ((B, P), np.float64), "has_params": ((B,), bool), "actions": ((B, M) + act_shape, act_dtype),
+                "params": ((B, P), np.float64), "actions": ((B, M) + act_shape, act_dtype),
                 "restore_t": ((B,), np.int64), "log": ((B, self.horizon, M) + act_shape, act_dtype),
-                "state": ((B, state_dim), np.float32)}
+                "state": ((B, state_dim if state is not None else 0), np.float32)}
         spec.update({"sig_" + k: ((B,) + pair[v], np.float64) for k, v in self.signal_shapes.items()})
         self._buf = {k: alloc(shape, dtype) for k, (shape, dtype) in spec.items()}
         self._buf["done"][:] = True
@@ -315,7 +316,7 @@ class ParallelEnvVec(VecEnv):
             seeds = np.broadcast_to(np.asarray(seed, np.int64), (self.num_envs,)).copy()
             if np.isscalar(seed):
                 seeds = seeds + np.arange(self.num_envs)
-        self._buf["seeds"][:], self._buf["params"][:], self._buf["has_params"][:] = seeds, p, True
+        self._buf["seeds"][:], self._buf["params"][:] = seeds, p
         self._log = np.zeros_like(self._log)  # a fresh log: earlier snapshots keep theirs
         self._run("reset")
         return self._buf["obs"].copy()
@@ -343,6 +344,8 @@ class ParallelEnvVec(VecEnv):
         return {k: self._buf["sig_" + k].copy() for k in self.signal_shapes}
 
     def state(self) -> np.ndarray:
+        if not self._buf["state"].shape[1]:  # default: every agent's observation, concatenated
+            return self._buf["obs"].reshape(self.num_envs, -1).copy()
         return self._buf["state"].copy()  # computed by the shards after every reset/step/restore
 
     def snapshot(self) -> dict[str, np.ndarray]:
@@ -360,7 +363,7 @@ class ParallelEnvVec(VecEnv):
         if seeds.shape != (self.num_envs,):
             raise EnvError(f"{self.env_id} snapshot is for {seeds.shape[0]} envs, this env has {self.num_envs}")
         b = self._buf
-        b["seeds"][:], b["params"][:], b["has_params"][:], b["restore_t"][:] = seeds, params, True, t
+        b["seeds"][:], b["params"][:], b["restore_t"][:] = seeds, params, t
         b["log"][:] = actions
         self._log = actions.copy()
         self._run("restore")
