@@ -6,7 +6,11 @@ observation noise off) with the same batch: B parallel copies, n_steps per copy 
 builds it: ``pettingzoo_env_to_vec_env_v1`` (one vector slot per agent, parameter sharing) and
 ``concat_vec_envs_v1`` over B copies in this process (num_cpus=0). Throughput is counted in agent
 steps per second (one env step of 2 walkers = 2), collection and updates included; raw random-action
-stepping of one PettingZoo env is printed beside them.
+stepping of one PettingZoo env is printed beside them, and our rate with the copies sharded over
+2 processes (``n_workers=2``, the shipped config). Our trainer collects whole episodes in lock-step
+(the specs and the reward shaping need whole traces), so while a fresh policy falls after ~60 steps
+most copies idle until the slowest one ends; SB3 resets each slot as it ends. The last line trains
+on from the shipped policy, whose episodes all run the horizon, to show the rate without idling.
 
 Usage: python benchmarks/multiwalker_training.py [--envs 16] [--steps 500] [--iterations 3]
 Needs the ``bench`` extra (pip install -e ".[bench]").
@@ -21,7 +25,7 @@ import numpy as np
 import torch
 
 from marlrefine.config import load_config
-from marlrefine.experiment import architecture_for, new_networks
+from marlrefine.experiment import architecture_for, load_policy, new_networks
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.rollout import NominalStarts
 
@@ -46,30 +50,35 @@ def raw_agent_steps_per_second(horizon: int, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def ours_agent_steps_per_second(B: int, horizon: int, iterations: int) -> float:
+def ours_agent_steps_per_second(B: int, horizon: int, iterations: int, n_workers: int, init: str = "") -> float:
     cfg = load_config("configs/multiwalker.toml")
     train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1)
-    env = cfg.make_env(B)
+    env = cfg.make_env(B, n_workers=n_workers)
     env_horizon = env.horizon
     assert env_horizon == horizon, f"configs/multiwalker.toml has horizon {env_horizon}, the benchmark {horizon}"
     policy, critic = new_networks(architecture_for(env, cfg), 0)
+    if init:  # a policy that walks: every copy lives the whole horizon, none idles
+        policy, critic, _, _ = load_policy(init)
     trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
     t0 = time.perf_counter()
     trainer.train(None, progress=False)
     seconds = time.perf_counter() - t0
+    env.close()
     return trainer.env_steps * env.n_agents / seconds
 
 
 def sb3_agent_steps_per_second(B: int, horizon: int, iterations: int) -> float:
     import supersuit as ss
     from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import set_random_seed
 
     vec = ss.pettingzoo_env_to_vec_env_v1(pettingzoo_env(horizon))
     vec = ss.concat_vec_envs_v1(vec, B, num_cpus=0, base_class="stable_baselines3")
     n_steps = horizon  # per vector slot: B x 2 x horizon agent samples per update, as ours collects
     model = PPO("MlpPolicy", vec, n_steps=n_steps, batch_size=1024, n_epochs=10, learning_rate=6e-4,
-                clip_range=0.3, gamma=0.99, gae_lambda=0.95, ent_coef=0.0, seed=0, verbose=0,
+                clip_range=0.3, gamma=0.99, gae_lambda=0.95, ent_coef=0.0, seed=None, verbose=0,
                 policy_kwargs={"net_arch": [64, 64], "activation_fn": torch.nn.ReLU}, device="cpu")
+    set_random_seed(0)  # SuperSuit's ConcatVecEnv has no seed(), which PPO(seed=...) would call
     total = iterations * n_steps * vec.num_envs
     t0 = time.perf_counter()
     model.learn(total_timesteps=total)
@@ -84,16 +93,23 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=500, help="episode horizon = SB3 n_steps")
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--init", default="policies/multiwalker", help="a trained policy for the steady-state column")
     args = ap.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore")
     raw = raw_agent_steps_per_second(args.steps, args.seconds)
-    ours = ours_agent_steps_per_second(args.envs, args.steps, args.iterations)
+    ours = ours_agent_steps_per_second(args.envs, args.steps, args.iterations, n_workers=1)
     sb3 = sb3_agent_steps_per_second(args.envs, args.steps, args.iterations)
-    print(f"multiwalker, B = {args.envs}, {args.iterations} updates, agent steps/s (one process, 1 torch thread)")
-    print("| raw PettingZoo (random actions) | marlrefine MAPPO | SB3 PPO + SuperSuit | ours / SB3 | ours / raw |")
-    print("|---|---|---|---|---|")
-    print(f"| {raw:,.0f} | {ours:,.0f} | {sb3:,.0f} | {ours / sb3:.2f} | {ours / raw:.2f} |")
+    ours2 = ours_agent_steps_per_second(args.envs, args.steps, args.iterations, n_workers=2)
+    steady = ours_agent_steps_per_second(args.envs, args.steps, args.iterations, n_workers=1, init=args.init)
+    print(f"multiwalker, B = {args.envs}, {args.iterations} updates, agent steps/s (1 torch thread)")
+    print("| raw PettingZoo (random actions) | marlrefine MAPPO, 1 process | SB3 PPO + SuperSuit, 1 process "
+          "| ours / SB3 | ours / raw | marlrefine, n_workers=2 | 2 workers / SB3 |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| {raw:,.0f} | {ours:,.0f} | {sb3:,.0f} | {ours / sb3:.2f} | {ours / raw:.2f} | {ours2:,.0f} "
+          f"| {ours2 / sb3:.2f} |")
+    print(f"marlrefine MAPPO continuing {args.init} (no early falls, so no copy idles), 1 process: "
+          f"{steady:,.0f} agent steps/s = {steady / sb3:.2f} x SB3 from scratch")
 
 
 if __name__ == "__main__":

@@ -103,6 +103,7 @@ def test_continued_training_starts_from_the_checkpoint_and_keeps_one_log(tmp_pat
     cfg = small_cfg()
     train_policy(cfg, tmp_path / "a", progress=False)
     first = read_log(tmp_path / "a" / "train_log.csv")
+    assert len(first) == cfg.train.iterations  # a checkpoint (every 2) does not stop training
     more = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, iterations=2, seed=5))
     _, _, meta = train_policy(more, tmp_path / "b", progress=False, init=tmp_path / "a")
     rows = read_log(tmp_path / "b" / "train_log.csv")

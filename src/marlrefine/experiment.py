@@ -78,8 +78,10 @@ def train_policy(cfg: Config, out: str | Path, progress: bool = True, command: s
                 "python": platform.python_version()}
 
     log = out / ("train_log.csv" if init is None else "train_log_continued.csv")
-    history = trainer.train(log, progress=progress, label=f"train {cfg.env.id}",
-                            on_checkpoint=lambda tr: save_checkpoint(out, policy, critic, meta()))
+    def checkpoint(_trainer) -> None:  # returns None: a checkpoint never stops training
+        save_checkpoint(out, policy, critic, meta())
+
+    history = trainer.train(log, progress=progress, label=f"train {cfg.env.id}", on_checkpoint=checkpoint)
     if not history:  # iterations = 0: still leave a loadable checkpoint
         save_checkpoint(out, policy, critic, meta())
     if earlier:  # one log for the whole training: the earlier rows, then these with offsets

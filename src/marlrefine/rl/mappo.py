@@ -131,7 +131,8 @@ class MAPPOTrainer:
     def train(self, log_path: str | Path | None = None, progress: bool = True, label: str = "MAPPO",
               on_checkpoint: Callable[["MAPPOTrainer"], bool | None] | None = None) -> list[dict]:
         """Run ``cfg.iterations`` iterations; ``on_checkpoint`` is called every ``checkpoint_every``
-        and at the end, and training stops early when it returns True (e.g. converged)."""
+        and at the end, and training stops early when it returns ``True`` (e.g. converged; any other
+        value, a saved path say, does not stop it)."""
         from marlrefine.progress import progress_bar
 
         writer, fh = None, None
@@ -149,7 +150,8 @@ class MAPPOTrainer:
                         fh.flush()
                     bar.advance(f"return {row['mean_return']:.2f}  success {row['success_rate']:.0%}")
                     if on_checkpoint is not None and (k % self.cfg.checkpoint_every == 0 or k == self.cfg.iterations):
-                        if on_checkpoint(self):
+                        stop = on_checkpoint(self)
+                        if isinstance(stop, (bool, np.bool_)) and stop:
                             break
         finally:
             if fh is not None:
