@@ -22,7 +22,13 @@ def _multiwalker(num_envs: int, **options: Any) -> VecEnv:
     return Multiwalker(num_envs, **options)
 
 
-REGISTRY: dict[str, Callable[..., VecEnv]] = {"gridworld": _gridworld, "cacc": _cacc, "multiwalker": _multiwalker}
+def _ant(num_envs: int, **options: Any) -> VecEnv:
+    from marlrefine.envs.ant import Ant
+    return Ant(num_envs, **options)
+
+
+REGISTRY: dict[str, Callable[..., VecEnv]] = {"gridworld": _gridworld, "cacc": _cacc, "multiwalker": _multiwalker,
+                                              "ant": _ant}
 
 
 def make_env(env_id: str, num_envs: int = 1, **options: Any) -> VecEnv:

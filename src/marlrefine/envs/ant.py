@@ -1,0 +1,301 @@
+"""Multi-agent Ant in a walled corridor (paper §5, Table 1 third row; Safe Multi-Agent MuJoCo).
+
+Gymnasium-Robotics MaMuJoCo ``Ant 2x4`` on the ``mujoco`` bindings, through
+:class:`~marlrefine.envs.pettingzoo.ParallelEnvVec`. ``agent_0`` drives the two legs on the +y
+(left) side, ``agent_1`` the two on the −y (right) side; the reward is Gymnasium's Ant-v5 team
+reward (forward velocity + 1 while healthy − control and contact costs).
+
+**Corridor.** Two static box geoms are added to Gymnasium's own ``ant.xml`` (read from the
+installed package, never copied) with inner faces at y = ±``half_width`` (5 m, the original
+corridor), ``contype = conaffinity = 1`` (the ant's geoms have conaffinity 0, so only
+ant–wall and ant–floor contacts exist). They are geoms of the world body, not bodies with
+joints: MaMuJoCo indexes the Ant's joints and bodies by position, and the original loose
+free-body walls of Safe-MaMuJoCo would shift those indices. With the walls untouched the
+observations are bit-identical to stock Ant (a test).
+
+**Uncertain parameters** (4): the torso's ``x, y`` (m) and ``vx, vy`` (m/s), each in (−1, 1)
+(``position_bound``, ``speed_bound``), written into ``qpos[0:2]`` / ``qvel[0:2]`` after
+reset (the rest keeps Gymnasium's reset noise of that seed) before the first observation.
+
+**Observations.** MaMuJoCo's per-agent observation (it holds no torso x, y) plus three numbers
+so that an agent can see the walls: its own wall's margin, the other wall's margin (both m) and
+the lateral velocity towards its own wall (m/s).
+
+**Episode end.** Gymnasium's unhealthy test (torso z outside [0.2, 1.0]) and, as in
+Safe-MaMuJoCo, the ant toppling (``up_z < −0.7``); otherwise the horizon.
+
+**Signals.**
+
+* ``wall_margin[i]``: distance from the torso centre to agent i's own wall (W − y for agent_0,
+  y + W for agent_1), m. Safe-MaMuJoCo's cost: unsafe within 1.8 m.
+* ``contact_left``, ``contact_right``: the floor's normal force (N) summed over each side's leg
+  geoms, the largest over the ``frame_skip`` physics substeps of the step (the substeps are
+  stepped one by one, which is bit-identical to ``mj_step(nstep=frame_skip)``, a test).
+* ``load_left``, ``load_right``: the largest ``contact_*`` over the last ``load_window`` steps
+  (this one included): "this side touched down recently", the windowed signal the balance spec
+  needs without a bounded ``eventually`` in the spec language. The ant starts 0.75 m up and lands
+  after a few steps, so the steps before the first window count as loaded (``START_LOAD``).
+* ``up_z``: z of the torso's up axis (1 upright, −1 upside down); ``torso_z``: torso height, m.
+* ``x``: torso x (forward progress), m.
+
+``info["success"]``: healthy to the horizon and at least ``success_distance`` m forward.
+``snapshot``/``restore`` are exact: the adapter replays seed, parameters and actions.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import types
+import warnings
+from typing import Any
+
+import numpy as np
+from pettingzoo import ParallelEnv
+
+from marlrefine.envs.base import EnvError, ParamSpace
+from marlrefine.envs.pettingzoo import ParallelEnvVec
+
+HORIZON = 1000
+HALF_WIDTH = 5.0
+WALL_THICKNESS = 0.5
+WALL_HEIGHT = 1.0
+WALL_X = (-20.0, 180.0)  # the corridor's extent along x
+TOPPLE_UP_Z = -0.7
+PARAM_NAMES = ("x", "y", "vx", "vy")
+EXTRA_OBS = 3
+START_LOAD = 1000.0  # N, what load_left/right read before the first load_window steps have passed
+
+
+def corridor_xml(half_width: float = HALF_WIDTH) -> str:
+    """Gymnasium's ant.xml with two static walls whose inner faces are at y = ±half_width."""
+    import gymnasium
+
+    src = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets", "ant.xml")
+    with open(src) as fh:
+        xml = fh.read()
+    cx, hx = (WALL_X[0] + WALL_X[1]) / 2, (WALL_X[1] - WALL_X[0]) / 2
+    t, h = WALL_THICKNESS / 2, WALL_HEIGHT / 2
+    walls = "".join(
+        f'<geom name="wall_{side}" type="box" pos="{cx} {sign * (half_width + t)} {h}" size="{hx} {t} {h}" '
+        f'contype="1" conaffinity="1" condim="3" rgba="0.55 0.55 0.6 0.6"/>'
+        for side, sign in (("left", 1), ("right", -1)))
+    if xml.count("</worldbody>") != 1:
+        raise EnvError(f"ant: unexpected ant.xml at {src} (no single </worldbody>)")
+    return xml.replace("</worldbody>", walls + "</worldbody>")
+
+
+def _write_xml(half_width: float) -> str:
+    """The corridor XML in a file of its own (MuJoCo loads models from paths)."""
+    fd, path = tempfile.mkstemp(prefix="marlrefine_ant_", suffix=".xml")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(corridor_xml(half_width))
+    return path
+
+
+def side_geoms(model, data) -> tuple[np.ndarray, np.ndarray]:
+    """Geom ids of the leg geoms on the +y (left) and −y (right) side, by their body's position
+    relative to the torso in the model's initial pose."""
+    import mujoco
+
+    torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+    left, right = [], []
+    for g in range(model.ngeom):
+        body = int(model.geom_bodyid[g])
+        if body == 0 or body == torso:
+            continue
+        rel = data.xpos[body, 1] - data.xpos[torso, 1]
+        mid = data.geom_xpos[g, 1] - data.xpos[torso, 1]
+        (left if (rel if abs(rel) > 1e-9 else mid) > 0 else right).append(g)
+    return np.array(left, dtype=np.int64), np.array(right, dtype=np.int64)
+
+
+def _floor_load(model, data, floor: int, left: np.ndarray, right: np.ndarray, force: np.ndarray) -> tuple[float, float]:
+    """Normal force (N) of the floor on each side's leg geoms, summed over the active contacts."""
+    import mujoco
+
+    n = data.ncon
+    if n == 0:
+        return 0.0, 0.0
+    g1, g2 = data.contact.geom1[:n], data.contact.geom2[:n]
+    other = np.where(g1 == floor, g2, np.where(g2 == floor, g1, -1))
+    on_left, on_right = np.isin(other, left), np.isin(other, right)
+    total_l = total_r = 0.0
+    for c in np.flatnonzero(on_left | on_right):
+        mujoco.mj_contactForce(model, data, int(c), force)
+        if on_left[c]:
+            total_l += force[0]
+        else:
+            total_r += force[0]
+    return float(total_l), float(total_r)
+
+
+def _mamujoco():
+    """MaMuJoCo, imported without the notice about Adroit envs that gymnasium_robotics prints."""
+    import contextlib
+    import io
+
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        from gymnasium_robotics import mamujoco_v1
+    return mamujoco_v1
+
+
+class WalledAnt(ParallelEnv):
+    """One MaMuJoCo Ant 2x4 in the corridor as a PettingZoo ParallelEnv (see the module docstring)."""
+
+    metadata = {"name": "marlrefine_walled_ant", "render_modes": ["rgb_array"], "is_parallelizable": True}
+
+    def __init__(self, horizon: int = HORIZON, half_width: float = HALF_WIDTH, load_window: int = 10,
+                 render_mode: str | None = None, xml_file: str | None = None, camera_distance: float = 12.0):
+        import gymnasium
+        import mujoco
+
+        mamujoco_v1 = _mamujoco()
+        self.half_width, self.load_window, self.render_mode = float(half_width), int(load_window), render_mode
+        own = xml_file is None
+        xml_file = _write_xml(half_width) if own else xml_file
+        try:
+            camera = {"distance": camera_distance, "elevation": -50.0, "azimuth": 0.0, "trackbodyid": 1}
+            self.env = mamujoco_v1.parallel_env("Ant", "2x4", xml_file=xml_file, max_episode_steps=horizon,
+                                                render_mode=render_mode, default_camera_config=camera,
+                                                width=480, height=360)
+        finally:
+            if own:
+                os.unlink(xml_file)
+        self.possible_agents = list(self.env.possible_agents)
+        self.agents: list[str] = []
+        self.sim = self.env.single_agent_env.unwrapped
+        m = self.sim.model
+        self.floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        self.torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
+        mujoco.mj_forward(m, self.sim.data)
+        self.left, self.right = side_geoms(m, self.sim.data)
+        self._force = np.zeros(6)
+        self.step_load = np.zeros(2)  # this step's largest substep load, left/right
+        self.recent = np.zeros((self.load_window, 2))
+        self._steps = 0
+        self.sim._step_mujoco_simulation = types.MethodType(self._substeps, self.sim)
+        self.observation_spaces = {}
+        for a in self.possible_agents:
+            box = self.env.observation_space(a)
+            lo = np.concatenate([box.low, np.full(EXTRA_OBS, -np.inf)]).astype(box.dtype)
+            hi = np.concatenate([box.high, np.full(EXTRA_OBS, np.inf)]).astype(box.dtype)
+            self.observation_spaces[a] = gymnasium.spaces.Box(lo, hi, dtype=box.dtype)
+
+    # -- physics -------------------------------------------------------------- #
+    def _substeps(self, sim, ctrl, n_frames) -> None:
+        """Gymnasium's step, one substep at a time, recording the largest floor load per side."""
+        import mujoco
+
+        sim.data.ctrl[:] = ctrl
+        best = np.zeros(2)
+        for _ in range(n_frames):
+            mujoco.mj_step(sim.model, sim.data)
+            best = np.maximum(best, _floor_load(sim.model, sim.data, self.floor, self.left, self.right, self._force))
+        mujoco.mj_rnePostConstraint(sim.model, sim.data)
+        self.step_load = best
+
+    def torso_xy(self) -> tuple[float, float]:
+        return float(self.sim.data.qpos[0]), float(self.sim.data.qpos[1])
+
+    def up_z(self) -> float:
+        return float(self.sim.data.xmat[self.torso, 8])
+
+    def set_start(self, x: float, y: float, vx: float, vy: float) -> dict:
+        """Place the torso at (x, y) with velocity (vx, vy); the fresh first observations."""
+        q, v = self.sim.data.qpos.copy(), self.sim.data.qvel.copy()
+        q[0], q[1], v[0], v[1] = x, y, vx, vy
+        self.sim.set_state(q, v)
+        self._reset_load()
+        return self._observe()
+
+    # -- observations ------------------------------------------------------------ #
+    def _reset_load(self) -> None:
+        import mujoco
+
+        mujoco.mj_forward(self.sim.model, self.sim.data)
+        self.step_load = np.array(_floor_load(self.sim.model, self.sim.data, self.floor, self.left, self.right,
+                                              self._force))
+        self.recent[:] = START_LOAD  # the ant is dropped from 0.75 m: a grace window to touch down
+        self.recent[0] = self.step_load
+
+    def _observe(self) -> dict:
+        base = self.env._get_obs()
+        y, vy, w = float(self.sim.data.qpos[1]), float(self.sim.data.qvel[1]), self.half_width
+        extra = {self.possible_agents[0]: (w - y, w + y, vy), self.possible_agents[1]: (w + y, w - y, -vy)}
+        return {a: np.concatenate([base[a], np.asarray(extra[a])]).astype(self.observation_spaces[a].dtype)
+                for a in self.possible_agents}
+
+    # -- ParallelEnv ------------------------------------------------------------ #
+    def observation_space(self, agent: str):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str):
+        return self.env.action_space(agent)
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        _, infos = self.env.reset(seed=seed, options=options)
+        self.agents = list(self.possible_agents)
+        self._steps = 0
+        self._reset_load()
+        return self._observe(), infos
+
+    def step(self, actions: dict):
+        _, rewards, terms, truncs, infos = self.env.step(actions)
+        self._steps += 1
+        self.recent[self._steps % self.load_window] = self.step_load
+        obs = self._observe()
+        if self.up_z() < TOPPLE_UP_Z:  # toppled: ends the episode as in Safe-MaMuJoCo
+            terms = {a: True for a in terms}
+        if any(terms.values()) or any(truncs.values()):
+            self.agents = []
+        return obs, rewards, terms, truncs, infos
+
+    def render(self):
+        return self.env.render()
+
+    def close(self) -> None:
+        self.env.close()
+
+    @property
+    def unwrapped(self):
+        return self
+
+
+class Ant(ParallelEnvVec):
+    env_id = "ant"
+
+    def __init__(self, num_envs: int = 1, horizon: int = HORIZON, half_width: float = HALF_WIDTH,
+                 position_bound: float = 1.0, speed_bound: float = 1.0, load_window: int = 10,
+                 success_distance: float = 5.0, render_mode: str | None = None, n_workers: int = 1):
+        if not position_bound > 0 or not speed_bound > 0 or not half_width > position_bound:
+            raise EnvError("ant: need position_bound > 0, speed_bound > 0 and half_width > position_bound")
+        if load_window < 1:
+            raise EnvError(f"ant: load_window must be >= 1 step, got {load_window}")
+        self.success_distance = float(success_distance)
+        xml = _write_xml(half_width)  # one file for all copies, removed once they are built
+        p, v = float(position_bound), float(speed_bound)
+        space = ParamSpace(PARAM_NAMES, [-p, -p, -v, -v], [p, p, v, v])
+        shapes = {"wall_margin": "agent", "contact_left": "global", "contact_right": "global",
+                  "load_left": "global", "load_right": "global", "up_z": "global", "torso_z": "global",
+                  "x": "global"}
+        try:
+            super().__init__(lambda: WalledAnt(horizon, half_width, load_window, render_mode, xml_file=xml),
+                             num_envs, space, horizon, signals=self._ant_signals, signal_shapes=shapes,
+                             set_params=lambda env, row: env.set_start(*(float(r) for r in row)),
+                             success=self._walked, env_id="ant", n_workers=n_workers)
+        finally:
+            os.unlink(xml)
+
+    @staticmethod
+    def _ant_signals(env: WalledAnt) -> dict[str, Any]:
+        x, y = env.torso_xy()
+        load = env.recent.max(axis=0)
+        return {"wall_margin": np.array([env.half_width - y, y + env.half_width]),
+                "contact_left": env.step_load[0], "contact_right": env.step_load[1],
+                "load_left": load[0], "load_right": load[1], "up_z": env.up_z(),
+                "torso_z": float(env.sim.data.qpos[2]), "x": x}
+
+    def _walked(self, env: WalledAnt, by_horizon: bool) -> bool:
+        return bool(by_horizon) and env.torso_xy()[0] >= self.success_distance
