@@ -24,6 +24,7 @@ from marlrefine.experiment import load_policy
 from marlrefine.falsify import BOFalsifier, make_falsifier
 from marlrefine.falsify.campaign import distinct_counterexamples, exhaustive_counterexamples, run_campaign
 from marlrefine.falsify.store import EvaluationStore
+from marlrefine.parallel import LocalEvaluator
 
 
 def main() -> None:
@@ -55,7 +56,7 @@ def main() -> None:
                     fa = make_falsifier(method, space, seed, **(f.bo_options() if method == "bo" else {}))
                     store = EvaluationStore(Path(tmp) / f"{spec.name}-{method}-{seed}.jsonl", {"seed": seed})
                     t0 = time.perf_counter()
-                    res = run_campaign(env, policy, spec, fa, store, args.budget, args.batch, seed)
+                    res = run_campaign(LocalEvaluator(env, policy, spec), fa, store, args.budget, args.batch, seed)
                     secs.append(time.perf_counter() - t0)
                     found = {tuple(int(v) for v in r["params"].values())
                              for r in distinct_counterexamples(res.records, space, f.exclusion_radius)}

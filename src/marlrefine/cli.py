@@ -3,8 +3,10 @@
     marlrefine train CONFIG [--out DIR] [--seed N] [--iterations N]
     marlrefine evaluate --policy DIR [--episodes N] [--seed N] [--exhaustive] [--stochastic] [--json FILE]
     marlrefine falsify --policy DIR [--config CONFIG] [--spec NAME|all] [--method bo|random|sobol]
-                       [--budget 200] [--batch 8] [--seed 0] --out RUN
-    marlrefine run CONFIG [--out RUN]
+                       [--budget 200] [--batch 8] [--seed 0] [--backend local|ray] --out RUN
+    marlrefine run CONFIG [--out RUN] [--backend local|ray]
+    marlrefine sweep CONFIG --seeds 10 [--methods bo,random,sobol] [--specs A,B] [--refine]
+                     [--backend local|ray] [--address auto|HOST:PORT] [--workers N] --out DIR
     marlrefine refine --run RUN [--policy DIR] [--config CONFIG]
     marlrefine report RUN
 
@@ -29,8 +31,21 @@ def _user_errors() -> tuple[type[Exception], ...]:
     from marlrefine.envs.base import EnvError
     from marlrefine.falsify.store import StoreError
     from marlrefine.rl.checkpoint import CheckpointError
+    from marlrefine.parallel import ParallelError
     from marlrefine.specs import SpecError
-    return ConfigError, EnvError, CheckpointError, SpecError, StoreError
+    return ConfigError, EnvError, CheckpointError, SpecError, StoreError, ParallelError
+
+
+def _with_parallel(cfg, args):
+    """cfg with the --backend / --workers / --address flags applied (validated)."""
+    from marlrefine.config import parse_config
+
+    over = {k: v for k, v in (("backend", getattr(args, "backend", None)), ("workers", getattr(args, "workers", None)),
+                              ("address", getattr(args, "address", None))) if v is not None}
+    if not over:
+        return cfg
+    cfg = dataclasses.replace(cfg, parallel=dataclasses.replace(cfg.parallel, **over))
+    return parse_config(cfg.to_dict(), cfg.source)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -130,7 +145,7 @@ def cmd_falsify(args: argparse.Namespace) -> int:
                                    ("seed", args.seed)) if v is not None}
     cfg = dataclasses.replace(cfg, falsify=dataclasses.replace(cfg.falsify, **overrides))
     from marlrefine.config import parse_config
-    cfg = parse_config(cfg.to_dict(), cfg.source)  # validate the overrides
+    cfg = _with_parallel(parse_config(cfg.to_dict(), cfg.source), args)  # validate the overrides
     names = None if args.spec in (None, "all") else [args.spec]
     results = falsify_policy(cfg, policy, args.out, names, progress=not args.quiet)
     space = cfg.make_env(1).param_space
@@ -171,7 +186,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
     from marlrefine.pipeline import run_pipeline
 
-    cfg = load_config(args.config)
+    cfg = _with_parallel(load_config(args.config), args)
     out = Path(args.out or f"runs/{Path(args.config).stem}")
     metrics = run_pipeline(cfg, out, progress=not args.quiet)
     _print_summary(metrics, out)
@@ -192,6 +207,34 @@ def cmd_refine(args: argparse.Namespace) -> int:
     metrics = run_pipeline(cfg, run, progress=not args.quiet, falsify=False)
     _print_summary(metrics, run)
     return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from marlrefine.config import load_config
+    from marlrefine.sweep import run_sweep
+
+    cfg = _with_parallel(load_config(args.config), args)
+    if args.budget is not None:
+        from marlrefine.config import parse_config
+        cfg = parse_config(dataclasses.replace(cfg, falsify=dataclasses.replace(cfg.falsify, budget=args.budget)).to_dict(),
+                           cfg.source)
+    policy = args.policy or cfg.run.policy
+    if not policy:
+        from marlrefine.config import ConfigError
+        raise ConfigError("no policy: pass --policy DIR or set [run] policy in the config")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    specs = [s.strip() for s in args.specs.split(",") if s.strip()] if args.specs else None
+    agg = run_sweep(cfg, policy, args.out, args.seeds, methods, specs, args.refine, progress=not args.quiet)
+    print((Path(args.out) / "sweep.md").read_text(), end="")
+    print(f"sweep: {args.out}/sweep.json  {args.out}/sweep.md  {args.out}/sweep.png"
+          + (f"  ({agg['tasks']['failed']} tasks failed; rerun to retry them)" if agg["tasks"]["failed"] else ""))
+    return 1 if agg["tasks"]["failed"] else 0
+
+
+def _parallel_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", choices=("local", "ray"), help="override parallel.backend (default local)")
+    parser.add_argument("--workers", type=int, help="Ray actors / concurrent tasks (default parallel.workers = 2)")
+    parser.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT (default: start one here)")
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -241,13 +284,28 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, help="override falsify.seed (default 0)")
     f.add_argument("--out", required=True, help="run directory; re-running the same command resumes it")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
+    _parallel_flags(f)
     f.set_defaults(func=cmd_falsify)
 
     r = sub.add_parser("run", help="the whole loop: train/load, falsify, refine (Type-1, Type-2), baselines, retest, report")
     r.add_argument("config", help="TOML config; [run] policy = DIR loads π_old instead of training it")
     r.add_argument("--out", help="run directory (default runs/<config>); re-running continues it")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
+    _parallel_flags(r)
     r.set_defaults(func=cmd_run)
+
+    sw = sub.add_parser("sweep", help="falsification campaigns (or whole runs) over seeds x methods x specs, aggregated")
+    sw.add_argument("config", help="TOML config ([run] policy = DIR, or pass --policy)")
+    sw.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (default 10)")
+    sw.add_argument("--methods", default="bo", help="comma-separated: bo,random,sobol (default bo)")
+    sw.add_argument("--specs", help="comma-separated spec names (default: all)")
+    sw.add_argument("--budget", type=int, help="override falsify.budget")
+    sw.add_argument("--refine", action="store_true", help="the whole `marlrefine run` per seed instead")
+    sw.add_argument("--policy", help="policy checkpoint (default [run] policy)")
+    sw.add_argument("--out", required=True, help="sweep directory; re-running skips the finished runs")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    _parallel_flags(sw)
+    sw.set_defaults(func=cmd_sweep)
 
     rf = sub.add_parser("refine", help="refine on an existing run's counterexamples (after `falsify --out RUN`)")
     rf.add_argument("--run", required=True, help="run directory with counterexamples.json")

@@ -139,6 +139,15 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class ParallelConfig:
+    """Where falsification batches and sweep runs execute (see :mod:`marlrefine.parallel`)."""
+
+    backend: str = "local"  # local (this process, vectorised) | ray
+    workers: int = 2  # Ray actors a falsification batch is split over / sweep runs at a time
+    address: str = ""  # "" starts a local Ray; "auto" or HOST:PORT joins a running cluster
+
+
+@dataclass(frozen=True)
 class Config:
     env: EnvConfig
     specs: tuple
@@ -147,6 +156,7 @@ class Config:
     falsify: FalsifyConfig = field(default_factory=FalsifyConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
     source: str = ""
 
     def spec(self, name: str) -> Spec:
@@ -170,6 +180,7 @@ class Config:
             "falsify": _plain(dataclasses.asdict(self.falsify)),
             "refine": _plain(dataclasses.asdict(self.refine)),
             "run": _plain(dataclasses.asdict(self.run)),
+            "parallel": _plain(dataclasses.asdict(self.parallel)),
         }
 
     def to_toml(self) -> str:
@@ -220,7 +231,7 @@ def _build(cls, data: Any, where: str, base: Any = None):
 
 def parse_config(data: dict, source: str = "<dict>") -> Config:
     """Validate a config mapping (as read from TOML) and return a :class:`Config`."""
-    known = {"env", "specs", "policy", "train", "falsify", "refine", "run"}
+    known = {"env", "specs", "policy", "train", "falsify", "refine", "run", "parallel"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{source}: unknown section [{unknown[0]}]; sections: {', '.join(sorted(known))}")
@@ -238,7 +249,8 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
                  _build(TrainConfig, data.get("train", {}), "train"),
                  _build(FalsifyConfig, data.get("falsify", {}), "falsify"),
                  _build(RefineConfig, data.get("refine", {}), "refine"),
-                 _build(RunConfig, data.get("run", {}), "run"), source)
+                 _build(RunConfig, data.get("run", {}), "run"),
+                 _build(ParallelConfig, data.get("parallel", {}), "parallel"), source)
     for where, p in (("train.ppo", cfg.train.ppo), ("refine.ppo", cfg.refine.ppo),
                      ("refine.update_ppo", cfg.refine.update_ppo), ("refine.type2_ppo", cfg.refine.type2_ppo)):
         if p.surrogate not in ("ratio", "log"):
@@ -260,6 +272,10 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
         raise ConfigError(f"policy.critic must be 'central' or 'local', got '{cfg.policy.critic}'")
     if cfg.train.num_envs < 1 or cfg.train.iterations < 0 or cfg.train.rollouts < 1:
         raise ConfigError("train.num_envs and train.rollouts must be >= 1, train.iterations >= 0")
+    if cfg.parallel.backend not in ("local", "ray"):
+        raise ConfigError(f"parallel.backend must be 'local' or 'ray', got '{cfg.parallel.backend}'")
+    if cfg.parallel.workers < 1:
+        raise ConfigError(f"parallel.workers must be >= 1, got {cfg.parallel.workers}")
     f = cfg.falsify
     if f.method not in ("bo", "random", "sobol"):
         raise ConfigError(f"falsify.method must be bo, random or sobol, got '{f.method}'")

@@ -135,12 +135,13 @@ def policy_fingerprint(policy: Policy) -> str:
 
 
 def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Sequence[str] | None = None,
-                   progress: bool = True) -> dict[str, "CampaignResult"]:
-    """One resumable campaign per spec (cfg.falsify), stores under ``run/falsify/``,
-    ``counterexamples.json`` and the Fig. 4 plots under ``run/figures/``."""
+                   progress: bool = True, plots: bool = True) -> dict[str, "CampaignResult"]:
+    """One resumable campaign per spec (cfg.falsify, on the backend of cfg.parallel), stores under
+    ``run/falsify/``, ``counterexamples.json`` and the Fig. 4 plots under ``run/figures/``."""
     from marlrefine.falsify import make_falsifier
     from marlrefine.falsify.campaign import run_campaign, write_counterexamples
     from marlrefine.falsify.store import EvaluationStore
+    from marlrefine.parallel import LocalEvaluator, RayEvaluator, ensure_ray, single_process_env
     from marlrefine.progress import progress_bar
     from marlrefine.report.plots import plot_falsification
 
@@ -149,9 +150,15 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
     (run / "config.toml").write_text(cfg.to_toml())
     f = cfg.falsify
     specs = cfg.build_specs() if not spec_names else [cfg.spec(n) for n in spec_names]
-    env = cfg.make_env(f.batch)
+    local = cfg.parallel.backend == "local"
+    env = cfg.make_env(f.batch) if local else single_process_env(cfg, 1)  # ray: the actors hold the envs
     param = f.plot_param or env.param_space.names[0]
     fingerprint = policy_fingerprint(policy)
+    if local:
+        evaluator = LocalEvaluator(env, policy, specs[0], f.deterministic)
+    else:
+        ensure_ray(cfg.parallel)
+        evaluator = RayEvaluator(cfg, policy, specs[0], f.batch, f.deterministic, cfg.parallel.workers)
     results = {}
     for spec in specs:
         identity = {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, "method": f.method,
@@ -168,10 +175,15 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
                             n=res.evaluations - done[0])
                 done[0] = res.evaluations
 
-            results[spec.name] = run_campaign(env, policy, spec, falsifier, store, f.budget, f.batch, f.seed,
-                                              f.deterministic, on_batch)
-        if results[spec.name].records:
+            try:
+                results[spec.name] = run_campaign(evaluator.with_spec(spec), falsifier, store, f.budget, f.batch,
+                                                  f.seed, on_batch)
+            except BaseException:
+                evaluator.close()
+                raise
+        if plots and results[spec.name].records:
             plot_falsification(results[spec.name].records, param, run / "figures" / f"falsify_{spec.name}.png",
                                f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")
+    evaluator.close()
     write_counterexamples(run, results, env.param_space, f.exclusion_radius)
     return results

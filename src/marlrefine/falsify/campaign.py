@@ -1,21 +1,31 @@
-"""A falsification campaign: ``budget`` evaluations in batches of ``q``, each
-batch one vectorised rollout of the policy; every evaluation stored; resumable."""
+"""A falsification campaign: ``budget`` evaluations in batches of ``q``, each batch evaluated by
+a batch evaluator (one vectorised rollout in this process, or split over Ray actors: see
+:mod:`marlrefine.parallel`); every evaluation stored; resumable."""
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
 from marlrefine.envs.base import ParamSpace, VecEnv
 from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.store import EvaluationStore
-from marlrefine.rl.evaluate import rollout_outcomes
+from marlrefine.rl.evaluate import SpecOutcome, rollout_outcomes
 from marlrefine.rl.networks import Policy
 from marlrefine.specs import Spec
+
+
+class BatchEvaluator(Protocol):
+    """Evaluates one spec on a batch of starts (``marlrefine.parallel`` has the backends)."""
+
+    spec: Spec
+    param_space: ParamSpace
+
+    def evaluate(self, params: np.ndarray, seeds: np.ndarray) -> SpecOutcome: ...
 
 
 def evaluation_seed(seed: int, index: int) -> int:
@@ -47,14 +57,12 @@ class CampaignResult:
         return min((r["robustness"] for r in self.records), default=float("nan"))
 
 
-def run_campaign(env: VecEnv, policy: Policy, spec: Spec, falsifier: Falsifier, store: EvaluationStore,
-                 budget: int, batch: int, seed: int, deterministic: bool = True,
-                 on_batch: Callable[[CampaignResult], None] | None = None) -> CampaignResult:
-    """Resume from ``store``, then evaluate until ``budget`` (or the space is exhausted).
-
-    ``env.num_envs`` should equal ``batch`` (one rollout per batch).
-    """
-    space: ParamSpace = env.param_space
+def run_campaign(evaluator: BatchEvaluator, falsifier: Falsifier, store: EvaluationStore, budget: int, batch: int,
+                 seed: int, on_batch: Callable[[CampaignResult], None] | None = None) -> CampaignResult:
+    """Resume from ``store``, then evaluate until ``budget`` (or the space is exhausted), ``batch``
+    starts at a time (the evaluator's rollout width)."""
+    space: ParamSpace = evaluator.param_space
+    spec = evaluator.spec
     result = CampaignResult(spec.name, falsifier.method, store.load())
     for group in _batches(result.records):
         falsifier.tell(np.array([[r["params"][n] for n in space.names] for r in group]),
@@ -68,7 +76,7 @@ def run_campaign(env: VecEnv, policy: Policy, spec: Spec, falsifier: Falsifier, 
             break  # the whole (integer) space has been evaluated
         start = len(result.records)
         seeds = np.array([evaluation_seed(seed, start + k) for k in range(len(params))])
-        out = rollout_outcomes(env, policy, [spec], params, seeds, deterministic).specs[spec.name]
+        out = evaluator.evaluate(params, seeds)
         b = result.records[-1]["batch"] + 1 if result.records else 0
         recs = []
         for k, row in enumerate(space.as_dict(params)):

@@ -1,0 +1,236 @@
+"""``marlrefine sweep``: many falsification campaigns (or whole refinement runs) over seeds,
+methods and specs, each a task with its own run directory, then one aggregate.
+
+Layout under ``--out``::
+
+    sweep.json, sweep.md, sweep.png          the aggregate (rewritten at the end)
+    falsify/<method>/<spec>/seed<k>/         one campaign: falsify/<spec>.jsonl, result.json
+    refine/seed<k>/                          one ``marlrefine run`` (with --refine): metrics.json, ...
+
+A task whose ``result.json`` exists is skipped, so a sweep that was interrupted and is run again
+only runs what did not finish. A task that was cut off mid-way resumes from its own
+store (complete batches) or its finished phases, so the files end up the same as those of an
+uninterrupted sweep. Tasks receive the config as a plain dict and paths; on a cluster the policy
+and ``--out`` must be on a filesystem that every node sees.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+from dataclasses import replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from marlrefine.config import Config, ConfigError, ParallelConfig, parse_config
+
+METHODS = ("bo", "random", "sobol")
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _task_config(config: dict, **falsify) -> Config:
+    cfg = parse_config(config, "<sweep task>")
+    return replace(cfg, falsify=replace(cfg.falsify, **falsify), parallel=ParallelConfig())
+
+
+def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, out: str) -> dict:
+    """One falsification campaign in this process; its summary (also ``out/result.json``)."""
+    import torch
+
+    from marlrefine.experiment import falsify_policy, load_policy
+    from marlrefine.falsify.campaign import distinct_counterexamples
+
+    torch.set_num_threads(1)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "worker.pid").write_text(str(os.getpid()))  # which process ran it last
+    cfg = _task_config(config, method=method, seed=int(seed))
+    pol = load_policy(policy)[0]
+    res = falsify_policy(cfg, pol, out_dir, [spec], progress=False, plots=False)[spec]
+    space = cfg.make_env(1, **({"n_workers": 1} if "n_workers" in cfg.env.options else {})).param_space
+    summary = {"kind": "falsify", "method": method, "spec": spec, "seed": int(seed), "evaluations": res.evaluations,
+               "violations": len(res.violations),
+               "distinct": len(distinct_counterexamples(res.records, space, cfg.falsify.exclusion_radius)),
+               "first_counterexample": res.first_counterexample, "lowest_robustness": res.lowest_robustness}
+    _write_json(out_dir / "result.json", summary)
+    return summary
+
+
+def refine_task(config: dict, policy: str, seed: int, out: str) -> dict:
+    """One whole ``marlrefine run`` (falsify -> Type-1 -> Type-2 -> baselines -> retest) for one seed."""
+    import torch
+
+    from marlrefine.pipeline import run_pipeline
+
+    torch.set_num_threads(1)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "worker.pid").write_text(str(os.getpid()))
+    cfg = _task_config(config, seed=int(seed))
+    cfg = replace(cfg, refine=replace(cfg.refine, seed=int(seed)), run=replace(cfg.run, policy=policy))
+    m = run_pipeline(cfg, out_dir, progress=False)
+    summary = {"kind": "refine", "seed": int(seed), "specs": m["specs"],
+               "distance": m["distance"]["mean"], "return_kept": m["return_kept"],
+               "corrected": {k: v["corrected_pct"] for k, v in m.get("baselines", {}).items()}}
+    _write_json(out_dir / "result.json", summary)
+    return summary
+
+
+def plan_tasks(cfg: Config, policy: str, seeds: int, methods: Sequence[str], specs: Sequence[str], refine: bool,
+               out: Path) -> tuple[list[tuple[str, dict]], dict[str, dict]]:
+    """The (key, kwargs) tasks still to run and the results of those already finished."""
+    config = cfg.to_dict()
+    todo, finished = [], {}
+    if refine:
+        planned = [(f"refine/seed{k}", refine_task, {"seed": k}) for k in range(seeds)]
+    else:
+        planned = [(f"falsify/{m}/{s}/seed{k}", campaign_task, {"method": m, "spec": s, "seed": k})
+                   for m in methods for s in specs for k in range(seeds)]
+    for key, fn, kw in planned:
+        result = out / key / "result.json"
+        if result.exists():
+            finished[key] = json.loads(result.read_text())
+        else:
+            todo.append((key, {"config": config, "policy": policy, "out": str(out / key), **kw}))
+    return todo, finished
+
+
+def _stats(values: Sequence[float]) -> dict:
+    v = [float(x) for x in values]
+    if not v:
+        return {"mean": None, "std": None, "median": None, "n": 0}
+    return {"mean": statistics.fmean(v), "std": statistics.pstdev(v) if len(v) > 1 else 0.0,
+            "median": statistics.median(v), "n": len(v)}
+
+
+def aggregate(results: dict[str, dict]) -> dict:
+    """Per method and spec (falsification) or per spec (refinement): mean ± std and median over seeds."""
+    out: dict = {"falsify": {}, "refine": {}}
+    groups: dict[tuple[str, str], list[dict]] = {}
+    runs = []
+    for r in results.values():
+        if r.get("kind") == "falsify":
+            groups.setdefault((r["method"], r["spec"]), []).append(r)
+        elif r.get("kind") == "refine":
+            runs.append(r)
+    for (method, spec), rows in sorted(groups.items()):
+        firsts = [r["first_counterexample"] for r in rows if r["first_counterexample"] is not None]
+        out["falsify"].setdefault(method, {})[spec] = {
+            "seeds": len(rows), "distinct": _stats([r["distinct"] for r in rows]),
+            "distinct_per_seed": [r["distinct"] for r in sorted(rows, key=lambda r: r["seed"])],
+            "falsification_rate": sum(r["violations"] > 0 for r in rows) / len(rows),
+            "evaluations_to_first": _stats(firsts),
+            "lowest_robustness": _stats([r["lowest_robustness"] for r in rows]),
+        }
+    if runs:
+        specs = sorted({s for r in runs for s in r["specs"]})
+        out["refine"] = {
+            "seeds": len(runs),
+            "specs": {s: {col: _stats([r["specs"][s][col] for r in runs if s in r["specs"]])
+                          for col in ("found", "after_type1", "after_type2", "irrecoverable", "retest_found")}
+                      for s in specs},
+            "distance": _stats([r["distance"] for r in runs]),
+            "return_kept": _stats([r["return_kept"] for r in runs]),
+            "corrected": {k: _stats([r["corrected"][k] for r in runs if k in r["corrected"]])
+                          for k in sorted({k for r in runs for k in r["corrected"]})},
+        }
+    return out
+
+
+def _pm(s: dict, digits: int = 1) -> str:
+    if not s or s["n"] == 0:
+        return "–"
+    return f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f} (median {s['median']:.{digits}f})"
+
+
+def markdown_table(agg: dict, failures: dict[str, str]) -> str:
+    lines = []
+    if agg["falsify"]:
+        lines += ["| method | spec | seeds | distinct counterexamples | falsification rate | evaluations to first |",
+                  "|---|---|---|---|---|---|"]
+        for method, by_spec in agg["falsify"].items():
+            for spec, a in by_spec.items():
+                lines.append(f"| {method} | {spec} | {a['seeds']} | {_pm(a['distinct'])} | "
+                             f"{a['falsification_rate']:.0%} | {_pm(a['evaluations_to_first'])} |")
+    if agg["refine"]:
+        r = agg["refine"]
+        lines += ["", f"Refinement over {r['seeds']} seeds (mean ± std):", "",
+                  "| spec | found | after T1 | after T2 | irrecoverable | retest |", "|---|---|---|---|---|---|"]
+        for spec, cols in r["specs"].items():
+            lines.append(f"| {spec} | " + " | ".join(_pm(cols[c]) for c in
+                                                   ("found", "after_type1", "after_type2", "irrecoverable",
+                                                    "retest_found")) + " |")
+        lines += ["", f"D_v {_pm(r['distance'], 2)}; return kept {_pm(r['return_kept'], 3)}; corrected % " +
+                  ", ".join(f"{k} {_pm(v)}" for k, v in r["corrected"].items())]
+    if failures:
+        lines += ["", "Failed tasks:", ""] + [f"- `{k}`: {v}" for k, v in sorted(failures.items())]
+    return "\n".join(lines) + "\n"
+
+
+def plot_sweep(agg: dict, path: Path) -> Path | None:
+    """Box plot of distinct counterexamples per seed: one panel per spec, one box per method."""
+    from marlrefine.report.plots import plt, save_figure
+
+    specs = sorted({s for by_spec in agg["falsify"].values() for s in by_spec})
+    if not specs:
+        return None
+    fig, axes = plt.subplots(1, len(specs), figsize=(3.2 * len(specs) + 0.5, 3.4), dpi=120, squeeze=False)
+    for ax, spec in zip(axes[0], specs):
+        methods = [m for m in agg["falsify"] if spec in agg["falsify"][m]]
+        ax.boxplot([agg["falsify"][m][spec]["distinct_per_seed"] for m in methods])
+        ax.set_xticks(range(1, len(methods) + 1), methods)
+        ax.set_title(spec)
+        ax.set_ylabel("distinct counterexamples per seed")
+    return save_figure(fig, path)
+
+
+def run_sweep(cfg: Config, policy: str, out: str | Path, seeds: int = 10, methods: Sequence[str] = ("bo",),
+              specs: Sequence[str] | None = None, refine: bool = False, parallel: ParallelConfig | None = None,
+              progress: bool = True) -> dict:
+    """Run what is left of the sweep on ``parallel`` (default: cfg.parallel), then aggregate."""
+    from marlrefine.parallel import TaskFailure, map_tasks
+    from marlrefine.progress import progress_bar
+
+    if seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise ConfigError(f"unknown method '{bad[0]}'; use some of {', '.join(METHODS)}")
+    spec_names = list(specs) if specs else [s.name for s in cfg.specs]
+    for s in spec_names:
+        cfg.spec(s)  # unknown names fail here, in one line
+    if not (Path(policy) / "meta.json").exists():
+        raise ConfigError(f"policy '{policy}' has no meta.json; train one (marlrefine train) or pass --policy DIR")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").write_text(cfg.to_toml())
+    todo, results = plan_tasks(cfg, str(policy), seeds, methods, spec_names, refine, out)
+    fn = refine_task if refine else campaign_task
+    failures: dict[str, str] = {}
+    with progress_bar(f"sweep ({(parallel or cfg.parallel).backend})", total=len(todo) + len(results),
+                      enabled=progress) as bar:
+        bar.advance(f"{len(results)} already done", n=len(results))
+
+        def on_done(key, value):
+            if isinstance(value, TaskFailure):
+                failures[key] = value.error
+            else:
+                results[key] = value
+            bar.advance(f"last {key}" + (f"  failed {len(failures)}" if failures else ""))
+
+        map_tasks(fn, todo, parallel or cfg.parallel, on_done)
+    agg = aggregate(results)
+    agg["failed"] = failures
+    agg["tasks"] = {"done": len(results), "failed": len(failures)}
+    _write_json(out / "sweep.json", agg)
+    (out / "sweep.md").write_text(markdown_table(agg, failures))
+    plot_sweep(agg, out / "sweep.png")
+    return agg

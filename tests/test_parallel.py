@@ -1,0 +1,160 @@
+"""The parallel backends: local and Ray give byte-identical stores for any number of workers;
+sweeps run, resume and aggregate; a worker process killed mid-task is retried and the store
+stays consistent."""
+
+import dataclasses
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from marlrefine.config import ConfigError, ParallelConfig, load_config
+from marlrefine.experiment import architecture_for, falsify_policy, new_networks
+from marlrefine.parallel import PositionedPolicy, map_tasks
+from marlrefine.rl.checkpoint import save_checkpoint
+from marlrefine.sweep import aggregate, run_sweep
+
+ray = pytest.importorskip("ray", reason="the ray backend needs the ray extra: pip install -e '.[ray]'")
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(tmp_path_factory):
+    """A local 2-CPU Ray cluster for this module, its files under the test's tmp path."""
+    from marlrefine.parallel import ensure_ray
+
+    temp = tmp_path_factory.mktemp("ray")
+    ensure_ray(ParallelConfig("ray", 2), num_cpus=2, temp_dir=str(temp))
+    yield
+    ray.shutdown()
+
+
+def small(env_id, method="random", budget=10, batch=5, **falsify):
+    cfg = load_config(f"configs/{env_id}.toml")
+    env_opts = {**cfg.env.options, "n_workers": 1} if "n_workers" in cfg.env.options else cfg.env.options
+    return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, options=env_opts),
+                               falsify=dataclasses.replace(cfg.falsify, method=method, budget=budget, batch=batch,
+                                                           **falsify))
+
+
+def fresh_policy(cfg, directory=None):
+    policy, critic = new_networks(architecture_for(cfg.make_env(1), cfg), 0)
+    if directory is not None:
+        save_checkpoint(directory, policy, critic, {"env": {"id": cfg.env.id, "options": cfg.env.options},
+                                                    "config": cfg.to_dict(), "command": "test"})
+    return policy
+
+
+def test_positioned_policy_computes_each_row_as_the_whole_batch_does():
+    cfg = small("cacc")
+    policy = fresh_policy(cfg)
+    obs = np.random.default_rng(0).normal(size=(7, 3, policy.arch.obs_dim)).astype(np.float32)
+    whole, _ = policy.act(obs, deterministic=True)
+    for lo, hi in ((0, 4), (4, 7), (2, 3)):
+        part, _ = PositionedPolicy(policy, lo, hi - lo, 7).act(obs[lo:hi], deterministic=True)
+        assert np.array_equal(part, whole[lo:hi])
+
+
+@pytest.mark.parametrize("env_id,method", [("gridworld", "bo"), ("cacc", "random"), ("multiwalker", "random")])
+def test_local_and_ray_stores_are_byte_identical(env_id, method, ray_cluster, tmp_path):
+    cfg = small(env_id, method, budget=10 if method == "random" else 12, batch=5, **(
+        {"initial": 5, "candidates": 256, "mc_samples": 16} if method == "bo" else {}))
+    policy = fresh_policy(cfg)
+    spec = cfg.specs[-1].name
+    stores = {}
+    for name, parallel in (("local", ParallelConfig()), ("ray1", ParallelConfig("ray", 1)),
+                           ("ray2", ParallelConfig("ray", 2))):
+        run = tmp_path / name
+        falsify_policy(dataclasses.replace(cfg, parallel=parallel), policy, run, [spec], progress=False, plots=False)
+        stores[name] = (run / "falsify" / f"{spec}.jsonl").read_bytes()
+    assert len(stores["local"].splitlines()) == cfg.falsify.budget
+    assert stores["ray1"] == stores["local"] and stores["ray2"] == stores["local"]
+
+
+def test_sweep_runs_resumes_and_aggregates(tmp_path):
+    cfg = small("gridworld", budget=8, batch=4)
+    fresh_policy(cfg, tmp_path / "policy")
+    agg = run_sweep(cfg, str(tmp_path / "policy"), tmp_path / "sweep", seeds=3, methods=("random", "sobol"),
+                    progress=False)
+    assert agg["tasks"] == {"done": 3 * 2 * len(cfg.specs), "failed": 0}
+    rows = [json.loads(p.read_text()) for p in (tmp_path / "sweep").glob("falsify/*/*/seed*/result.json")]
+    assert len(rows) == 12
+    for method in ("random", "sobol"):
+        for spec in (s.name for s in cfg.specs):
+            a = agg["falsify"][method][spec]
+            mine = [r["distinct"] for r in rows if r["method"] == method and r["spec"] == spec]
+            assert a["seeds"] == 3 and a["distinct"]["mean"] == pytest.approx(np.mean(mine))
+            assert a["falsification_rate"] == np.mean([r["violations"] > 0 for r in rows
+                                                       if r["method"] == method and r["spec"] == spec])
+    for f in ("sweep.json", "sweep.md", "sweep.png"):
+        assert (tmp_path / "sweep" / f).stat().st_size > 0
+    # a re-run skips every finished task: the stores are not touched
+    store = next((tmp_path / "sweep").glob("falsify/random/*/seed0/falsify/*.jsonl"))
+    before = store.stat().st_mtime_ns
+    again = run_sweep(cfg, str(tmp_path / "policy"), tmp_path / "sweep", seeds=3, methods=("random", "sobol"),
+                      progress=False)
+    assert store.stat().st_mtime_ns == before and again["falsify"] == agg["falsify"]
+
+
+def test_sweep_bad_input_is_one_line(tmp_path):
+    cfg = small("gridworld")
+    with pytest.raises(ConfigError, match="unknown method 'cmaes'"):
+        run_sweep(cfg, str(tmp_path), tmp_path / "s", methods=("cmaes",), progress=False)
+    with pytest.raises(ConfigError, match="has no meta.json"):
+        run_sweep(cfg, str(tmp_path / "nothing"), tmp_path / "s", progress=False)
+    with pytest.raises(ConfigError, match="unknown spec"):
+        run_sweep(cfg, str(tmp_path), tmp_path / "s", specs=("nope",), progress=False)
+
+
+def test_aggregate_refinement_columns():
+    runs = {f"refine/seed{k}": {"kind": "refine", "seed": k, "distance": 1.0 + k, "return_kept": 0.9,
+                                "corrected": {"A": 10.0 * k, "C": 100.0},
+                                "specs": {"collision": {"found": 4 + k, "after_type1": 1, "after_type2": 0,
+                                                        "irrecoverable": 0, "retest_found": 0}}}
+            for k in range(3)}
+    agg = aggregate(runs)["refine"]
+    assert agg["seeds"] == 3 and agg["specs"]["collision"]["found"]["mean"] == 5.0
+    assert agg["distance"]["median"] == 2.0 and agg["corrected"]["A"]["mean"] == 10.0
+
+
+def test_map_tasks_local_reports_failures_and_keeps_going():
+    def task(x):
+        if x == 1:
+            raise ValueError("bad x")
+        return {"x": x}
+
+    out = map_tasks(task, [(str(k), {"x": k}) for k in range(3)], ParallelConfig())
+    assert out["0"] == {"x": 0} and out["2"] == {"x": 2} and "bad x" in out["1"].error
+
+
+def test_a_killed_sweep_worker_is_retried_and_the_store_stays_consistent(ray_cluster, tmp_path):
+    """SIGKILL the Ray worker process of a running campaign; Ray reruns the task, which resumes
+    from the store: every evaluation once, and the same bytes as an uninterrupted local run."""
+    cfg = small("cacc", budget=60, batch=2)
+    fresh_policy(cfg, tmp_path / "policy")
+    spec = cfg.specs[-1].name
+    key = f"falsify/random/{spec}/seed0"
+    store = tmp_path / "ray" / key / "falsify" / f"{spec}.jsonl"
+    pid_file = tmp_path / "ray" / key / "worker.pid"
+    result = {}
+    sweep = threading.Thread(target=lambda: result.update(run_sweep(
+        cfg, str(tmp_path / "policy"), tmp_path / "ray", seeds=1, methods=("random",), specs=(spec,),
+        parallel=ParallelConfig("ray", 1), progress=False)))
+    sweep.start()
+    deadline = time.time() + 120
+    while time.time() < deadline and not (store.exists() and len(store.read_bytes().splitlines()) >= 6):
+        time.sleep(0.05)
+    assert store.exists(), "the campaign never started writing"
+    first_pid = int(pid_file.read_text())
+    os.kill(first_pid, signal.SIGKILL)
+    sweep.join(timeout=300)
+    assert not sweep.is_alive() and result["tasks"] == {"done": 1, "failed": 0}
+    assert int(pid_file.read_text()) != first_pid  # a new worker process ran the retry
+    records = [json.loads(line) for line in store.read_text().splitlines()]
+    assert [r["index"] for r in records] == list(range(60))  # nothing lost, nothing twice
+    run_sweep(cfg, str(tmp_path / "policy"), tmp_path / "local", seeds=1, methods=("random",), specs=(spec,),
+              progress=False)
+    assert store.read_bytes() == (tmp_path / "local" / key / "falsify" / f"{spec}.jsonl").read_bytes()
