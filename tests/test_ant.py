@@ -81,7 +81,9 @@ def test_start_parameters_set_the_torso_and_the_signals():
         make_env("ant", 1, position_bound=6.0)
 
 
-def test_snapshot_restore_replays_exactly_and_sharding_changes_nothing():
+def test_snapshot_restore_is_exact_without_replay_and_sharding_changes_nothing():
+    """A MuJoCo state snapshot, restored (also into another env whose copies did something else),
+    continues bit for bit as the original and as the seed/params/actions replay; with 1 or 2 workers."""
     acts = random_actions(40, 4, seed=2)
     runs = []
     for workers in (1, 2):
@@ -89,15 +91,25 @@ def test_snapshot_restore_replays_exactly_and_sharding_changes_nothing():
         env.reset(seed=[1, 2, 3, 4], params=np.array([[0.1, 0.2, 0.3, -0.4]] * 4))
         for a in acts[:15]:
             env.step(a)
-        snap = env.snapshot()
-        trace = [env.step(a)[0] for a in acts[15:]]
+        snap, at_snap = env.snapshot(), env.signals()
+        trace = [env.step(a) for a in acts[15:]]
         sig = env.signals()
-        env.restore(snap)
-        again = [env.step(a)[0] for a in acts[15:]]
-        assert all(np.array_equal(x, y) for x, y in zip(trace, again))
-        assert all(np.array_equal(sig[k], env.signals()[k]) for k in sig)
-        runs.append(trace)
+        other = make_env("ant", 4, horizon=60, n_workers=workers)
+        other.reset(seed=9, params=np.zeros((4, 4)))
+        other.step(acts[0])
+        for target in (env, other):
+            obs0 = target.restore(snap)
+            assert all(np.array_equal(at_snap[k], target.signals()[k]) for k in at_snap)
+            again = [target.step(a) for a in acts[15:]]
+            assert all(np.array_equal(x[0], y[0]) and np.array_equal(x[1], y[1]) and np.array_equal(x[2], y[2])
+                       for x, y in zip(trace, again))
+            assert all(np.array_equal(sig[k], target.signals()[k]) for k in sig)
+        replayed = {k: v for k, v in snap.items() if k not in ("sim", "done", "success")}
+        assert np.array_equal(env.restore(replayed), obs0)  # the replay path reaches the same state
+        assert all(np.array_equal(x[0], env.step(a)[0]) for x, a in zip(trace, acts[15:]))
+        runs.append([x[0] for x in trace])
         env.close()
+        other.close()
     assert all(np.array_equal(x, y) for x, y in zip(*runs))
 
 

@@ -157,7 +157,7 @@ class RayEvaluator:
         self.chunks = np.array_split(np.arange(self.batch), self.workers)
         chunk = max(len(c) for c in self.chunks)
         actor = ray.remote(num_cpus=1, max_restarts=3, max_task_retries=3)(_RolloutWorker)
-        payload = ray.put(policy_payload(policy))
+        payload = policy_payload(policy)  # by value: a restarted actor needs its arguments again
         self.actors = [actor.remote(cfg.to_dict(), payload, chunk) for _ in range(self.workers)]
         self._ray = ray
 

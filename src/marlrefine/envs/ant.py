@@ -39,7 +39,10 @@ Safe-MaMuJoCo, the ant toppling (``up_z < −0.7``); otherwise the horizon.
 * ``x``: torso x (forward progress), m.
 
 ``info["success"]``: healthy to the horizon and at least ``success_distance`` m forward.
-``snapshot``/``restore`` are exact: the adapter replays seed, parameters and actions.
+``snapshot``/``restore`` are exact and cost no steps: a snapshot holds each copy's
+``mj_getState(mjSTATE_INTEGRATION)`` row with the time limit, the load window and the agent list;
+restoring sets it back (``mj_setState``, ``mj_forward``, ``mj_rnePostConstraint``), and the
+trajectory that follows is bit-identical to the original one (a test, against the replay).
 """
 
 from __future__ import annotations
@@ -196,6 +199,52 @@ class WalledAnt(ParallelEnv):
         mujoco.mj_rnePostConstraint(sim.model, sim.data)
         self.step_load = best
 
+    # -- exact state (snapshots without replay) --------------------------------- #
+    def _time_limit(self):
+        from gymnasium.wrappers import TimeLimit
+
+        w = self.env.single_agent_env
+        while not isinstance(w, TimeLimit):
+            w = w.env
+        return w
+
+    def get_state(self) -> np.ndarray:
+        """The whole state as one row: MuJoCo's integration state (mj_getState), the elapsed
+        steps, the load window and whether the episode is still running."""
+        import mujoco
+
+        m, d = self.sim.model, self.sim.data
+        phys = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(m, d, phys, mujoco.mjtState.mjSTATE_INTEGRATION)
+        book = [self._time_limit()._elapsed_steps, self._steps, float(bool(self.agents))]
+        # after mj_step the body poses (and the post-constraint forces) belong to the last substep's
+        # start, not to qpos; the reward's "x before" and up_z read them, so they travel too
+        derived = [d.xpos.ravel(), d.xmat.ravel(), d.cfrc_ext.ravel()]
+        return np.concatenate([phys, book, self.recent.ravel(), self.step_load, *derived])
+
+    def set_state(self, row: np.ndarray) -> dict:
+        """Restore a :meth:`get_state` row; the observations of that state."""
+        import mujoco
+
+        m, d = self.sim.model, self.sim.data
+        n = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_setState(m, d, np.asarray(row[:n], np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        mujoco.mj_rnePostConstraint(m, d)
+        elapsed, steps, alive = row[n:n + 3]
+        self._time_limit()._elapsed_steps = int(elapsed)
+        self._steps = int(steps)
+        k = self.recent.size
+        self.recent[:] = np.asarray(row[n + 3:n + 3 + k]).reshape(self.recent.shape)
+        self.step_load = np.array(row[n + 3 + k:n + 5 + k])
+        at = n + 5 + k
+        for field in (d.xpos, d.xmat, d.cfrc_ext):
+            field[:] = np.asarray(row[at:at + field.size]).reshape(field.shape)
+            at += field.size
+        self.agents = list(self.possible_agents) if alive else []
+        self.env.agents = list(self.agents)
+        return self._observe()
+
     def torso_xy(self) -> tuple[float, float]:
         return float(self.sim.data.qpos[0]), float(self.sim.data.qpos[1])
 
@@ -284,7 +333,8 @@ class Ant(ParallelEnvVec):
             super().__init__(lambda: WalledAnt(horizon, half_width, load_window, render_mode, xml_file=xml),
                              num_envs, space, horizon, signals=self._ant_signals, signal_shapes=shapes,
                              set_params=lambda env, row: env.set_start(*(float(r) for r in row)),
-                             success=self._walked, env_id="ant", n_workers=n_workers)
+                             success=self._walked, env_id="ant", n_workers=n_workers,
+                             sim_state=(lambda env: env.get_state(), lambda env, row: env.set_state(row)))
         finally:
             os.unlink(xml)
 

@@ -72,10 +72,11 @@ class _Copies:
     buffers they write (in the parent process, or in a worker over shared memory)."""
 
     def __init__(self, envs: list, buffers: dict[str, np.ndarray], agent_names: tuple[str, ...], horizon: int,
-                 signals, signal_shapes, set_params, success, state, act_dtype):
+                 signals, signal_shapes, set_params, success, state, act_dtype, sim_state=None):
         self.envs, self.buf, self.agent_names, self.horizon = envs, buffers, agent_names, horizon
         self.signals_fn, self.signal_names = signals, list(signal_shapes)
         self.set_params, self.success_fn, self.state_fn, self.act_dtype = set_params, success, state, act_dtype
+        self.get_sim, self.set_sim = sim_state if sim_state is not None else (None, None)
 
     def _write_obs(self, b: int, obs: dict) -> None:
         self.buf["obs"][b] = 0.0
@@ -105,6 +106,11 @@ class _Copies:
         self.buf["t"][b], self.buf["done"][b], self.buf["success"][b] = 0, not env.agents, False
         self.buf["reward"][b] = 0.0
         self._write_signals(b)
+        self._save_sim(b)
+
+    def _save_sim(self, b: int) -> None:
+        if self.get_sim is not None:
+            self.buf["sim"][b] = self.get_sim(self.envs[b])
 
     def step_one(self, b: int, joint: np.ndarray) -> None:
         env = self.envs[b]
@@ -120,6 +126,7 @@ class _Copies:
             self.buf["done"][b], self.buf["active"][b] = True, False
             self.buf["success"][b] = bool(self.success_fn(env, bool(by_horizon)))
         self._write_signals(b)
+        self._save_sim(b)
 
     # commands, over all copies of this shard; each leaves the critic state computed too, so a
     # step costs one round trip to the workers
@@ -140,6 +147,18 @@ class _Copies:
                 if self.buf["done"][b]:
                     break
                 self.step_one(b, self.buf["log"][b, k])
+        self.state()
+
+    def load_sim(self) -> None:
+        """Set every copy to its row of the "sim" buffer (exact state restore, no replay)."""
+        for b in range(len(self.envs)):
+            obs = self.set_sim(self.envs[b], self.buf["sim"][b].copy())
+            self._write_obs(b, obs)
+            self._active(b)
+            if self.buf["done"][b]:
+                self.buf["active"][b] = False
+            self.buf["reward"][b] = 0.0
+            self._write_signals(b)
         self.state()
 
     def state(self) -> None:
@@ -201,6 +220,12 @@ class ParallelEnvVec(VecEnv):
     ``restore()`` rebuilds the state by exact replay, so stepping must be deterministic given
     the seed (PettingZoo's SISL and MaMuJoCo envs are).
 
+    ``sim_state = (get, set)`` replaces the replay by an exact state copy where the simulator has
+    one (MuJoCo's ``mj_getState``/``mj_setState``): ``get(env)`` returns the whole state of one
+    copy as a 1-D float array (taken after every reset and step), ``set(env, row)`` restores it
+    and returns the observations ``{agent: obs}``. Snapshots then carry it and restore costs no
+    steps.
+
     ``n_workers > 1`` shards the copies: the first shard is stepped in this process, the others
     in forked worker processes that share the arrays with it (no pickling). Every copy is its
     own simulator, so the results do not depend on ``n_workers``.
@@ -211,7 +236,9 @@ class ParallelEnvVec(VecEnv):
                  set_params: Callable[[ParallelEnv, np.ndarray], dict | None] | None = None,
                  success: Callable[[ParallelEnv, bool], bool] | None = None,
                  state: Callable[[ParallelEnv], np.ndarray] | None = None, env_id: str = "pettingzoo",
-                 n_workers: int = 1):
+                 n_workers: int = 1,
+                 sim_state: tuple[Callable[[ParallelEnv], np.ndarray], Callable[[ParallelEnv, np.ndarray], dict]]
+                 | None = None):
         if num_envs < 1 or horizon < 1 or n_workers < 1:
             raise EnvError(f"{env_id}: num_envs, horizon and n_workers must be >= 1")
         self.env_id, self.num_envs, self.horizon = env_id, int(num_envs), int(horizon)
@@ -232,6 +259,8 @@ class ParallelEnvVec(VecEnv):
         probe.reset(seed=0)
         state_dim = M * obs_dim if state is None else int(np.asarray(state(probe)).size)
         self.state_dim = state_dim
+        self.sim_state = sim_state
+        sim_dim = 0 if sim_state is None else int(np.asarray(sim_state[0](probe)).size)
         B, P = self.num_envs, param_space.dim
         pair = {"global": (), "agent": (M,), "pair": (M, M)}
         self.n_workers = min(int(n_workers), B)
@@ -240,7 +269,7 @@ class ParallelEnvVec(VecEnv):
                 "done": ((B,), bool), "success": ((B,), bool), "t": ((B,), np.int64), "seeds": ((B,), np.int64),
                 "params": ((B, P), np.float64), "actions": ((B, M) + act_shape, act_dtype),
                 "restore_t": ((B,), np.int64), "log": ((B, self.horizon, M) + act_shape, act_dtype),
-                "state": ((B, state_dim if state is not None else 0), np.float32)}
+                "state": ((B, state_dim if state is not None else 0), np.float32), "sim": ((B, sim_dim), np.float64)}
         spec.update({"sig_" + k: ((B,) + pair[v], np.float64) for k, v in self.signal_shapes.items()})
         self._buf = {k: alloc(shape, dtype) for k, (shape, dtype) in spec.items()}
         self._buf["done"][:] = True
@@ -252,7 +281,7 @@ class ParallelEnvVec(VecEnv):
             view = {k: v[idx[0]: idx[-1] + 1] for k, v in self._buf.items()}
             envs = envs if envs is not None else [make_env() for _ in idx]
             return _Copies(envs, view, self.agent_names, self.horizon, signals, self.signal_shapes, set_params,
-                           success, state, act_dtype)
+                           success, state, act_dtype, sim_state)
 
         # shard 0 is stepped here, shards 1.. in forked workers (n_workers processes in all)
         self._conns, self._procs = [], []
@@ -352,7 +381,10 @@ class ParallelEnvVec(VecEnv):
         # the action log is shared, not copied: a step writes only past every snapshot's t,
         # and reset/restore start a new log
         b = self._buf
-        return {"seed": b["seeds"].copy(), "params": b["params"].copy(), "t": b["t"].copy(), "actions": self._log}
+        snap = {"seed": b["seeds"].copy(), "params": b["params"].copy(), "t": b["t"].copy(), "actions": self._log}
+        if self.sim_state is not None:
+            snap.update(sim=b["sim"].copy(), done=b["done"].copy(), success=b["success"].copy())
+        return snap
 
     def restore(self, snapshot: dict[str, np.ndarray]) -> np.ndarray:
         try:
@@ -364,8 +396,13 @@ class ParallelEnvVec(VecEnv):
             raise EnvError(f"{self.env_id} snapshot is for {seeds.shape[0]} envs, this env has {self.num_envs}")
         b = self._buf
         b["seeds"][:], b["params"][:], b["restore_t"][:] = seeds, params, t
-        b["log"][:] = actions
         self._log = actions.copy()
+        if self.sim_state is not None and "sim" in snapshot:  # exact state copy, no replay
+            b["t"][:], b["done"][:] = t, np.asarray(snapshot["done"])
+            b["success"][:], b["sim"][:] = np.asarray(snapshot["success"]), np.asarray(snapshot["sim"])
+            self._run("load_sim")
+            return b["obs"].copy()
+        b["log"][:] = actions
         self._run("restore")
         return b["obs"].copy()
 
