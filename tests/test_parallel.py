@@ -158,3 +158,51 @@ def test_a_killed_sweep_worker_is_retried_and_the_store_stays_consistent(ray_clu
     run_sweep(cfg, str(tmp_path / "policy"), tmp_path / "local", seeds=1, methods=("random",), specs=(spec,),
               progress=False)
     assert store.read_bytes() == (tmp_path / "local" / key / "falsify" / f"{spec}.jsonl").read_bytes()
+
+
+def test_a_killed_rollout_actor_is_restarted_and_the_campaign_unchanged(ray_cluster, tmp_path):
+    """SIGKILL one Ray rollout actor mid-campaign: Ray restarts it and retries its chunk; the
+    store equals the local one (an evaluation is a pure function of params and seed)."""
+    from marlrefine.falsify import make_falsifier
+    from marlrefine.falsify.campaign import run_campaign
+    from marlrefine.falsify.store import EvaluationStore
+    from marlrefine.parallel import LocalEvaluator, RayEvaluator
+
+    cfg = small("cacc", budget=40, batch=4)
+    policy = fresh_policy(cfg)
+    spec = cfg.build_specs()[-1]
+    stores = {}
+    for name in ("local", "ray"):
+        store = EvaluationStore(tmp_path / f"{name}.jsonl", {"test": 1})
+        falsifier = make_falsifier("random", cfg.make_env(1).param_space, 0)
+        if name == "local":
+            run_campaign(LocalEvaluator(cfg.make_env(4), policy, spec), falsifier, store, 40, 4, 0)
+        else:
+            ev = RayEvaluator(cfg, policy, spec, 4, workers=2)
+            pid = ray.get(ev.actors[1].pid.remote())
+            killed = []
+
+            def kill_once(res):
+                if res.evaluations >= 12 and not killed:
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+
+            run_campaign(ev, falsifier, store, 40, 4, 0, on_batch=kill_once)
+            assert killed and ray.get(ev.actors[1].pid.remote()) != pid  # restarted in a new process
+            ev.close()
+        stores[name] = store.path.read_bytes()
+    assert stores["ray"] == stores["local"]
+
+
+def test_cli_sweep_prints_the_table_and_bad_flags_are_one_line(tmp_path, capsys):
+    from marlrefine.cli import main
+
+    cfg = small("gridworld")
+    fresh_policy(cfg, tmp_path / "policy")
+    args = ["sweep", "configs/gridworld.toml", "--seeds", "2", "--methods", "random,sobol", "--specs", "flame",
+            "--budget", "4", "--policy", str(tmp_path / "policy"), "--out", str(tmp_path / "sw"), "--quiet"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "| random | flame | 2 |" in out and "| sobol | flame | 2 |" in out
+    assert main(args[:-1] + ["--workers", "0", "--quiet"]) == 2
+    assert "parallel.workers must be >= 1" in capsys.readouterr().err
