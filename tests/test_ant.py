@@ -81,6 +81,18 @@ def test_start_parameters_set_the_torso_and_the_signals():
         make_env("ant", 1, position_bound=6.0)
 
 
+def test_without_reset_noise_the_parameters_alone_decide_the_episode():
+    env = make_env("ant", 2, horizon=30, reset_noise=0.0)
+    params = np.array([[0.3, -0.5, 0.2, 0.1]] * 2)
+    first = env.reset(seed=[1, 2], params=params)
+    assert np.array_equal(first[0], first[1])
+    for a in random_actions(30, 1, seed=4):
+        obs = env.step(np.repeat(a, 2, axis=0))[0]
+    assert np.array_equal(obs[0], obs[1])
+    noisy = make_env("ant", 2, horizon=30)
+    assert not np.array_equal(*noisy.reset(seed=[1, 2], params=params))
+
+
 def test_snapshot_restore_is_exact_without_replay_and_sharding_changes_nothing():
     """A MuJoCo state snapshot, restored (also into another env whose copies did something else),
     continues bit for bit as the original and as the seed/params/actions replay; with 1 or 2 workers."""

@@ -15,7 +15,13 @@ observations are bit-identical to stock Ant (a test).
 
 **Uncertain parameters** (4): the torso's ``x, y`` (m) and ``vx, vy`` (m/s), each in (−1, 1)
 (``position_bound``, ``speed_bound``), written into ``qpos[0:2]`` / ``qvel[0:2]`` after
-reset (the rest keeps Gymnasium's reset noise of that seed) before the first observation.
+reset, before the first observation. The rest of the start is Gymnasium's reset noise
+(``reset_noise``, uniform ±0.1 on every joint and velocity, drawn from the episode seed).
+Falsification wants the parameters to decide the start: with the noise on, the 9 counterexamples
+that BO found for the shipped policy (``runs/ant``) were violations of *their* seed. Under 3
+other seeds each, π_old violated 1 of the 27. ``configs/ant.toml`` therefore sets
+``reset_noise = 0``. The start is then a function of the four parameters alone, and MuJoCo is
+deterministic (a test).
 
 **Observations.** MaMuJoCo's per-agent observation (it holds no torso x, y) plus three numbers
 so that an agent can see the walls: its own wall's margin, the other wall's margin (both m) and
@@ -35,6 +41,14 @@ Safe-MaMuJoCo, the ant toppling (``up_z < −0.7``); otherwise the horizon.
   (this one included): "this side touched down recently", the windowed signal the balance spec
   needs without a bounded ``eventually`` in the spec language. The ant starts 0.75 m up and lands
   after a few steps, so the steps before the first window count as loaded (``START_LOAD``).
+
+  Why a window of 20 steps (1 s; ``configs/ant.toml``). The shipped policy trots with one side
+  in the air for up to ~14 steps at a time. On 100 nominal episodes, "each side carried more
+  than 1 N within the last k steps" failed in 100 % of the episodes for k = 5, 81 % for k = 10,
+  4 % for k = 15 and 1 % for k = 20 or 30. The upright part (``up_z >= 0.5``, the torso tilted
+  less than 60°) failed in 1 %. So the balance spec (``configs/ant.toml``) with k = 20 holds on
+  a competent gait's nominal episodes, and fails when a side stays off the floor for a second
+  (the ant hops on two legs or lies on its side) or when the ant tips over.
 * ``up_z``: z of the torso's up axis (1 upright, −1 upside down); ``torso_z``: torso height, m.
 * ``x``: torso x (forward progress), m.
 
@@ -67,6 +81,7 @@ WALL_X = (-20.0, 180.0)  # the corridor's extent along x
 TOPPLE_UP_Z = -0.7
 PARAM_NAMES = ("x", "y", "vx", "vy")
 EXTRA_OBS = 3
+RESET_NOISE = 0.1  # Gymnasium Ant-v5's reset_noise_scale
 START_LOAD = 1000.0  # N, what load_left/right read before the first load_window steps have passed
 
 
@@ -83,8 +98,11 @@ def corridor_xml(half_width: float = HALF_WIDTH) -> str:
         f'<geom name="wall_{side}" type="box" pos="{cx} {sign * (half_width + t)} {h}" size="{hx} {t} {h}" '
         f'contype="1" conaffinity="1" condim="3" rgba="0.55 0.55 0.6 0.6"/>'
         for side, sign in (("left", 1), ("right", -1)))
-    if xml.count("</worldbody>") != 1:
-        raise EnvError(f"ant: unexpected ant.xml at {src} (no single </worldbody>)")
+    floor = 'name="floor" pos="0 0 0" rgba="0.8 0.9 0.8 1" size="40 40 40"'
+    if xml.count("</worldbody>") != 1 or xml.count(floor) != 1:
+        raise EnvError(f"ant: unexpected ant.xml at {src} (no single </worldbody> or floor geom)")
+    # the floor is drawn over the whole corridor (a plane collides everywhere whatever its size)
+    xml = xml.replace(floor, floor.replace('size="40 40 40"', f'size="{WALL_X[1]} {WALL_X[1]} 40"'))
     return xml.replace("</worldbody>", walls + "</worldbody>")
 
 
@@ -150,7 +168,8 @@ class WalledAnt(ParallelEnv):
     metadata = {"name": "marlrefine_walled_ant", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
     def __init__(self, horizon: int = HORIZON, half_width: float = HALF_WIDTH, load_window: int = 10,
-                 render_mode: str | None = None, xml_file: str | None = None, camera_distance: float = 12.0):
+                 render_mode: str | None = None, xml_file: str | None = None, camera_distance: float = 12.0,
+                 reset_noise: float = RESET_NOISE):
         import gymnasium
         import mujoco
 
@@ -159,10 +178,12 @@ class WalledAnt(ParallelEnv):
         own = xml_file is None
         xml_file = _write_xml(half_width) if own else xml_file
         try:
-            camera = {"distance": camera_distance, "elevation": -50.0, "azimuth": 0.0, "trackbodyid": 1}
+            # a camera behind and above the torso, following it (type 2 = mjCAMERA_TRACKING): the
+            # corridor's walls are in view on both sides
+            camera = {"type": 2, "trackbodyid": 1, "distance": camera_distance, "elevation": -50.0, "azimuth": 0.0}
             self.env = mamujoco_v1.parallel_env("Ant", "2x4", xml_file=xml_file, max_episode_steps=horizon,
                                                 render_mode=render_mode, default_camera_config=camera,
-                                                width=480, height=360)
+                                                width=400, height=300, reset_noise_scale=reset_noise)
         finally:
             if own:
                 os.unlink(xml_file)
@@ -317,11 +338,14 @@ class Ant(ParallelEnvVec):
 
     def __init__(self, num_envs: int = 1, horizon: int = HORIZON, half_width: float = HALF_WIDTH,
                  position_bound: float = 1.0, speed_bound: float = 1.0, load_window: int = 10,
-                 success_distance: float = 5.0, render_mode: str | None = None, n_workers: int = 1):
+                 success_distance: float = 5.0, reset_noise: float = RESET_NOISE, render_mode: str | None = None,
+                 n_workers: int = 1):
         if not position_bound > 0 or not speed_bound > 0 or not half_width > position_bound:
             raise EnvError("ant: need position_bound > 0, speed_bound > 0 and half_width > position_bound")
         if load_window < 1:
             raise EnvError(f"ant: load_window must be >= 1 step, got {load_window}")
+        if reset_noise < 0:
+            raise EnvError(f"ant: reset_noise must be >= 0, got {reset_noise}")
         self.success_distance = float(success_distance)
         xml = _write_xml(half_width)  # one file for all copies, removed once they are built
         p, v = float(position_bound), float(speed_bound)
@@ -330,7 +354,8 @@ class Ant(ParallelEnvVec):
                   "load_left": "global", "load_right": "global", "up_z": "global", "torso_z": "global",
                   "x": "global"}
         try:
-            super().__init__(lambda: WalledAnt(horizon, half_width, load_window, render_mode, xml_file=xml),
+            super().__init__(lambda: WalledAnt(horizon, half_width, load_window, render_mode, xml_file=xml,
+                                               reset_noise=reset_noise),
                              num_envs, space, horizon, signals=self._ant_signals, signal_shapes=shapes,
                              set_params=lambda env, row: env.set_start(*(float(r) for r in row)),
                              success=self._walked, env_id="ant", n_workers=n_workers,
