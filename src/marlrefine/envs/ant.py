@@ -101,8 +101,11 @@ def corridor_xml(half_width: float = HALF_WIDTH) -> str:
     floor = 'name="floor" pos="0 0 0" rgba="0.8 0.9 0.8 1" size="40 40 40"'
     if xml.count("</worldbody>") != 1 or xml.count(floor) != 1:
         raise EnvError(f"ant: unexpected ant.xml at {src} (no single </worldbody> or floor geom)")
-    # the floor is drawn over the whole corridor (a plane collides everywhere whatever its size)
+    # the floor is drawn over the whole corridor (a plane collides everywhere whatever its size),
+    # with the stock checker size (60 squares over 80 m)
     xml = xml.replace(floor, floor.replace('size="40 40 40"', f'size="{WALL_X[1]} {WALL_X[1]} 40"'))
+    reps = round(60 * WALL_X[1] / 40)
+    xml = xml.replace('texrepeat="60 60"', f'texrepeat="{reps} {reps}"', 1)
     return xml.replace("</worldbody>", walls + "</worldbody>")
 
 
@@ -178,9 +181,9 @@ class WalledAnt(ParallelEnv):
         own = xml_file is None
         xml_file = _write_xml(half_width) if own else xml_file
         try:
-            # a camera behind and above the torso, following it (type 2 = mjCAMERA_TRACKING): the
-            # corridor's walls are in view on both sides
-            camera = {"type": 2, "trackbodyid": 1, "distance": camera_distance, "elevation": -50.0, "azimuth": 0.0}
+            # a camera behind and above the torso (render() points it at the torso): the corridor's
+            # walls are in view on both sides
+            camera = {"distance": camera_distance, "elevation": -50.0, "azimuth": 0.0}
             self.env = mamujoco_v1.parallel_env("Ant", "2x4", xml_file=xml_file, max_episode_steps=horizon,
                                                 render_mode=render_mode, default_camera_config=camera,
                                                 width=400, height=300, reset_noise_scale=reset_noise)
@@ -323,7 +326,11 @@ class WalledAnt(ParallelEnv):
         return obs, rewards, terms, truncs, infos
 
     def render(self):
-        return self.env.render()
+        """RGB frame from behind and above the torso (the camera looks at it every frame)."""
+        renderer = self.sim.mujoco_renderer
+        viewer = renderer._get_viewer(self.render_mode)  # Gymnasium's renderer, created once
+        viewer.cam.lookat[:] = self.sim.data.xpos[self.torso]
+        return renderer.render(self.render_mode)
 
     def close(self) -> None:
         self.env.close()
