@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
 export MUJOCO_GL := egl
 
-.PHONY: test test-slow demo demo-gridworld bench clean
+.PHONY: test test-slow demo demo-gridworld demo-ant demo-sweep egl bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,12 +32,27 @@ demo-gridworld: $(STAMP)
 	$(VENV)/bin/marlrefine evaluate --policy runs/demo/policy --exhaustive
 	$(VENV)/bin/marlrefine run configs/gridworld.toml --out runs/demo/gridworld
 
+# MuJoCo renders headless through EGL (MUJOCO_GL=egl) for the ant's GIF replays
+egl:
+	@ldconfig -p | grep -q 'libEGL.so.1' || (apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0)
+
+# The walled multi-agent Ant: the shipped policy, then the whole loop (~17 minutes here)
+demo-ant: $(STAMP) egl
+	$(VENV)/bin/marlrefine evaluate --policy policies/ant --config configs/ant.toml --episodes 200
+	$(VENV)/bin/marlrefine run configs/ant.toml --out runs/demo/ant
+
+# A multi-seed falsification sweep on Ray (2 workers)
+demo-sweep: $(STAMP)
+	$(VENV)/bin/marlrefine sweep configs/cacc.toml --seeds 4 --methods bo,random --budget 40 --backend ray --workers 2 --out runs/demo/sweep
+
 bench: $(STAMP)
 	$(PY) -m pip install -q -c constraints.txt -e ".[bench]"
 	$(PY) benchmarks/spec_eval.py
 	$(PY) benchmarks/falsification.py
 	$(PY) benchmarks/rollout.py
 	$(PY) benchmarks/multiwalker_training.py
+	$(PY) benchmarks/sharding.py --env ant --policy policies/ant
+	$(PY) benchmarks/sweep.py
 
 clean:
 	rm -rf $(VENV) runs/demo

@@ -189,6 +189,8 @@ def plot_sweep(agg: dict, path: Path) -> Path | None:
         ax.set_xticks(range(1, len(methods) + 1), methods)
         ax.set_title(spec)
         ax.set_ylabel("distinct counterexamples per seed")
+        top = max((max(agg["falsify"][m][spec]["distinct_per_seed"], default=0) for m in methods), default=0)
+        ax.set_ylim(-0.05 * max(top, 1), max(top, 1) * 1.1)
     return save_figure(fig, path)
 
 
