@@ -82,6 +82,7 @@ TOPPLE_UP_Z = -0.7
 PARAM_NAMES = ("x", "y", "vx", "vy")
 EXTRA_OBS = 3
 RESET_NOISE = 0.1  # Gymnasium Ant-v5's reset_noise_scale
+LOAD_WINDOW = 20  # steps (1 s) of the load_left/right window, see the balance note above
 START_LOAD = 1000.0  # N, what load_left/right read before the first load_window steps have passed
 
 
@@ -170,7 +171,7 @@ class WalledAnt(ParallelEnv):
 
     metadata = {"name": "marlrefine_walled_ant", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
-    def __init__(self, horizon: int = HORIZON, half_width: float = HALF_WIDTH, load_window: int = 10,
+    def __init__(self, horizon: int = HORIZON, half_width: float = HALF_WIDTH, load_window: int = LOAD_WINDOW,
                  render_mode: str | None = None, xml_file: str | None = None, camera_distance: float = 12.0,
                  reset_noise: float = RESET_NOISE):
         import gymnasium
@@ -344,7 +345,7 @@ class Ant(ParallelEnvVec):
     env_id = "ant"
 
     def __init__(self, num_envs: int = 1, horizon: int = HORIZON, half_width: float = HALF_WIDTH,
-                 position_bound: float = 1.0, speed_bound: float = 1.0, load_window: int = 10,
+                 position_bound: float = 1.0, speed_bound: float = 1.0, load_window: int = LOAD_WINDOW,
                  success_distance: float = 5.0, reset_noise: float = RESET_NOISE, render_mode: str | None = None,
                  n_workers: int = 1):
         if not position_bound > 0 or not speed_bound > 0 or not half_width > position_bound:
