@@ -206,3 +206,12 @@ def test_cli_sweep_prints_the_table_and_bad_flags_are_one_line(tmp_path, capsys)
     assert "| random | flame | 2 |" in out and "| sobol | flame | 2 |" in out
     assert main(args[:-1] + ["--workers", "0", "--quiet"]) == 2
     assert "parallel.workers must be >= 1" in capsys.readouterr().err
+
+
+def test_an_unreachable_cluster_address_fails_fast_in_one_line():
+    from marlrefine.parallel import ParallelError, _check_reachable
+
+    with pytest.raises(ParallelError, match="no Ray cluster answers at 127.0.0.1:1"):
+        _check_reachable("127.0.0.1:1", timeout=2.0)
+    with pytest.raises(ParallelError, match="must be auto or HOST:PORT"):
+        _check_reachable("nonsense")

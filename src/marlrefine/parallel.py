@@ -210,6 +210,8 @@ def ensure_ray(p: ParallelConfig, num_cpus: int | None = None, temp_dir: str | N
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")  # a local cluster needs no token
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
     if p.address:
+        if p.address != "auto":
+            _check_reachable(p.address)  # ray.init would retry an unreachable address for minutes
         kwargs["address"] = p.address
     else:
         kwargs.update(num_cpus=num_cpus or max(p.workers, 1), object_store_memory=256 * 2**20)
@@ -221,6 +223,20 @@ def ensure_ray(p: ParallelConfig, num_cpus: int | None = None, temp_dir: str | N
         where = p.address or "a local cluster"
         raise ParallelError(f"could not start or join Ray at {where} ({type(e).__name__}: "
                             f"{str(e).splitlines()[0] if str(e) else ''}); check --address or use --backend local") from None
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """A one-line error, fast, when HOST:PORT does not answer (ray.init would retry for minutes)."""
+    import socket
+
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ParallelError(f"--address must be auto or HOST:PORT (e.g. 10.0.0.5:6379), got '{address}'")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise ParallelError(f"no Ray cluster answers at {address} ({e.strerror or e}); start one with "
+                            f"`ray start --head` there, or use --address auto / --backend local") from None
 
 
 @dataclass
