@@ -87,7 +87,8 @@ def main() -> None:
         t0 = time.perf_counter()
         ensure_ray(ParallelConfig("ray", args.workers), num_cpus=args.workers, temp_dir=str(Path(tmp) / "ray_tmp"))
         startup_s = time.perf_counter() - t0
-        one = dict(cfg.env.options, **({"n_workers": 1} if "n_workers" in cfg.env.options else {}))
+        # each Ray task is one process: no forked env shards inside it
+        one = {**cfg.env.options, "n_workers": 1} if "n_workers" in cfg.env.options else cfg.env.options
         ray_cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, options=one))
         t0 = time.perf_counter()
         run_sweep(ray_cfg, policy, Path(tmp) / "ray", args.seeds, ("bo",), (args.spec,),

@@ -36,16 +36,34 @@ def _user_errors() -> tuple[type[Exception], ...]:
     return ConfigError, EnvError, CheckpointError, SpecError, StoreError, ParallelError
 
 
-def _with_parallel(cfg, args):
-    """cfg with the --backend / --workers / --address flags applied (validated)."""
+def _overridden(cfg, section: str, **values):
+    """cfg with the given (non-None) values of one section replaced, validated again."""
     from marlrefine.config import parse_config
 
-    over = {k: v for k, v in (("backend", getattr(args, "backend", None)), ("workers", getattr(args, "workers", None)),
-                              ("address", getattr(args, "address", None))) if v is not None}
-    if not over:
+    values = {k: v for k, v in values.items() if v is not None}
+    if not values:
         return cfg
-    cfg = dataclasses.replace(cfg, parallel=dataclasses.replace(cfg.parallel, **over))
+    cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})
     return parse_config(cfg.to_dict(), cfg.source)
+
+
+def _with_parallel(cfg, args):
+    """cfg with the --backend / --workers / --address flags applied."""
+    return _overridden(cfg, "parallel", backend=getattr(args, "backend", None),
+                       workers=getattr(args, "workers", None), address=getattr(args, "address", None))
+
+
+def _config_for_policy(args, trained_cfg):
+    """The policy's own config, or ``--config`` (same env) for its specs and options."""
+    from marlrefine.config import ConfigError, load_config
+
+    if not args.config:
+        return trained_cfg
+    cfg = load_config(args.config)
+    if cfg.env.id != trained_cfg.env.id:
+        raise ConfigError(f"policy '{args.policy}' was trained on '{trained_cfg.env.id}', the config is for "
+                          f"'{cfg.env.id}'")
+    return cfg
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -78,13 +96,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from marlrefine.experiment import evaluate_policy, load_policy
 
-    policy, _, cfg, meta = load_policy(args.policy)
-    if args.config:  # the specs (and env options) of another config, e.g. to calibrate thresholds
-        from marlrefine.config import ConfigError, load_config
-        other = load_config(args.config)
-        if other.env.id != cfg.env.id:
-            raise ConfigError(f"policy '{args.policy}' was trained on '{cfg.env.id}', the config is for '{other.env.id}'")
-        cfg = other
+    policy, _, trained_cfg, meta = load_policy(args.policy)
+    cfg = _config_for_policy(args, trained_cfg)  # another config's specs, e.g. to calibrate thresholds
     env = cfg.make_env(1)
     params = env.param_space.enumerate() if args.exhaustive else None
     ev = evaluate_policy(cfg, policy, params=params, episodes=args.episodes, seed=args.seed,
@@ -101,7 +114,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     for name, v in ev.violated.items():
         table.add_row(f"violation rate '{name}'", f"{v.mean():.1%} ({int(v.sum())}/{n})")
         q = np.percentile(ev.specs[name].robustness, [1, 10, 50])
-        table.add_row(f"  robustness p1 / p10 / median", f"{q[0]:.3g} / {q[1]:.3g} / {q[2]:.3g}")
+        table.add_row("  robustness p1 / p10 / median", f"{q[0]:.3g} / {q[1]:.3g} / {q[2]:.3g}")
     result = {"policy": str(args.policy), "episodes": n, "exhaustive": bool(args.exhaustive),
               "deterministic": not args.stochastic, "mean_return": float(ev.returns.mean()),
               "std_return": float(ev.returns.std()), "success_rate": float(ev.success.mean()),
@@ -132,20 +145,13 @@ def cmd_falsify(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from marlrefine.config import load_config
     from marlrefine.experiment import falsify_policy, load_policy
     from marlrefine.falsify.campaign import distinct_counterexamples
 
-    policy, _, train_cfg, _ = load_policy(args.policy)
-    cfg = load_config(args.config) if args.config else train_cfg
-    if cfg.env.id != train_cfg.env.id:
-        from marlrefine.config import ConfigError
-        raise ConfigError(f"policy '{args.policy}' was trained on '{train_cfg.env.id}', the config is for '{cfg.env.id}'")
-    overrides = {k: v for k, v in (("method", args.method), ("budget", args.budget), ("batch", args.batch),
-                                   ("seed", args.seed)) if v is not None}
-    cfg = dataclasses.replace(cfg, falsify=dataclasses.replace(cfg.falsify, **overrides))
-    from marlrefine.config import parse_config
-    cfg = _with_parallel(parse_config(cfg.to_dict(), cfg.source), args)  # validate the overrides
+    policy, _, trained_cfg, _ = load_policy(args.policy)
+    cfg = _overridden(_config_for_policy(args, trained_cfg), "falsify", method=args.method, budget=args.budget,
+                      batch=args.batch, seed=args.seed)
+    cfg = _with_parallel(cfg, args)
     names = None if args.spec in (None, "all") else [args.spec]
     results = falsify_policy(cfg, policy, args.out, names, progress=not args.quiet)
     space = cfg.make_env(1).param_space
@@ -213,11 +219,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
     from marlrefine.sweep import run_sweep
 
-    cfg = _with_parallel(load_config(args.config), args)
-    if args.budget is not None:
-        from marlrefine.config import parse_config
-        cfg = parse_config(dataclasses.replace(cfg, falsify=dataclasses.replace(cfg.falsify, budget=args.budget)).to_dict(),
-                           cfg.source)
+    cfg = _overridden(_with_parallel(load_config(args.config), args), "falsify", budget=args.budget)
     policy = args.policy or cfg.run.policy
     if not policy:
         from marlrefine.config import ConfigError

@@ -160,30 +160,28 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
         ensure_ray(cfg.parallel)
         evaluator = RayEvaluator(cfg, policy, specs[0], f.batch, f.deterministic, cfg.parallel.workers)
     results = {}
-    for spec in specs:
-        identity = {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, "method": f.method,
-                    "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic, "policy": fingerprint,
-                    "env": {"id": cfg.env.id, **cfg.env.options},
-                    **({"bo": f.bo_options()} if f.method == "bo" else {})}
-        store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl", identity)
-        falsifier = make_falsifier(f.method, env.param_space, f.seed, **(f.bo_options() if f.method == "bo" else {}))
-        with progress_bar(f"falsify {spec.name} ({f.method})", total=f.budget, enabled=progress) as bar:
-            done = [0]
+    try:
+        for spec in specs:
+            identity = {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, "method": f.method,
+                        "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic, "policy": fingerprint,
+                        "env": {"id": cfg.env.id, **cfg.env.options},
+                        **({"bo": f.bo_options()} if f.method == "bo" else {})}
+            store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl", identity)
+            falsifier = make_falsifier(f.method, env.param_space, f.seed, **(f.bo_options() if f.method == "bo" else {}))
+            with progress_bar(f"falsify {spec.name} ({f.method})", total=f.budget, enabled=progress) as bar:
+                done = [0]
 
-            def on_batch(res, bar=bar, done=done):
-                bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
-                            n=res.evaluations - done[0])
-                done[0] = res.evaluations
+                def on_batch(res, bar=bar, done=done):
+                    bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
+                                n=res.evaluations - done[0])
+                    done[0] = res.evaluations
 
-            try:
                 results[spec.name] = run_campaign(evaluator.with_spec(spec), falsifier, store, f.budget, f.batch,
                                                   f.seed, on_batch)
-            except BaseException:
-                evaluator.close()
-                raise
-        if plots and results[spec.name].records:
-            plot_falsification(results[spec.name].records, param, run / "figures" / f"falsify_{spec.name}.png",
-                               f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")
-    evaluator.close()
+            if plots and results[spec.name].records:
+                plot_falsification(results[spec.name].records, param, run / "figures" / f"falsify_{spec.name}.png",
+                                   f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")
+    finally:
+        evaluator.close()
     write_counterexamples(run, results, env.param_space, f.exclusion_radius)
     return results

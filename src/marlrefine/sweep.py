@@ -23,8 +23,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
-
 from marlrefine.config import Config, ConfigError, ParallelConfig, parse_config
 
 METHODS = ("bo", "random", "sobol")
@@ -47,6 +45,7 @@ def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, 
 
     from marlrefine.experiment import falsify_policy, load_policy
     from marlrefine.falsify.campaign import distinct_counterexamples
+    from marlrefine.parallel import single_process_env
 
     torch.set_num_threads(1)
     out_dir = Path(out)
@@ -55,7 +54,7 @@ def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, 
     cfg = _task_config(config, method=method, seed=int(seed))
     pol = load_policy(policy)[0]
     res = falsify_policy(cfg, pol, out_dir, [spec], progress=False, plots=False)[spec]
-    space = cfg.make_env(1, **({"n_workers": 1} if "n_workers" in cfg.env.options else {})).param_space
+    space = single_process_env(cfg, 1).param_space
     summary = {"kind": "falsify", "method": method, "spec": spec, "seed": int(seed), "evaluations": res.evaluations,
                "violations": len(res.violations),
                "distinct": len(distinct_counterexamples(res.records, space, cfg.falsify.exclusion_radius)),
@@ -206,6 +205,7 @@ def run_sweep(cfg: Config, policy: str, out: str | Path, seeds: int = 10, method
     bad = [m for m in methods if m not in METHODS]
     if bad:
         raise ConfigError(f"unknown method '{bad[0]}'; use some of {', '.join(METHODS)}")
+    parallel = parallel or cfg.parallel
     spec_names = list(specs) if specs else [s.name for s in cfg.specs]
     for s in spec_names:
         cfg.spec(s)  # unknown names fail here, in one line
@@ -217,7 +217,7 @@ def run_sweep(cfg: Config, policy: str, out: str | Path, seeds: int = 10, method
     todo, results = plan_tasks(cfg, str(policy), seeds, methods, spec_names, refine, out)
     fn = refine_task if refine else campaign_task
     failures: dict[str, str] = {}
-    with progress_bar(f"sweep ({(parallel or cfg.parallel).backend})", total=len(todo) + len(results),
+    with progress_bar(f"sweep ({parallel.backend})", total=len(todo) + len(results),
                       enabled=progress) as bar:
         bar.advance(f"{len(results)} already done", n=len(results))
 
@@ -228,7 +228,7 @@ def run_sweep(cfg: Config, policy: str, out: str | Path, seeds: int = 10, method
                 results[key] = value
             bar.advance(f"last {key}" + (f"  failed {len(failures)}" if failures else ""))
 
-        map_tasks(fn, todo, parallel or cfg.parallel, on_done)
+        map_tasks(fn, todo, parallel, on_done)
     agg = aggregate(results)
     agg["failed"] = failures
     agg["tasks"] = {"done": len(results), "failed": len(failures)}

@@ -54,11 +54,15 @@ def read_log(path: str | Path) -> list[dict]:
                 for row in csv.DictReader(fh)]
 
 
+def _log_row(row: dict) -> dict:
+    return {f: (round(v, 6) if isinstance(v, float) else v) for f, v in row.items()}
+
+
 def write_log(path: str | Path, rows: list[dict]) -> None:
     with open(path, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
         writer.writeheader()
-        writer.writerows({f: (round(v, 6) if isinstance(v, float) else v) for f, v in row.items()} for row in rows)
+        writer.writerows(_log_row(row) for row in rows)
 
 
 def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) -> Samples:
@@ -146,7 +150,7 @@ class MAPPOTrainer:
                 for k in range(1, self.cfg.iterations + 1):
                     row = self.iteration(k)
                     if writer is not None:
-                        writer.writerow({f: (round(v, 6) if isinstance(v, float) else v) for f, v in row.items()})
+                        writer.writerow(_log_row(row))
                         fh.flush()
                     bar.advance(f"return {row['mean_return']:.2f}  success {row['success_rate']:.0%}")
                     if on_checkpoint is not None and (k % self.cfg.checkpoint_every == 0 or k == self.cfg.iterations):
