@@ -17,7 +17,7 @@ from marlrefine.envs.base import ParamSpace
 from marlrefine.experiment import falsify_policy, load_policy
 from marlrefine.falsify import BOFalsifier, BOFitWarning, make_falsifier
 from marlrefine.falsify.campaign import exhaustive_counterexamples
-from marlrefine.falsify.store import StoreError
+from marlrefine.falsify.store import StoreError, read_records
 
 POLICY = "policies/gridworld"
 
@@ -100,7 +100,7 @@ def test_same_command_twice_gives_byte_identical_stores(tmp_path, shipped):
         for spec in ("flame", "collision"):
             a = (tmp_path / method / "a" / "falsify" / f"{spec}.jsonl").read_bytes()
             b = (tmp_path / method / "b" / "falsify" / f"{spec}.jsonl").read_bytes()
-            assert a == b and len(a.splitlines()) == 24
+            assert a == b and len(a.splitlines()) == 1 + 24  # the identity header, then the evaluations
         assert (tmp_path / method / "a" / "figures" / "falsify_flame.png").exists()
 
 
@@ -112,8 +112,7 @@ def test_resume_after_torn_write_equals_uninterrupted(tmp_path, shipped):
     part = tmp_path / "part" / "falsify"
     part.mkdir(parents=True)
     lines = full.splitlines(keepends=True)
-    (part / "flame.jsonl").write_bytes(b"".join(lines[:13]) + lines[13][:20])  # 1.6 batches + a torn line
-    (part / "flame.meta.json").write_bytes((tmp_path / "full" / "falsify" / "flame.meta.json").read_bytes())
+    (part / "flame.jsonl").write_bytes(b"".join(lines[:14]) + lines[14][:20])  # header, 1.6 batches, a torn line
     falsify_policy(c, policy, tmp_path / "part", spec_names=["flame"], progress=False)
     assert (part / "flame.jsonl").read_bytes() == full
 
@@ -127,16 +126,16 @@ def test_kill_9_mid_campaign_then_resume_equals_uninterrupted(tmp_path):
     proc = subprocess.Popen(cmd + ["--out", str(tmp_path / "killed")], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while time.time() < deadline and (not store.exists() or len(store.read_bytes().splitlines()) < 24):
+    while time.time() < deadline and (not store.exists() or len(store.read_bytes().splitlines()) < 25):
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    n_before = len(store.read_bytes().splitlines())
+    n_before = len(store.read_bytes().splitlines()) - 1
     assert 0 < n_before < 96, "the campaign must be killed mid-way"
     again = subprocess.run(cmd + ["--out", str(tmp_path / "killed")], capture_output=True, text=True)
     assert again.returncode == 0, again.stderr
     assert store.read_bytes() == (tmp_path / "ref" / "falsify" / "flame.jsonl").read_bytes()
-    idx = [json.loads(line)["index"] for line in store.read_text().splitlines()]
+    idx = [r["index"] for r in read_records(store)]
     assert idx == list(range(96))  # none lost, none repeated
 
 

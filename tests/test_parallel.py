@@ -14,6 +14,7 @@ import pytest
 
 from marlrefine.config import ConfigError, ParallelConfig, load_config
 from marlrefine.experiment import architecture_for, falsify_policy, new_networks
+from marlrefine.falsify.store import read_records
 from marlrefine.parallel import PositionedPolicy, map_tasks
 from marlrefine.rl.checkpoint import save_checkpoint
 from marlrefine.sweep import aggregate, run_sweep
@@ -70,7 +71,7 @@ def test_local_and_ray_stores_are_byte_identical(env_id, method, ray_cluster, tm
         run = tmp_path / name
         falsify_policy(dataclasses.replace(cfg, parallel=parallel), policy, run, [spec], progress=False, plots=False)
         stores[name] = (run / "falsify" / f"{spec}.jsonl").read_bytes()
-    assert len(stores["local"].splitlines()) == cfg.falsify.budget
+    assert len(stores["local"].splitlines()) == 1 + cfg.falsify.budget  # header + evaluations
     assert stores["ray1"] == stores["local"] and stores["ray2"] == stores["local"]
 
 
@@ -153,7 +154,7 @@ def test_a_killed_sweep_worker_is_retried_and_the_store_stays_consistent(ray_clu
     sweep.join(timeout=300)
     assert not sweep.is_alive() and result["tasks"] == {"done": 1, "failed": 0}
     assert int(pid_file.read_text()) != first_pid  # a new worker process ran the retry
-    records = [json.loads(line) for line in store.read_text().splitlines()]
+    records = read_records(store)
     assert [r["index"] for r in records] == list(range(60))  # nothing lost, nothing twice
     run_sweep(cfg, str(tmp_path / "policy"), tmp_path / "local", seeds=1, methods=("random",), specs=(spec,),
               progress=False)

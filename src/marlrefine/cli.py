@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
+import logging
 import os
 import sys
 from pathlib import Path
@@ -32,8 +32,9 @@ def _user_errors() -> tuple[type[Exception], ...]:
     from marlrefine.falsify.store import StoreError
     from marlrefine.rl.checkpoint import CheckpointError
     from marlrefine.parallel import ParallelError
+    from marlrefine.rundir import RunDirError
     from marlrefine.specs import SpecError
-    return ConfigError, EnvError, CheckpointError, SpecError, StoreError, ParallelError
+    return ConfigError, EnvError, CheckpointError, SpecError, StoreError, ParallelError, RunDirError
 
 
 def _overridden(cfg, section: str, **values):
@@ -53,35 +54,41 @@ def _with_parallel(cfg, args):
                        workers=getattr(args, "workers", None), address=getattr(args, "address", None))
 
 
-def _config_for_policy(args, trained_cfg):
-    """The policy's own config, or ``--config`` (same env) for its specs and options."""
-    from marlrefine.config import ConfigError, load_config
+def _config_for_policy(args, trained_cfg, policy):
+    """The policy's own config, or ``--config`` (same env, same spaces) for its specs and options."""
+    from marlrefine.config import load_config
+    from marlrefine.experiment import check_policy_fits, check_trained_on
 
     if not args.config:
         return trained_cfg
     cfg = load_config(args.config)
-    if cfg.env.id != trained_cfg.env.id:
-        raise ConfigError(f"policy '{args.policy}' was trained on '{trained_cfg.env.id}', the config is for "
-                          f"'{cfg.env.id}'")
+    check_trained_on(cfg, args.policy)
+    check_policy_fits(cfg, policy, f"policy '{args.policy}'")
     return cfg
+
+
+def _positive(flag: str, value: int | None) -> None:
+    from marlrefine.config import ConfigError
+
+    if value is not None and value < 1:
+        raise ConfigError(f"{flag} must be >= 1, got {value}")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
     from marlrefine.experiment import train_policy
 
-    cfg = load_config(args.config)
-    train = cfg.train
-    if args.seed is not None:
-        train = dataclasses.replace(train, seed=args.seed)
-    if args.iterations is not None:
-        train = dataclasses.replace(train, iterations=args.iterations)
-    cfg = dataclasses.replace(cfg, train=train)
-    out = Path(args.out or f"runs/{Path(args.config).stem}/policy")
+    from marlrefine.rundir import prepare_dir
+
+    cfg = _overridden(load_config(args.config), "train", seed=args.seed, iterations=args.iterations)
+    out = prepare_dir(args.out or f"runs/{Path(args.config).stem}/policy")
     command = "marlrefine " + " ".join(sys.argv[1:]) if argv_is_cli() else None
     _, _, meta = train_policy(cfg, out, progress=not args.quiet, command=command, init=args.init)
-    print(f"trained {meta['iterations']} iterations, {meta['steps']} env steps in {meta['train_seconds']} s; "
-          f"final mean return {meta['mean_return']:.3f}, success {meta['success_rate']:.1%}")
+    if meta["mean_return"] is None:
+        print(f"no iterations trained ({meta['iterations']}): the checkpoint holds freshly initialised networks")
+    else:
+        print(f"trained {meta['iterations']} iterations, {meta['steps']} env steps in {meta['train_seconds']} s; "
+              f"final mean return {meta['mean_return']:.3f}, success {meta['success_rate']:.1%}")
     print(f"checkpoint: {out}/ (actor.pt, critic.pt, meta.json, train_log.csv, learning_curve.png, config.toml)")
     return 0
 
@@ -95,9 +102,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from marlrefine.experiment import evaluate_policy, load_policy
+    from marlrefine.rundir import prepare_parent, write_json
 
+    _positive("--episodes", args.episodes)
+    if args.json:
+        prepare_parent(args.json, "--json")
     policy, _, trained_cfg, meta = load_policy(args.policy)
-    cfg = _config_for_policy(args, trained_cfg)  # another config's specs, e.g. to calibrate thresholds
+    cfg = _config_for_policy(args, trained_cfg, policy)  # another config's specs, e.g. to calibrate thresholds
     env = cfg.make_env(1)
     params = env.param_space.enumerate() if args.exhaustive else None
     ev = evaluate_policy(cfg, policy, params=params, episodes=args.episodes, seed=args.seed,
@@ -127,8 +138,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         order = np.array([key[tuple(p)] for p in ev.params])
         reach = sol.goal_reachable[order]
         label = sol.label[order]
-        rate = float(ev.success[reach].mean()) if reach.any() else float("nan")
-        table.add_row("goal reached | a goal path exists", f"{rate:.1%} ({int(ev.success[reach].sum())}/{int(reach.sum())})")
+        rate = float(ev.success[reach].mean()) if reach.any() else None
+        table.add_row("goal reached | a goal path exists",
+                      f"{'n/a' if rate is None else f'{rate:.1%}'} ({int(ev.success[reach].sum())}/{int(reach.sum())})")
         for cls, cnt in sol.counts().items():
             m = label == cls
             if m.any():
@@ -137,7 +149,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         result["exact_classes"] = sol.counts()
     console.print(table)
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     return 0
 
 
@@ -148,12 +160,17 @@ def cmd_falsify(args: argparse.Namespace) -> int:
     from marlrefine.experiment import falsify_policy, load_policy
     from marlrefine.falsify.campaign import distinct_counterexamples
 
+    from marlrefine.experiment import require_specs
+    from marlrefine.rundir import DirectoryLock
+
     policy, _, trained_cfg, _ = load_policy(args.policy)
-    cfg = _overridden(_config_for_policy(args, trained_cfg), "falsify", method=args.method, budget=args.budget,
-                      batch=args.batch, seed=args.seed)
+    cfg = _overridden(_config_for_policy(args, trained_cfg, policy), "falsify", method=args.method,
+                      budget=args.budget, batch=args.batch, seed=args.seed)
     cfg = _with_parallel(cfg, args)
-    names = None if args.spec in (None, "all") else [args.spec]
-    results = falsify_policy(cfg, policy, args.out, names, progress=not args.quiet)
+    names = None if args.spec in (None, "all") else [cfg.spec(args.spec).name]
+    require_specs(cfg)
+    with DirectoryLock(args.out):
+        results = falsify_policy(cfg, policy, args.out, names, progress=not args.quiet)
     space = cfg.make_env(1).param_space
     table = Table(title=f"falsification of {args.policy} ({cfg.falsify.method}, seed {cfg.falsify.seed})")
     for col in ("spec", "evaluations", "counterexamples", "distinct", "lowest robustness", "evals to first"):
@@ -194,7 +211,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     cfg = _with_parallel(load_config(args.config), args)
     out = Path(args.out or f"runs/{Path(args.config).stem}")
-    metrics = run_pipeline(cfg, out, progress=not args.quiet)
+    metrics = run_pipeline(cfg, out, progress=not args.quiet, force=args.force)
     _print_summary(metrics, out)
     return 0
 
@@ -210,7 +227,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     cfg = load_config(args.config or run / "config.toml")
     if args.policy:
         cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, policy=args.policy))
-    metrics = run_pipeline(cfg, run, progress=not args.quiet, falsify=False)
+    metrics = run_pipeline(cfg, run, progress=not args.quiet, falsify=False, force=args.force)
     _print_summary(metrics, run)
     return 0
 
@@ -226,7 +243,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise ConfigError("no policy: pass --policy DIR or set [run] policy in the config")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     specs = [s.strip() for s in args.specs.split(",") if s.strip()] if args.specs else None
-    agg = run_sweep(cfg, policy, args.out, args.seeds, methods, specs, args.refine, progress=not args.quiet)
+    agg = run_sweep(cfg, policy, args.out, args.seeds, methods, specs, args.refine, progress=not args.quiet,
+                    force=args.force)
     print((Path(args.out) / "sweep.md").read_text(), end="")
     print(f"sweep: {args.out}/sweep.json  {args.out}/sweep.md  {args.out}/sweep.png"
           + (f"  ({agg['tasks']['failed']} tasks failed; rerun to retry them)" if agg["tasks"]["failed"] else ""))
@@ -250,6 +268,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+FORCE_HELP = ("recompute the phases whose inputs (config, specs, policy) changed since they ran, "
+              "instead of refusing (see README: Run directories and stores)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from marlrefine import __version__
 
@@ -270,7 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--policy", required=True, help="checkpoint directory")
     e.add_argument("--episodes", type=int, default=100, help="nominal episodes (default 100)")
     e.add_argument("--config", help="evaluate the specs of this config instead of the policy's own")
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--seed", type=int, default=0,
+                   help="seed of the nominal starts and episode seeds (default 0); --exhaustive: the first episode seed")
     e.add_argument("--exhaustive", action="store_true", help="every valid start (integer parameter spaces only)")
     e.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic mode")
     e.add_argument("--json", help="also write the numbers to this JSON file")
@@ -281,8 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--config", help="config with the specs and [falsify] options (default: the policy's own)")
     f.add_argument("--spec", default="all", help="spec name or 'all' (default)")
     f.add_argument("--method", choices=("bo", "random", "sobol"), help="override falsify.method (default bo)")
-    f.add_argument("--budget", type=int, help="evaluations per spec (default 200)")
-    f.add_argument("--batch", type=int, help="evaluations per rollout / BO q (default 8)")
+    f.add_argument("--budget", type=int, help="evaluations per spec (default: the config's falsify.budget)")
+    f.add_argument("--batch", type=int, help="evaluations per rollout / BO q (default: the config's falsify.batch)")
     f.add_argument("--seed", type=int, help="override falsify.seed (default 0)")
     f.add_argument("--out", required=True, help="run directory; re-running the same command resumes it")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -293,6 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("config", help="TOML config; [run] policy = DIR loads π_old instead of training it")
     r.add_argument("--out", help="run directory (default runs/<config>); re-running continues it")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
+    r.add_argument("--force", action="store_true", help=FORCE_HELP)
     _parallel_flags(r)
     r.set_defaults(func=cmd_run)
 
@@ -306,6 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--policy", help="policy checkpoint (default [run] policy)")
     sw.add_argument("--out", required=True, help="sweep directory; re-running skips the finished runs")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.add_argument("--force", action="store_true", help=FORCE_HELP)
     _parallel_flags(sw)
     sw.set_defaults(func=cmd_sweep)
 
@@ -313,7 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--run", required=True, help="run directory with counterexamples.json")
     rf.add_argument("--policy", help="π_old checkpoint the counterexamples were found on")
     rf.add_argument("--config", help="config (default RUN/config.toml)")
-    rf.add_argument("--quiet", action="store_true")
+    rf.add_argument("--quiet", action="store_true", help="no progress bars")
+    rf.add_argument("--force", action="store_true", help=FORCE_HELP)
     rf.set_defaults(func=cmd_refine)
 
     rp = sub.add_parser("report", help="rebuild RUN/report.md and its figures")
@@ -327,6 +353,12 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     parser = build_parser()
     args = parser.parse_args(argv)
+    log = logging.getLogger("marlrefine")
+    if not log.handlers:  # notes (a cut torn line, a recomputed phase) as one line each on stderr
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("marlrefine: %(message)s"))
+        log.addHandler(handler)
+        log.propagate = False
     try:
         # small MLPs: one torch thread is as fast and does not fight the env workers or a second
         # job for the cores (two threads per process slowed a concurrent run several-fold here)
@@ -339,6 +371,11 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except _user_errors() as e:
         print(f"marlrefine: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file system refusal that no check above foresaw: still one line
+        where = f" '{e.filename}'" if e.filename else ""
+        print(f"marlrefine: error: cannot write or read{where}: {e.strerror or e}; check the path and its "
+              f"permissions", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("marlrefine: interrupted; finished checkpoints and logs are kept", file=sys.stderr)

@@ -10,6 +10,7 @@ config that every run stores beside its results.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -20,7 +21,9 @@ from marlrefine.envs import make_env
 from marlrefine.envs.base import VecEnv
 from marlrefine.refine.shaping import ShapingConfig
 from marlrefine.rl.mappo import TrainConfig
+from marlrefine.rl.networks import ACTIVATIONS
 from marlrefine.rl.ppo import PPOConfig
+from marlrefine.rundir import RunDirError, check_name
 from marlrefine.specs import Spec
 
 
@@ -223,6 +226,8 @@ def _build(cls, data: Any, where: str, base: Any = None):
             value = tuple(value)
         elif want is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
+        elif want is float and isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"'{where}.{f.name}' must be a finite number, got {value!r}")
         elif want in (int, float, str, bool) and (not isinstance(value, want) or (want is int and isinstance(value, bool))):
             raise ConfigError(f"'{where}.{f.name}' must be {want.__name__}, got {value!r}")
         kwargs[f.name] = value
@@ -235,13 +240,23 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{source}: unknown section [{unknown[0]}]; sections: {', '.join(sorted(known))}")
+    if "env" in data and not isinstance(data["env"], dict):
+        raise ConfigError(f"{source}: 'env' must be the [env] table, got {data['env']!r}; write [env] id = \"gridworld\"")
     if "env" not in data or "id" not in data.get("env", {}):
         raise ConfigError(f"{source}: missing [env] id, e.g. [env] id = \"gridworld\"")
     env_table = dict(data["env"])
-    env_cfg = EnvConfig(str(env_table.pop("id")), env_table)
+    if not isinstance(env_table["id"], str):
+        raise ConfigError(f"{source}: [env] id must be a string such as \"gridworld\", got {env_table['id']!r}")
+    env_cfg = EnvConfig(env_table.pop("id"), env_table)
+    if not isinstance(data.get("specs", []), list):
+        raise ConfigError(f"{source}: 'specs' must be a list of [[specs]] tables, got {data['specs']!r}")
     specs = []
     for k, s in enumerate(data.get("specs", [])):
         specs.append(_build(SpecConfig, s, f"specs[{k}]"))
+        try:
+            check_name(specs[-1].name, f"specs[{k}].name")
+        except RunDirError as e:
+            raise ConfigError(f"{source}: {e}") from None
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
         raise ConfigError(f"{source}: duplicate spec names in {names}")
@@ -270,6 +285,12 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
         raise ConfigError(f"refine.type2_critic must be 'fresh' or 'copy', got '{cfg.refine.type2_critic}'")
     if cfg.policy.critic not in ("central", "local"):
         raise ConfigError(f"policy.critic must be 'central' or 'local', got '{cfg.policy.critic}'")
+    hidden = cfg.policy.hidden
+    if not hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096 for h in hidden):
+        raise ConfigError(f"policy.hidden must be a non-empty list of layer widths in 1..4096, e.g. [64, 64], "
+                          f"got {list(hidden)!r}")
+    if cfg.policy.activation not in ACTIVATIONS:
+        raise ConfigError(f"policy.activation must be one of {', '.join(ACTIVATIONS)}, got '{cfg.policy.activation}'")
     if cfg.train.num_envs < 1 or cfg.train.iterations < 0 or cfg.train.rollouts < 1:
         raise ConfigError("train.num_envs and train.rollouts must be >= 1, train.iterations >= 0")
     if cfg.parallel.backend not in ("local", "ray"):

@@ -38,6 +38,41 @@ def architecture_for(env: VecEnv, cfg: Config) -> Architecture:
                         critic=p.critic, log_std_init=p.log_std_init)
 
 
+def require_specs(cfg: Config) -> None:
+    """One-line error for a config without ``[[specs]]`` (falsification and refinement need one)."""
+    from marlrefine.config import ConfigError
+
+    if not cfg.specs:
+        raise ConfigError(f"{cfg.source or 'the config'} has no [[specs]]; add at least one, e.g. [[specs]] "
+                          f"name = \"safe\", scope = \"local\", formula = \"always(x[i] > 0)\"")
+
+
+def check_trained_on(cfg: Config, directory: str | Path) -> dict:
+    """The checkpoint's meta.json, after a one-line error if it was trained on another env than the config's
+    (checked before anything else, so the error names the real mismatch)."""
+    from marlrefine.config import ConfigError
+    from marlrefine.rl.checkpoint import read_meta
+
+    meta = read_meta(directory)
+    trained_on = (meta.get("env") or {}).get("id") if isinstance(meta.get("env"), dict) else None
+    if trained_on and trained_on != cfg.env.id:
+        raise ConfigError(f"policy '{directory}' was trained on '{trained_on}', the config is for '{cfg.env.id}'; "
+                          f"use a config for '{trained_on}' or a policy trained on '{cfg.env.id}'")
+    return meta
+
+
+def check_policy_fits(cfg: Config, policy: Policy, name: str = "the policy") -> None:
+    """One-line error when ``policy`` cannot act in the config's env (another layout, agent count, action)."""
+    from marlrefine.config import ConfigError
+
+    want, have = architecture_for(cfg.make_env(1), cfg), policy.arch
+    for key, what in (("n_agents", "agents"), ("obs_dim", "observation size"), ("action", "action space")):
+        if getattr(want, key) != getattr(have, key):
+            raise ConfigError(f"{name} was made for {what} {getattr(have, key)}, but the config's env "
+                              f"'{cfg.env.id}' has {getattr(want, key)}; use the config it was trained with "
+                              f"(its config.toml) or train a policy for this env")
+
+
 def new_networks(arch: Architecture, seed: int) -> tuple[Policy, Critic]:
     """Freshly initialised actor and critic, deterministic in ``seed``."""
     torch.manual_seed(seed)
@@ -138,6 +173,20 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
                    progress: bool = True, plots: bool = True) -> dict[str, "CampaignResult"]:
     """One resumable campaign per spec (cfg.falsify, on the backend of cfg.parallel), stores under
     ``run/falsify/``, ``counterexamples.json`` and the Fig. 4 plots under ``run/figures/``."""
+    from marlrefine.rundir import DirectoryLock, check_name, prepare_dir
+
+    run = prepare_dir(run)
+    require_specs(cfg)
+    specs = cfg.build_specs() if not spec_names else [cfg.spec(n) for n in spec_names]
+    for spec in specs:
+        check_name(spec.name, "spec name")
+    check_policy_fits(cfg, policy)
+    with DirectoryLock(run / "falsify", "falsification store"):
+        return _falsify_locked(cfg, policy, run, specs, progress, plots)
+
+
+def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], progress: bool,
+                    plots: bool) -> dict[str, "CampaignResult"]:
     from marlrefine.falsify import make_falsifier
     from marlrefine.falsify.campaign import run_campaign, write_counterexamples
     from marlrefine.falsify.store import EvaluationStore
@@ -145,11 +194,8 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
     from marlrefine.progress import progress_bar
     from marlrefine.report.plots import plot_falsification
 
-    run = Path(run)
-    (run / "falsify").mkdir(parents=True, exist_ok=True)
     (run / "config.toml").write_text(cfg.to_toml())
     f = cfg.falsify
-    specs = cfg.build_specs() if not spec_names else [cfg.spec(n) for n in spec_names]
     local = cfg.parallel.backend == "local"
     env = cfg.make_env(f.batch) if local else single_process_env(cfg, 1)  # ray: the actors hold the envs
     param = f.plot_param or env.param_space.names[0]

@@ -4,7 +4,9 @@ A/B -> retest π_safe -> metrics -> report.
 
 Every phase saves its output under the run directory (policies as
 checkpoints, results in ``phases/<name>.json``); a re-run loads what is done
-and continues with the phase that was in flight.
+and continues with the phase that was in flight. Each phase's inputs are
+recorded: a re-run with other inputs refuses or (``force``) recomputes what
+they changed (:mod:`marlrefine.run_store`).
 """
 
 from __future__ import annotations
@@ -14,52 +16,23 @@ import json
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from marlrefine.config import Config
-from marlrefine.experiment import architecture_for, falsify_policy, new_networks, train_policy
+from marlrefine.config import Config, ConfigError
+from marlrefine.experiment import (check_trained_on, falsify_policy, new_networks, policy_fingerprint, require_specs,
+                                   train_policy)
+from marlrefine.falsify.store import read_records
 from marlrefine.metrics import corrected_pct, mean_return, policy_distance
 from marlrefine.refine.classify import Replay, classify, corrected_by, replay
 from marlrefine.refine.shaping import type1_reward
 from marlrefine.refine.type1 import train_sub_policy, update_policy
 from marlrefine.refine.type2 import find_saddle_states, safe_behaviour, train_type2
-from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
+from marlrefine.rl.checkpoint import load_checkpoint
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.rollout import MixedStarts
-
-
-class Run:
-    """A run directory with resumable phases."""
-
-    def __init__(self, path: str | Path, cfg: Config, progress: bool = True):
-        self.path, self.cfg, self.progress = Path(path), cfg, progress
-        (self.path / "phases").mkdir(parents=True, exist_ok=True)
-        (self.path / "logs").mkdir(exist_ok=True)
-        self.arch = architecture_for(cfg.make_env(1), cfg)
-
-    def phase_file(self, name: str) -> Path:
-        return self.path / "phases" / f"{name}.json"
-
-    def done(self, name: str) -> dict | None:
-        f = self.phase_file(name)
-        return json.loads(f.read_text()) if f.exists() else None
-
-    def finish(self, name: str, result: dict[str, Any]) -> dict:
-        tmp = self.phase_file(name).with_suffix(".tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        tmp.replace(self.phase_file(name))
-        return result
-
-    def save_policy(self, name: str, policy, critic, **meta) -> Path:
-        return save_checkpoint(self.path / "policies" / name, policy, critic,
-                               {"env": {"id": self.cfg.env.id, "options": self.cfg.env.options},
-                                "config": self.cfg.to_dict(), "phase": name, **meta})
-
-    def load_policy(self, name: str):
-        policy, critic, _ = load_checkpoint(self.path / "policies" / name, expect=self.arch)
-        return policy, critic
+from marlrefine.run_store import Run, counterexample_digest, phase_inputs
+from marlrefine.rundir import DirectoryLock, digest, prepare_dir, write_json
 
 
 def _cex_arrays(cex: list[dict], names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -78,12 +51,20 @@ def _replay_from(d: dict) -> Replay:
                   np.array(d["returns"], float))
 
 
-def obtain_policy(run: Run):
-    """π_old: loaded from ``[run] policy`` or trained into ``run/policies/old``."""
+def given_policy(run: Run):
+    """π_old from ``[run] policy`` (None when the run trains its own)."""
+    if not run.cfg.run.policy:
+        return None
+    check_trained_on(run.cfg, run.cfg.run.policy)
+    policy, critic, _ = load_checkpoint(run.cfg.run.policy, expect=run.arch)
+    return policy, critic, Path(run.cfg.run.policy)
+
+
+def obtain_policy(run: Run, given=None):
+    """π_old: ``given`` (loaded from ``[run] policy``) or trained into ``run/policies/old``."""
     cfg = run.cfg
-    if cfg.run.policy:
-        policy, critic, _ = load_checkpoint(cfg.run.policy, expect=run.arch)
-        return policy, critic, Path(cfg.run.policy)
+    if given is not None:
+        return given
     target = run.path / "policies" / "old"
     if run.done("train") is None:
         t0 = time.perf_counter()
@@ -213,9 +194,7 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
     for c, k, f, a1, a2 in zip(cex, classes, fixed_by, after1.violated, after2.violated):
         c["class"], c["corrected_by"] = str(k), f
         c["violated_after_type1"], c["violated_after_type2"] = bool(a1), bool(a2)
-    tmp = cex_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(cex, indent=2) + "\n")
-    tmp.replace(cex_path)
+    write_json(cex_path, cex)
 
     # -- baselines (paper Fig. 5) --------------------------------------------- #
     baselines = run.done("baselines")
@@ -256,15 +235,36 @@ def refine_counterexamples(run: Run, old, old_critic) -> dict:
     return out
 
 
-def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: bool = True) -> dict:
+def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: bool = True,
+                 force: bool = False) -> dict:
     """The whole loop; returns the metrics (also written to ``metrics.json``) and writes the report.
 
     ``falsify=False`` refines the counterexamples already in ``path/counterexamples.json``.
+    A directory holding results of other inputs is refused, or with ``force`` recomputed from the
+    first phase they changed (:meth:`Run.reconcile`). One process at a time writes a run directory.
     """
-    run = Run(path, cfg, progress)
+    require_specs(cfg)
+    with DirectoryLock(prepare_dir(path)):
+        return _run_locked(Run(path, cfg, progress), falsify, force)
+
+
+def _run_locked(run: Run, falsify: bool, force: bool) -> dict:
+    cfg, progress = run.cfg, run.progress
+    given = given_policy(run)
+    identity = policy_fingerprint(given[0]) if given else "trained from " + digest(phase_inputs(cfg, "")["train"])
+    cex_given = None
+    if not falsify:
+        cex_path = run.path / "counterexamples.json"
+        if not cex_path.exists():
+            raise ConfigError(f"'{run.path}' has no counterexamples.json; run `marlrefine falsify ... --out "
+                              f"{run.path}` first")
+        cex_given = counterexample_digest(json.loads(cex_path.read_text()))
+    run.reconcile(phase_inputs(cfg, identity, cex_given), force, given=not falsify)
+    (run.path / "phases").mkdir(exist_ok=True)
+    (run.path / "logs").mkdir(exist_ok=True)
     (run.path / "config.toml").write_text(cfg.to_toml())
     seconds: dict[str, float] = {}
-    old, old_critic, old_dir = obtain_policy(run)
+    old, old_critic, old_dir = obtain_policy(run, given)
     seconds["train"] = (run.done("train") or {}).get("seconds", 0.0)
     t0 = time.perf_counter()
     if run.done("falsify") is None:
@@ -306,7 +306,7 @@ def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: 
     seconds["replays"] = rp["seconds"]
     metrics = build_metrics(run, refined, m, seconds, old_dir)
     metrics["replays"] = rp["replays"]
-    (run.path / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_json(run.path / "metrics.json", metrics)
     from marlrefine.report.markdown import write_report
     write_report(run.path)
     return metrics
@@ -346,9 +346,9 @@ def build_metrics(run: Run, refined: dict, measured: dict, seconds: dict, old_di
     for spec in cfg.build_specs():
         mine = [c for c in cex if c["spec"] == spec.name]
         store = run.path / "falsify" / f"{spec.name}.jsonl"
-        found = sum(1 for line in store.read_text().splitlines() if json.loads(line)["violated"]) if store.exists() else 0
+        found = sum(r["violated"] for r in read_records(store)) if store.exists() else 0
         retest = run.path / "retest" / "falsify" / f"{spec.name}.jsonl"
-        rt = [json.loads(line) for line in retest.read_text().splitlines()] if retest.exists() else []
+        rt = read_records(retest) if retest.exists() else []
         specs[spec.name] = {
             "found": found, "distinct": len(mine),
             "after_type1": sum(c["violated_after_type1"] for c in mine),

@@ -41,6 +41,8 @@ _ARITH_FN: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide,
 }
 _RESERVED = {"always", "implies", "abs", "min", "max", "i", "j", "and", "or", "not"}
+MAX_FORMULA_CHARS = 10_000  # longer formulas are refused before parsing
+MAX_FORMULA_DEPTH = 200  # nesting of the syntax tree (operators, calls, parentheses)
 
 
 class SpecError(ValueError):
@@ -256,6 +258,16 @@ class Conjunct:
 # --------------------------------------------------------------------------- #
 # Parser                                                                      #
 # --------------------------------------------------------------------------- #
+def _depth(tree: ast.AST) -> int:
+    """Depth of a syntax tree, without recursion (so a hostile formula cannot exhaust the stack)."""
+    deepest, stack = 0, [(tree, 1)]
+    while stack:
+        node, d = stack.pop()
+        deepest = max(deepest, d)
+        stack.extend((child, d + 1) for child in ast.iter_child_nodes(node))
+    return deepest
+
+
 class _Parser:
     def __init__(self, name: str, scope: str, formula: str):
         self.name, self.scope, self.formula = name, scope, formula
@@ -269,12 +281,22 @@ class _Parser:
         text = self.formula.strip()
         if not text:
             raise SpecError(f"spec '{self.name}': the formula is empty; write e.g. 'always(x[i] > 0)'")
+        if len(text) > MAX_FORMULA_CHARS:
+            raise SpecError(f"spec '{self.name}': the formula has {len(text)} characters, at most "
+                            f"{MAX_FORMULA_CHARS} are allowed; split it into several specs")
+        too_deep = SpecError(f"spec '{self.name}': the formula nests more than {MAX_FORMULA_DEPTH} levels deep; "
+                             f"flatten it (min(a, b, c, ...) and max(...) take many arguments) or split it into "
+                             f"several specs")
         try:
             tree = ast.parse(text, mode="eval").body
         except SyntaxError as e:
             raise SpecError(
                 f"spec '{self.name}': malformed formula at column {e.offset}: {e.msg} in '{self.formula}'"
             ) from None
+        except (RecursionError, MemoryError):
+            raise too_deep from None
+        if _depth(tree) > MAX_FORMULA_DEPTH:
+            raise too_deep
         return tuple(self.spec(tree))
 
     # spec := and-of temporal terms | state

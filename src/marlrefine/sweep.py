@@ -7,8 +7,9 @@ Layout under ``--out``::
     falsify/<method>/<spec>/seed<k>/         one campaign: falsify/<spec>.jsonl, result.json
     refine/seed<k>/                          one ``marlrefine run`` (with --refine): metrics.json, ...
 
-A task whose ``result.json`` exists is skipped, so a sweep that was interrupted and is run again
-only runs what did not finish. A task that was cut off mid-way resumes from its own
+A task whose ``result.json`` exists, made from the same inputs (config, policy weights, task),
+is skipped, so a sweep that was interrupted and is run again only runs what did not finish; a
+finished task of other inputs is refused, or recomputed with ``force``. A task that was cut off mid-way resumes from its own
 store (complete batches) or its finished phases, so the files end up the same as those of an
 uninterrupted sweep. Tasks receive the config as a plain dict and paths; on a cluster the policy
 and ``--out`` must be on a filesystem that every node sees.
@@ -18,20 +19,16 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import statistics
 from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
 from marlrefine.config import Config, ConfigError, ParallelConfig, parse_config
+from marlrefine.rundir import DirectoryLock, RunDirError, digest, prepare_dir, write_json
 
 METHODS = ("bo", "random", "sobol")
-
-
-def _write_json(path: Path, data) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
 
 
 def _task_config(config: dict, **falsify) -> Config:
@@ -39,7 +36,7 @@ def _task_config(config: dict, **falsify) -> Config:
     return replace(cfg, falsify=replace(cfg.falsify, **falsify), parallel=ParallelConfig())
 
 
-def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, out: str) -> dict:
+def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, out: str, inputs: str = "") -> dict:
     """One falsification campaign in this process; its summary (also ``out/result.json``)."""
     import torch
 
@@ -58,12 +55,14 @@ def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, 
     summary = {"kind": "falsify", "method": method, "spec": spec, "seed": int(seed), "evaluations": res.evaluations,
                "violations": len(res.violations),
                "distinct": len(distinct_counterexamples(res.records, space, cfg.falsify.exclusion_radius)),
-               "first_counterexample": res.first_counterexample, "lowest_robustness": res.lowest_robustness}
-    _write_json(out_dir / "result.json", summary)
+               "first_counterexample": res.first_counterexample,
+               "lowest_robustness": res.lowest_robustness if res.records else None,
+               "inputs": inputs}
+    write_json(out_dir / "result.json", summary)
     return summary
 
 
-def refine_task(config: dict, policy: str, seed: int, out: str) -> dict:
+def refine_task(config: dict, policy: str, seed: int, out: str, inputs: str = "", force: bool = False) -> dict:
     """One whole ``marlrefine run`` (falsify -> Type-1 -> Type-2 -> baselines -> retest) for one seed."""
     import torch
 
@@ -75,18 +74,23 @@ def refine_task(config: dict, policy: str, seed: int, out: str) -> dict:
     (out_dir / "worker.pid").write_text(str(os.getpid()))
     cfg = _task_config(config, seed=int(seed))
     cfg = replace(cfg, refine=replace(cfg.refine, seed=int(seed)), run=replace(cfg.run, policy=policy))
-    m = run_pipeline(cfg, out_dir, progress=False)
+    m = run_pipeline(cfg, out_dir, progress=False, force=force)
     summary = {"kind": "refine", "seed": int(seed), "specs": m["specs"],
                "distance": m["distance"]["mean"], "return_kept": m["return_kept"],
-               "corrected": {k: v["corrected_pct"] for k, v in m.get("baselines", {}).items()}}
-    _write_json(out_dir / "result.json", summary)
+               "corrected": {k: v["corrected_pct"] for k, v in m.get("baselines", {}).items()}, "inputs": inputs}
+    write_json(out_dir / "result.json", summary)
     return summary
 
 
 def plan_tasks(cfg: Config, policy: str, seeds: int, methods: Sequence[str], specs: Sequence[str], refine: bool,
-               out: Path) -> tuple[list[tuple[str, dict]], dict[str, dict]]:
-    """The (key, kwargs) tasks still to run and the results of those already finished."""
+               out: Path, policy_identity: str = "", force: bool = False) -> tuple[list[tuple[str, dict]], dict[str, dict]]:
+    """The (key, kwargs) tasks still to run and the results of those already finished.
+
+    A finished task whose recorded inputs differ (config without [parallel], policy weights, task)
+    is refused, or with ``force`` deleted and planned again.
+    """
     config = cfg.to_dict()
+    stable = {k: v for k, v in config.items() if k != "parallel"}
     todo, finished = [], {}
     if refine:
         planned = [(f"refine/seed{k}", refine_task, {"seed": k}) for k in range(seeds)]
@@ -95,10 +99,18 @@ def plan_tasks(cfg: Config, policy: str, seeds: int, methods: Sequence[str], spe
                    for m in methods for s in specs for k in range(seeds)]
     for key, fn, kw in planned:
         result = out / key / "result.json"
+        inputs = digest({"config": stable, "policy": policy_identity, "task": kw})
         if result.exists():
-            finished[key] = json.loads(result.read_text())
-        else:
-            todo.append((key, {"config": config, "policy": policy, "out": str(out / key), **kw}))
+            done = json.loads(result.read_text())
+            if done.get("inputs") == inputs:
+                finished[key] = done
+                continue
+            if not force:
+                raise RunDirError(f"sweep task '{out / key}' finished with other inputs (config, specs or policy "
+                                  f"changed); rerun with --force to recompute such tasks, or use another --out")
+            shutil.rmtree(out / key)
+        todo.append((key, {"config": config, "policy": policy, "out": str(out / key), "inputs": inputs,
+                           **({"force": force} if refine else {}), **kw}))
     return todo, finished
 
 
@@ -127,7 +139,7 @@ def aggregate(results: dict[str, dict]) -> dict:
             "distinct_per_seed": [r["distinct"] for r in sorted(rows, key=lambda r: r["seed"])],
             "falsification_rate": sum(r["violations"] > 0 for r in rows) / len(rows),
             "evaluations_to_first": _stats(firsts),
-            "lowest_robustness": _stats([r["lowest_robustness"] for r in rows]),
+            "lowest_robustness": _stats([r["lowest_robustness"] for r in rows if r["lowest_robustness"] is not None]),
         }
     if runs:
         specs = sorted({s for r in runs for s in r["specs"]})
@@ -195,8 +207,19 @@ def plot_sweep(agg: dict, path: Path) -> Path | None:
 
 def run_sweep(cfg: Config, policy: str, out: str | Path, seeds: int = 10, methods: Sequence[str] = ("bo",),
               specs: Sequence[str] | None = None, refine: bool = False, parallel: ParallelConfig | None = None,
-              progress: bool = True) -> dict:
-    """Run what is left of the sweep on ``parallel`` (default: cfg.parallel), then aggregate."""
+              progress: bool = True, force: bool = False) -> dict:
+    """Run what is left of the sweep on ``parallel`` (default: cfg.parallel), then aggregate.
+
+    One process at a time writes ``out``; ``force`` recomputes tasks finished with other inputs.
+    """
+    with DirectoryLock(prepare_dir(out), "sweep directory"):
+        return _sweep_locked(cfg, policy, Path(out), seeds, methods, specs, refine, parallel, progress, force)
+
+
+def _sweep_locked(cfg: Config, policy: str, out: Path, seeds: int, methods: Sequence[str],
+                  specs: Sequence[str] | None, refine: bool, parallel: ParallelConfig | None, progress: bool,
+                  force: bool) -> dict:
+    from marlrefine.experiment import check_trained_on, load_policy, policy_fingerprint
     from marlrefine.parallel import TaskFailure, map_tasks
     from marlrefine.progress import progress_bar
 
@@ -211,10 +234,10 @@ def run_sweep(cfg: Config, policy: str, out: str | Path, seeds: int = 10, method
         cfg.spec(s)  # unknown names fail here, in one line
     if not (Path(policy) / "meta.json").exists():
         raise ConfigError(f"policy '{policy}' has no meta.json; train one (marlrefine train) or pass --policy DIR")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_trained_on(cfg, policy)
+    identity = policy_fingerprint(load_policy(policy)[0])
+    todo, results = plan_tasks(cfg, str(policy), seeds, methods, spec_names, refine, out, identity, force)
     (out / "config.toml").write_text(cfg.to_toml())
-    todo, results = plan_tasks(cfg, str(policy), seeds, methods, spec_names, refine, out)
     fn = refine_task if refine else campaign_task
     failures: dict[str, str] = {}
     with progress_bar(f"sweep ({parallel.backend})", total=len(todo) + len(results),
@@ -232,7 +255,7 @@ def run_sweep(cfg: Config, policy: str, out: str | Path, seeds: int = 10, method
     agg = aggregate(results)
     agg["failed"] = failures
     agg["tasks"] = {"done": len(results), "failed": len(failures)}
-    _write_json(out / "sweep.json", agg)
+    write_json(out / "sweep.json", agg)
     (out / "sweep.md").write_text(markdown_table(agg, failures))
     plot_sweep(agg, out / "sweep.png")
     return agg

@@ -4,27 +4,27 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from marlrefine.envs.base import EnvError, ParamSpace, VecEnv
+from marlrefine.envs.base import EnvError, ParamSpace, VecEnv, check_options
 
 
 def _gridworld(num_envs: int, **options: Any) -> VecEnv:
     from marlrefine.envs.gridworld import GridWorld
-    return GridWorld(num_envs, **options)
+    return GridWorld(num_envs, **check_options(GridWorld, "gridworld", options))
 
 
 def _cacc(num_envs: int, **options: Any) -> VecEnv:
     from marlrefine.envs.cacc import CACC
-    return CACC(num_envs, **options)
+    return CACC(num_envs, **check_options(CACC, "cacc", options))
 
 
 def _multiwalker(num_envs: int, **options: Any) -> VecEnv:
     from marlrefine.envs.multiwalker import Multiwalker
-    return Multiwalker(num_envs, **options)
+    return Multiwalker(num_envs, **check_options(Multiwalker, "multiwalker", options))
 
 
 def _ant(num_envs: int, **options: Any) -> VecEnv:
     from marlrefine.envs.ant import Ant
-    return Ant(num_envs, **options)
+    return Ant(num_envs, **check_options(Ant, "ant", options))
 
 
 REGISTRY: dict[str, Callable[..., VecEnv]] = {"gridworld": _gridworld, "cacc": _cacc, "multiwalker": _multiwalker,

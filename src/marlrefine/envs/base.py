@@ -4,7 +4,9 @@ vectorised cooperative multi-agent env protocol every marlrefine env follows.
 
 from __future__ import annotations
 
+import inspect
 import itertools
+import math
 from abc import ABC, abstractmethod
 from typing import Any, Callable, Sequence
 
@@ -14,6 +16,34 @@ from gymnasium import spaces
 
 class EnvError(ValueError):
     """Bad env input: parameters out of bounds, wrong action shapes, bad options."""
+
+
+def check_options(env_class: type, env_id: str, options: dict[str, Any]) -> dict[str, Any]:
+    """``options`` if each has the type of its default in ``env_class.__init__`` (an int option
+    takes an int, a float one a finite number, a list one a list); else a one-line EnvError.
+    Unknown option names are left to the constructor call (``make_env`` reports them)."""
+    params = inspect.signature(env_class.__init__).parameters
+    for name, value in options.items():
+        default = params[name].default if name in params else None
+        if default is None or default is inspect.Parameter.empty:
+            continue
+        if isinstance(default, bool):
+            ok, kind = isinstance(value, bool), "true or false"
+        elif isinstance(default, int):
+            ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            kind = "a finite number"
+        elif isinstance(default, str):
+            ok, kind = isinstance(value, str), "a string"
+        elif isinstance(default, (tuple, list)):
+            ok, kind = isinstance(value, (tuple, list)), "a list"
+        else:
+            continue
+        if not ok:
+            shown = "" if isinstance(default, (tuple, list)) else f" (default {default!r})"
+            raise EnvError(f"env '{env_id}': option '{name}' must be {kind}{shown}, got {value!r}")
+    return options
 
 
 class ParamSpace:

@@ -49,7 +49,10 @@ class GridLayout:
 
     @classmethod
     def parse(cls, layout: Sequence[str]) -> "GridLayout":
-        lines = [str(r) for r in layout]
+        if isinstance(layout, str) or not all(isinstance(r, str) for r in layout):
+            raise EnvError(f"gridworld layout must be a list of row strings, e.g. [\"....G\", \".....\"], "
+                           f"got {layout!r}")
+        lines = list(layout)
         if not lines or len({len(r) for r in lines}) != 1 or not lines[0]:
             raise EnvError("gridworld layout must be a non-empty list of equal-length strings")
         bad = sorted({ch for r in lines for ch in r} - set(".#GF"))
@@ -58,6 +61,8 @@ class GridLayout:
         grid = np.array([list(r) for r in lines])
         if not (grid == "G").any():
             raise EnvError("gridworld layout needs at least one goal cell 'G'")
+        if not np.isin(grid, (".", "F")).any():
+            raise EnvError("gridworld layout has no valid start cell (every cell is '#' or 'G'); add a '.' cell")
         return cls(len(lines), len(lines[0]), grid == "#", grid == "G", grid == "F")
 
     def cell_reward(self, r: np.ndarray, c: np.ndarray, base: np.ndarray) -> np.ndarray:

@@ -4,7 +4,7 @@ a batch evaluator (one vectorised rollout in this process, or split over Ray act
 
 from __future__ import annotations
 
-import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
@@ -14,6 +14,7 @@ import numpy as np
 from marlrefine.envs.base import ParamSpace, VecEnv
 from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.store import EvaluationStore
+from marlrefine.rundir import write_json
 from marlrefine.rl.evaluate import SpecOutcome, rollout_outcomes
 from marlrefine.rl.networks import Policy
 from marlrefine.specs import Spec
@@ -64,6 +65,10 @@ def run_campaign(evaluator: BatchEvaluator, falsifier: Falsifier, store: Evaluat
     space: ParamSpace = evaluator.param_space
     spec = evaluator.spec
     result = CampaignResult(spec.name, falsifier.method, store.load())
+    if len(result.records) > budget:
+        logging.getLogger("marlrefine").warning(
+            f"note: '{store.path}' already holds {len(result.records)} evaluations, more than the budget of "
+            f"{budget}; nothing new is evaluated and all {len(result.records)} are reported")
     for group in _batches(result.records):
         falsifier.tell(np.array([[r["params"][n] for n in space.names] for r in group]),
                        np.array([r["conjuncts"] for r in group]), np.array([r["violated"] for r in group]))
@@ -122,11 +127,7 @@ def write_counterexamples(run: str | Path, results: dict[str, CampaignResult], s
             items.append({"spec": name, "params": r["params"], "seed": r["seed"], "robustness": r["robustness"],
                           "conjuncts": r["conjuncts"], "violation_step": r["violation_step"], "agents": r["agents"],
                           "method": r["method"], "index": r["index"], "class": None, "corrected_by": None})
-    path = Path(run) / "counterexamples.json"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(items, indent=2) + "\n")
-    tmp.replace(path)
-    return path
+    return write_json(Path(run) / "counterexamples.json", items)
 
 
 def exhaustive_counterexamples(env: VecEnv, policy: Policy, specs: Sequence[Spec], seed: int = 0,

@@ -1,76 +1,147 @@
 """Append-only JSON-lines store of evaluations, one file per spec.
 
-Every batch is appended, flushed and fsynced before the falsifier hears of
-it. On load, a torn last line or an incomplete trailing batch (a crash while
-writing) is cut off, so a resumed campaign re-evaluates exactly that batch
-and the final file equals that of an uninterrupted run. A sidecar
-``<spec>.meta.json`` records the options the store was made with; resuming
-with different ones is refused.
+The first line is a header, ``{"store": "marlrefine-evaluations/1", "identity": {...}}``: the
+options the campaign was made with (spec text, method, seed, policy weights, env). The identity
+lives with the data, so a store is resumed only by the campaign that made it; a file without the
+header is refused, never adopted.
+
+Every batch is appended, flushed and fsynced before the falsifier hears of it. On load, a torn
+last line or an incomplete trailing batch (a crash while writing) is cut off, with one line on
+stderr saying so; a resumed campaign re-evaluates exactly that batch and the final file equals
+that of an uninterrupted run. Any other damage (a line that is not an evaluation record) is a
+one-line :class:`StoreError`.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
 from pathlib import Path
 from typing import Any
 
+FORMAT = "marlrefine-evaluations/1"
+log = logging.getLogger("marlrefine")
+
 
 class StoreError(ValueError):
-    """The store on disk does not belong to this campaign."""
+    """The store on disk does not belong to this campaign, or is damaged."""
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: Any) -> bool:
+    return (isinstance(x, (int, float)) and not isinstance(x, bool)) and math.isfinite(x)
+
+
+def record_problem(rec: Any, position: int) -> str | None:
+    """Why ``rec`` is not the evaluation record expected at ``position`` (None if it is)."""
+    if not isinstance(rec, dict):
+        return f"a {type(rec).__name__}, not an object"
+    missing = [k for k in ("index", "batch", "batch_size", "params", "seed", "robustness", "conjuncts", "violated",
+                           "violation_step") if k not in rec]
+    if missing:
+        return f"no '{missing[0]}' field"
+    if not _is_int(rec["index"]) or rec["index"] != position:
+        return f"index {rec['index']!r} where {position} belongs"
+    if not (_is_int(rec["batch"]) and _is_int(rec["batch_size"]) and rec["batch_size"] >= 1):
+        return "batch and batch_size must be integers"
+    if not isinstance(rec["params"], dict) or not all(_is_number(v) for v in rec["params"].values()):
+        return "params must map names to finite numbers"
+    if not _is_number(rec["robustness"]) or not isinstance(rec["conjuncts"], list) \
+            or not all(_is_number(v) for v in rec["conjuncts"]):
+        return "robustness and conjuncts must be finite numbers"
+    if not isinstance(rec["violated"], bool) or not _is_int(rec["violation_step"]) or not _is_int(rec["seed"]):
+        return "violated must be a bool, violation_step and seed integers"
+    return None
 
 
 class EvaluationStore:
     def __init__(self, path: str | os.PathLike, identity: dict[str, Any]):
         self.path = Path(path)
-        self.meta_path = self.path.with_suffix(".meta.json")
         self.identity = identity
 
+    def _damaged(self, line_no: int, why: str) -> StoreError:
+        return StoreError(f"'{self.path}' line {line_no} is {why}; the store is damaged: move it away to start "
+                          f"this campaign afresh, or use a new --out")
+
+    def _check_identity(self, stored: Any) -> None:
+        if not isinstance(stored, dict):
+            raise self._damaged(1, "a header without an identity")
+        keys = list(self.identity) + [k for k in stored if k not in self.identity]
+        keys.sort(key=lambda k: k != "method")  # the method first: it explains the other differences
+        diff = [k for k in keys if stored.get(k) != self.identity.get(k)]
+        if diff:
+            k = diff[0]
+            hint = f"--method {stored.get(k)}" if k == "method" else "the same options"
+            raise StoreError(f"'{self.path}' was made with {k} = {stored.get(k)!r}, not {self.identity.get(k)!r}; "
+                             f"rerun with {hint} to resume it, or use a new --out")
+
+    def _write_header(self) -> None:
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w") as fh:
+            fh.write(json.dumps({"store": FORMAT, "identity": self.identity}, sort_keys=True) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.path)
+
     def load(self) -> list[dict]:
-        """The complete batches on disk (the file is truncated to them)."""
+        """The complete batches on disk (the file is truncated to them); creates the store if new."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self.meta_path.exists():
-            stored = json.loads(self.meta_path.read_text())
-            diff = sorted(k for k in set(stored) | set(self.identity) if stored.get(k) != self.identity.get(k))
-            if diff:
-                k = diff[0]
-                raise StoreError(f"'{self.path}' was made with {k} = {stored.get(k)!r}, not {self.identity.get(k)!r}; "
-                                 f"rerun with the same options to resume, or use a new --out")
-        else:
-            tmp = self.meta_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(self.identity, indent=2, sort_keys=True) + "\n")
-            os.replace(tmp, self.meta_path)
-        if not self.path.exists():
+        raw = self.path.read_bytes() if self.path.exists() else b""
+        lines = raw.splitlines(keepends=True)
+        if not lines or (len(lines) == 1 and not lines[0].endswith(b"\n")):
+            self._write_header()  # new, or killed while the header was written (os.replace makes that rare)
             return []
-        raw = self.path.read_bytes()
-        records, good_bytes, offset = [], 0, 0
-        for line in raw.splitlines(keepends=True):
-            offset += len(line)
-            if not line.endswith(b"\n"):
-                break  # torn write
+        try:
+            header = json.loads(lines[0])
+        except json.JSONDecodeError:
+            header = None
+        if not isinstance(header, dict) or header.get("store") != FORMAT:
+            raise StoreError(f"'{self.path}' has no marlrefine store header on line 1 (an older store, or not a "
+                             f"store); it is not resumed: move it away, or use a new --out")
+        self._check_identity(header.get("identity"))
+        body = lines[1:]
+        torn = body.pop() if body and not body[-1].endswith(b"\n") else b""
+        records = []
+        for k, line in enumerate(body):
             try:
-                records.append(json.loads(line))
+                rec = json.loads(line)
             except json.JSONDecodeError:
-                break
-            good_bytes = offset
-        # keep whole batches only
-        keep = len(records)
+                raise self._damaged(k + 2, "not valid JSON") from None
+            problem = record_problem(rec, len(records))
+            if problem:
+                raise self._damaged(k + 2, f"not an evaluation record ({problem})")
+            records.append(rec)
+        keep = len(records)  # whole batches only
         if records:
             last = records[-1]["batch"]
             in_last = sum(1 for r in records if r["batch"] == last)
             if in_last < records[-1]["batch_size"]:
                 keep -= in_last
-        if keep < len(records) or good_bytes < len(raw):
-            lines = raw.splitlines(keepends=True)[:keep]
+        if torn or keep < len(records):
             with open(self.path, "wb") as fh:
-                fh.write(b"".join(lines))
+                fh.write(b"".join(lines[: 1 + keep]))
                 fh.flush()
                 os.fsync(fh.fileno())
+            cut = ([f"a torn last line ({len(torn)} bytes)"] if torn else []) + \
+                  ([f"an incomplete batch of {len(records) - keep} evaluations"] if keep < len(records) else [])
+            log.warning(f"note: '{self.path}': cut {' and '.join(cut)} left by an interrupted run; "
+                        f"resuming after evaluation {keep}")
         return records[:keep]
 
     def append(self, records: list[dict]) -> None:
-        data = "".join(json.dumps(r) + "\n" for r in records).encode()
+        data = "".join(json.dumps(r, allow_nan=False) + "\n" for r in records).encode()
         with open(self.path, "ab") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+
+
+def read_records(path: str | os.PathLike) -> list[dict]:
+    """The evaluation records of a finished store (header skipped), for reports and metrics."""
+    lines = Path(path).read_text().splitlines()
+    return [json.loads(line) for line in lines[1:] if line.strip()]

@@ -13,7 +13,7 @@ import torch
 from marlrefine.envs.base import VecEnv
 from marlrefine.rl.networks import Policy
 from marlrefine.rl.rollout import Episodes, ParamStarts, collect_episodes
-from marlrefine.specs import Spec
+from marlrefine.specs import Spec, SpecError
 
 
 @dataclass
@@ -52,8 +52,26 @@ def spec_outcome(spec: Spec, ep: Episodes) -> SpecOutcome:
     violated = ~ok_t.all(axis=1)
     first = np.where(violated, (~ok_t).argmax(axis=1), -1)
     agents = [np.flatnonzero(~ok_agent[b, first[b]]).tolist() if violated[b] else [] for b in range(len(first))]
-    return SpecOutcome(spec.robustness(ep.signals, lengths), spec.conjunct_robustness(ep.signals, lengths),
-                       violated, first, agents)
+    robustness, conjuncts = spec.robustness(ep.signals, lengths), spec.conjunct_robustness(ep.signals, lengths)
+    if not (np.isfinite(robustness).all() and np.isfinite(conjuncts).all()):
+        raise non_finite_robustness(spec, ep, lengths, robustness, conjuncts)
+    return SpecOutcome(robustness, conjuncts, violated, first, agents)
+
+
+def non_finite_robustness(spec: Spec, ep: Episodes, lengths: np.ndarray, robustness: np.ndarray,
+                          conjuncts: np.ndarray) -> SpecError:
+    """The one-line error for a trace whose robustness is not a finite number (never a silent counterexample)."""
+    b = int(np.flatnonzero(~np.isfinite(robustness) | ~np.isfinite(conjuncts).all(axis=1))[0])
+    start = "" if ep.params is None else f" from params {np.round(ep.params[b], 4).tolist()}"
+    steps = spec.step_robustness({k: v[b:b + 1] for k, v in ep.signals.items()}, lengths[b:b + 1])[0]
+    first_in_window = min(c.start for c in spec.terms)
+    if first_in_window >= int(lengths[b]):
+        return SpecError(f"spec '{spec.name}': no step of an episode{start} of {int(lengths[b])} states lies in "
+                         f"the formula's always[a:b] window, so its robustness is undefined; shorten the window")
+    bad = first_in_window + np.flatnonzero(~np.isfinite(steps[first_in_window:int(lengths[b])]))
+    t = int(bad[0]) if bad.size else first_in_window
+    return SpecError(f"spec '{spec.name}': robustness is {steps[t]} at step {t} of the episode{start}: the formula "
+                     f"divides by zero or reads a non-finite signal; guard it, e.g. x / max(y, 1e-6)")
 
 
 def rollout_batches(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray,

@@ -17,6 +17,7 @@ from gymnasium import spaces
 from torch import nn
 
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+ACTIVATIONS = tuple(_ACTIVATIONS)  # the names a [policy] activation may take
 _EPS = 1e-6
 
 

@@ -1,0 +1,161 @@
+"""The run directory of ``marlrefine run`` / ``refine``: resumable phases and the inputs they read.
+
+Layout (see README "Run directories and stores")::
+
+    RUN/.lock                  held while a process writes the run (one writer at a time)
+    RUN/inputs.json            per phase, a digest of every input it reads (see :func:`phase_inputs`)
+    RUN/config.toml            the resolved config of the last run that wrote here
+    RUN/phases/<phase>.json    a finished phase's result
+    RUN/policies/<name>/       checkpoints (old, sub, updated, safe, A, B)
+    RUN/falsify/, RUN/retest/  falsification stores; counterexamples.json; logs/; figures/
+
+A re-run compares the inputs of every phase that has left anything on disk with the recorded
+ones. Phases whose inputs changed are stale: the run refuses, naming the phase and what changed,
+unless ``force`` is given, in which case exactly the stale phases (and so everything that read
+them) are deleted and recomputed. Replays are the exception: they only present results, so a
+stale replay is redone without asking. Nothing else is ever recomputed behind the user's back,
+and a finished phase is never re-run when its inputs are unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+from pathlib import Path
+from typing import Any
+
+from marlrefine.config import Config
+from marlrefine.experiment import architecture_for
+from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
+from marlrefine.rundir import RunDirError, digest, write_json
+
+INPUTS_FORMAT = "marlrefine-run-inputs/1"
+PHASES = ("train", "falsify", "initial", "type1", "type2", "baselines", "retest", "measure", "replays")
+REDONE_SILENTLY = ("replays",)  # presentation only: recomputed when stale, without --force
+_ARTIFACTS = {
+    "train": ("policies/old", "phases/train.json"),
+    "falsify": ("falsify", "counterexamples.json", "figures/falsify_*.png", "phases/falsify.json"),
+    "initial": ("phases/initial.json",),
+    "type1": ("policies/sub", "policies/updated", "logs/sub.csv", "phases/type1.json"),
+    "type2": ("policies/safe", "logs/type2*.csv", "phases/type2.json"),
+    "baselines": ("policies/A", "policies/B", "logs/baseline_a.csv", "phases/baselines.json"),
+    "retest": ("retest", "phases/retest.json"),
+    "measure": ("phases/measure.json",),
+    "replays": ("figures/replay_*.gif", "phases/replays.json"),
+}
+# refinement options that only their own phase reads
+_REFINE_OWN = {"baselines": ("baselines", "baseline_a_iterations"), "retest": ("retest",),
+               "measure": ("distance_episodes",)}
+
+
+def counterexample_digest(cex: list[dict]) -> str:
+    """What refinement reads of ``counterexamples.json`` (not the class fields it writes back)."""
+    return digest([[c["spec"], c["params"], c["seed"]] for c in cex])
+
+
+def phase_inputs(cfg: Config, policy_identity: str, given: str | None = None) -> dict[str, dict[str, str]]:
+    """Per phase, ``{what it reads: digest}``; a phase's inputs include those of the phases it reads.
+
+    ``policy_identity`` names π_old (a digest of its weights, or of the config that trains it);
+    ``given`` is the digest of a ``counterexamples.json`` refined without falsifying (``refine``).
+    The ``[parallel]`` section is in none of them: results do not depend on the backend.
+    """
+    asdict = dataclasses.asdict
+    env = {"[env]": digest({"id": cfg.env.id, **cfg.env.options})}
+    specs = {f"spec '{s.name}'": digest([s.scope, s.formula]) for s in cfg.specs}
+    specs["the list of specs"] = digest([s.name for s in cfg.specs])
+    train = {**env, "[policy]": digest(asdict(cfg.policy)), "[train]": digest(asdict(cfg.train))}
+    falsify = {"π_old": policy_identity, **env, **specs,
+               **({"[falsify]": digest(asdict(cfg.falsify))} if given is None else {"counterexamples.json": given})}
+    refine_all = asdict(cfg.refine)
+    own = {k for keys in _REFINE_OWN.values() for k in keys}
+    refine = {**falsify, "[policy]": digest(asdict(cfg.policy)),
+              "[train] gamma, lam": digest([cfg.train.gamma, cfg.train.lam]),
+              "[refine]": digest({k: v for k, v in refine_all.items() if k not in own})}
+    out = {"train": train if not cfg.run.policy else {}, "falsify": falsify, "initial": falsify,
+           "type1": refine, "type2": refine, "replays": {**refine, "[run] replay_every": digest(cfg.run.replay_every)}}
+    for phase, keys in _REFINE_OWN.items():
+        extra = {k: refine_all[k] for k in keys}
+        if phase == "baselines":
+            extra["train.iterations"] = cfg.train.iterations  # Policy A's default length
+        out[phase] = {**refine, f"[refine] {', '.join(keys)}": digest(extra)}
+    out["retest"]["[falsify]"] = digest(asdict(cfg.falsify))
+    return {p: out[p] for p in PHASES}
+
+
+class Run:
+    """A run directory with resumable phases (see the module docstring)."""
+
+    def __init__(self, path: str | Path, cfg: Config, progress: bool = True):
+        self.path, self.cfg, self.progress = Path(path), cfg, progress
+        self.arch = architecture_for(cfg.make_env(1), cfg)
+
+    # -- phase results --------------------------------------------------------- #
+    def phase_file(self, name: str) -> Path:
+        return self.path / "phases" / f"{name}.json"
+
+    def done(self, name: str) -> dict | None:
+        f = self.phase_file(name)
+        return json.loads(f.read_text()) if f.exists() else None
+
+    def finish(self, name: str, result: dict[str, Any]) -> dict:
+        write_json(self.phase_file(name), result)
+        return result
+
+    def save_policy(self, name: str, policy, critic, **meta) -> Path:
+        return save_checkpoint(self.path / "policies" / name, policy, critic,
+                               {"env": {"id": self.cfg.env.id, "options": self.cfg.env.options},
+                                "config": self.cfg.to_dict(), "phase": name, **meta})
+
+    def load_policy(self, name: str):
+        policy, critic, _ = load_checkpoint(self.path / "policies" / name, expect=self.arch)
+        return policy, critic
+
+    # -- inputs and staleness ---------------------------------------------------- #
+    def artifacts(self, phase: str, given: bool = False) -> list[Path]:
+        """What ``phase`` has left on disk (a given counterexamples.json is input, not output)."""
+        patterns = ("phases/falsify.json",) if phase == "falsify" and given else _ARTIFACTS[phase]
+        return [p for pattern in patterns for p in sorted(self.path.glob(pattern))]
+
+    def stale_phases(self, current: dict[str, dict[str, str]], given: bool = False) -> dict[str, list[str]]:
+        """Started phases whose recorded inputs differ from ``current``: phase -> what changed."""
+        f = self.path / "inputs.json"
+        recorded = json.loads(f.read_text()).get("phases") if f.exists() else None
+        stale = {}
+        for phase in PHASES:
+            if not self.artifacts(phase, given):
+                continue
+            if recorded is None:
+                stale[phase] = ["the run was made without input records (an older marlrefine)"]
+                continue
+            before = recorded.get(phase, {})
+            changed = [k for k in dict.fromkeys([*current[phase], *before]) if before.get(k) != current[phase].get(k)]
+            if changed:
+                stale[phase] = changed
+        return stale
+
+    def reconcile(self, current: dict[str, dict[str, str]], force: bool, given: bool = False) -> list[str]:
+        """Refuse, or (``force``, or only replays stale) delete the stale phases; record ``current``.
+
+        Returns the phases that will be recomputed.
+        """
+        stale = self.stale_phases(current, given)
+        first = next((p for p in PHASES if p in stale), None)
+        if first is not None and not force and any(p not in REDONE_SILENTLY for p in stale):
+            changed = stale[first]
+            more = f" (and {len(changed) - 1} more)" if len(changed) > 1 else ""
+            raise RunDirError(f"run directory '{self.path}' holds results computed from other inputs: "
+                              f"{changed[0]}{more} changed since phase '{first}' ran; rerun with --force to "
+                              f"recompute '{first}' and what depends on it, or use another --out")
+        for phase in stale:
+            for p in self.artifacts(phase, given):
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+        if stale:
+            for name in ("metrics.json", "report.md"):
+                (self.path / name).unlink(missing_ok=True)
+            logging.getLogger("marlrefine").warning(
+                f"note: '{self.path}': recomputing {', '.join(stale)} ({stale[first][0]} changed)")
+        write_json(self.path / "inputs.json", {"format": INPUTS_FORMAT, "phases": current})
+        return list(stale)
