@@ -6,10 +6,11 @@ observation noise off) with the same batch: B parallel copies, n_steps per copy 
 builds it: ``pettingzoo_env_to_vec_env_v1`` (one vector slot per agent, parameter sharing) and
 ``concat_vec_envs_v1`` over B copies in this process (num_cpus=0). Throughput is counted in agent
 steps per second (one env step of 2 walkers = 2), collection and updates included; raw random-action
-stepping of one PettingZoo env is printed beside them, and our rate with the copies sharded over
-2 processes (``n_workers=2``, the shipped config). Our trainer collects whole episodes in lock-step
-(the specs and the reward shaping need whole traces), so while a fresh policy falls after ~60 steps
-most copies idle until the slowest one ends; SB3 resets each slot as it ends. The last line trains
+stepping of one PettingZoo env is printed beside them. Our trainer runs twice: collecting whole
+episodes in lock-step (a copy whose walkers fell idles until the slowest copy ends) and with refill
+(``train.refill``: a finished copy starts its next episode at once, as SB3 resets a slot, while every
+episode stays whole for the specs). The 2-process columns shard our copies over 2 processes
+(``n_workers=2``) against SuperSuit's ``concat_vec_envs_v1(..., num_cpus=2)``. The last line trains
 on from the shipped policy, whose episodes all run the horizon, to show the rate without idling.
 
 Usage: python benchmarks/multiwalker_training.py [--envs 16] [--steps 500] [--iterations 3]
@@ -50,9 +51,10 @@ def raw_agent_steps_per_second(horizon: int, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def ours_agent_steps_per_second(B: int, horizon: int, iterations: int, n_workers: int, init: str = "") -> float:
+def ours_agent_steps_per_second(B: int, horizon: int, iterations: int, n_workers: int, init: str = "",
+                                refill: bool = False) -> float:
     cfg = load_config("configs/multiwalker.toml")
-    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1)
+    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1, refill=refill)
     env = cfg.make_env(B, n_workers=n_workers)
     env_horizon = env.horizon
     assert env_horizon == horizon, f"configs/multiwalker.toml has horizon {env_horizon}, the benchmark {horizon}"
@@ -67,13 +69,13 @@ def ours_agent_steps_per_second(B: int, horizon: int, iterations: int, n_workers
     return trainer.env_steps * env.n_agents / seconds
 
 
-def sb3_agent_steps_per_second(B: int, horizon: int, iterations: int) -> float:
+def sb3_agent_steps_per_second(B: int, horizon: int, iterations: int, num_cpus: int = 0) -> float:
     import supersuit as ss
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
 
     vec = ss.pettingzoo_env_to_vec_env_v1(pettingzoo_env(horizon))
-    vec = ss.concat_vec_envs_v1(vec, B, num_cpus=0, base_class="stable_baselines3")
+    vec = ss.concat_vec_envs_v1(vec, B, num_cpus=num_cpus, base_class="stable_baselines3")
     n_steps = horizon  # per vector slot: B x 2 x horizon agent samples per update, as ours collects
     model = PPO("MlpPolicy", vec, n_steps=n_steps, batch_size=1024, n_epochs=10, learning_rate=6e-4,
                 clip_range=0.3, gamma=0.99, gae_lambda=0.95, ent_coef=0.0, seed=None, verbose=0,
@@ -97,17 +99,22 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore")
+    n, it = args.envs, args.iterations
     raw = raw_agent_steps_per_second(args.steps, args.seconds)
-    ours = ours_agent_steps_per_second(args.envs, args.steps, args.iterations, n_workers=1)
-    sb3 = sb3_agent_steps_per_second(args.envs, args.steps, args.iterations)
-    ours2 = ours_agent_steps_per_second(args.envs, args.steps, args.iterations, n_workers=2)
-    steady = ours_agent_steps_per_second(args.envs, args.steps, args.iterations, n_workers=1, init=args.init)
-    print(f"multiwalker, B = {args.envs}, {args.iterations} updates, agent steps/s (1 torch thread)")
-    print("| raw PettingZoo (random actions) | marlrefine MAPPO, 1 process | SB3 PPO + SuperSuit, 1 process "
-          "| ours / SB3 | ours / raw | marlrefine, n_workers=2 | 2 workers / SB3 |")
-    print("|---|---|---|---|---|---|---|")
-    print(f"| {raw:,.0f} | {ours:,.0f} | {sb3:,.0f} | {ours / sb3:.2f} | {ours / raw:.2f} | {ours2:,.0f} "
-          f"| {ours2 / sb3:.2f} |")
+    lockstep = ours_agent_steps_per_second(n, args.steps, it, n_workers=1)
+    ours = ours_agent_steps_per_second(n, args.steps, it, n_workers=1, refill=True)
+    sb3 = sb3_agent_steps_per_second(n, args.steps, it)
+    ours2 = ours_agent_steps_per_second(n, args.steps, it, n_workers=2, refill=True)
+    sb3_2 = sb3_agent_steps_per_second(n, args.steps, it, num_cpus=2)
+    steady = ours_agent_steps_per_second(n, args.steps, it, n_workers=1, init=args.init)
+    print(f"multiwalker from scratch, B = {n}, {it} updates, agent steps/s (1 torch thread)")
+    print("| raw PettingZoo (random actions) | ours, lock-step, 1 process | ours, refill, 1 process "
+          "| SB3 + SuperSuit, 1 process | refill / SB3 | lock-step / SB3 |")
+    print("|---|---|---|---|---|---|")
+    print(f"| {raw:,.0f} | {lockstep:,.0f} | {ours:,.0f} | {sb3:,.0f} | {ours / sb3:.2f} | {lockstep / sb3:.2f} |")
+    print("| ours, refill, n_workers=2 | SB3 + SuperSuit, num_cpus=2 | ours / SB3 (2 processes each) |")
+    print("|---|---|---|")
+    print(f"| {ours2:,.0f} | {sb3_2:,.0f} | {ours2 / sb3_2:.2f} |")
     print(f"marlrefine MAPPO continuing {args.init} (no early falls, so no copy idles), 1 process: "
           f"{steady:,.0f} agent steps/s = {steady / sb3:.2f} x SB3 from scratch")
 

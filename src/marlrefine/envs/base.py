@@ -194,6 +194,33 @@ class VecEnv(ABC):
     def restore(self, snapshot: dict[str, np.ndarray]) -> np.ndarray:
         """Return to a snapshot; gives the observations of that state."""
 
+    def reset_copies(self, index: np.ndarray, seeds: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """Start new episodes in copies ``index`` only, from ``params`` (k,P) and ``seeds`` (k,); the
+        other copies are untouched. Returns the observations (B,M,O) of every copy.
+
+        This default resets every copy and puts the others back from a snapshot, which needs a
+        snapshot of per-copy arrays (leading dimension B), as the numpy envs have; envs that can
+        reset one copy (the PettingZoo adapter) override it.
+        """
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        before = self.snapshot()
+        params = self.param_space.check_shape(params)
+        full_seeds = np.zeros(self.num_envs, dtype=np.int64)
+        full_params = np.repeat(params[:1], self.num_envs, axis=0)  # rows put back below: any valid row
+        full_seeds[index], full_params[index] = seeds, params
+        self.reset(seed=full_seeds.tolist(), params=full_params)
+        after = self.snapshot()
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[index] = True
+        mixed = {}
+        for k, old in before.items():
+            old, new = np.asarray(old), np.asarray(after[k])
+            if old.shape[:1] != (self.num_envs,):
+                raise EnvError(f"{self.env_id}: reset_copies needs per-copy snapshot arrays; '{k}' has shape "
+                               f"{old.shape}")
+            mixed[k] = np.where(mask.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
+        return self.restore(mixed)
+
     def check_actions(self, actions: np.ndarray) -> np.ndarray:
         """Validate the (B,M,...) action array against the per-agent action space."""
         actions = np.asarray(actions)

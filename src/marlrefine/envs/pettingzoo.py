@@ -135,6 +135,12 @@ class _Copies:
             self.reset_one(b)
         self.state()
 
+    def reset_marked(self) -> None:
+        """Reset only the copies whose "refill" flag is set (a refill of finished copies)."""
+        for b in np.flatnonzero(self.buf["refill"]):
+            self.reset_one(b)
+        self.state()
+
     def step(self) -> None:
         for b in np.flatnonzero(~self.buf["done"]):
             self.step_one(b, self.buf["actions"][b])
@@ -268,7 +274,7 @@ class ParallelEnvVec(VecEnv):
         spec = {"obs": ((B, M, obs_dim), np.float32), "reward": ((B, M), np.float64), "active": ((B, M), bool),
                 "done": ((B,), bool), "success": ((B,), bool), "t": ((B,), np.int64), "seeds": ((B,), np.int64),
                 "params": ((B, P), np.float64), "actions": ((B, M) + act_shape, act_dtype),
-                "restore_t": ((B,), np.int64), "log": ((B, self.horizon, M) + act_shape, act_dtype),
+                "restore_t": ((B,), np.int64), "refill": ((B,), bool), "log": ((B, self.horizon, M) + act_shape, act_dtype),
                 "state": ((B, state_dim if state is not None else 0), np.float32), "sim": ((B, sim_dim), np.float64)}
         spec.update({"sig_" + k: ((B,) + pair[v], np.float64) for k, v in self.signal_shapes.items()})
         self._buf = {k: alloc(shape, dtype) for k, (shape, dtype) in spec.items()}
@@ -349,6 +355,21 @@ class ParallelEnvVec(VecEnv):
         self._log = np.zeros_like(self._log)  # a fresh log: earlier snapshots keep theirs
         self._run("reset")
         return self._buf["obs"].copy()
+
+    def reset_copies(self, index, seeds, params) -> np.ndarray:
+        """New episodes in copies ``index`` only (one env reset each; the others keep stepping)."""
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        p = self.param_space.check_shape(params)
+        if len(p) != len(index) or not self.param_space.valid(p).all():
+            raise EnvError(f"{self.env_id}: reset_copies needs one valid parameter row per copy")
+        b = self._buf
+        b["seeds"][index], b["params"][index] = np.asarray(seeds, np.int64), p
+        b["refill"][:] = False
+        b["refill"][index] = True
+        self._log = self._log.copy()  # earlier snapshots keep their actions
+        self._log[index] = 0
+        self._run("reset_marked")
+        return b["obs"].copy()
 
     def step(self, actions):
         actions = self.check_actions(actions)

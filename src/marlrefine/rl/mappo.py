@@ -38,6 +38,9 @@ class TrainConfig:
     checkpoint_every: int = 10
     epsilon: float = 0.0  # probability of a uniform random action during collection
     epsilon_steps: int = 0  # explore only in the first k steps of each episode (0: every step)
+    # refill finished copies with new episodes until each copy stepped `horizon` times, so no
+    # copy idles while long episodes run (whole episodes still; off: lock-step batches)
+    refill: bool = False
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def to_dict(self) -> dict:
@@ -105,7 +108,8 @@ class MAPPOTrainer:
     def collect(self) -> list[Episodes]:
         return [collect_episodes(self.env, self.policy, self.start, self.rng, self.generator,
                                  critic=self.critic, specs=self.specs, reward_shaping=self.reward_shaping,
-                                 epsilon=self.cfg.epsilon, epsilon_steps=self.cfg.epsilon_steps)
+                                 epsilon=self.cfg.epsilon, epsilon_steps=self.cfg.epsilon_steps,
+                                 refill_steps=self.env.horizon if self.cfg.refill else 0)
                 for _ in range(self.cfg.rollouts)]
 
     def iteration(self, k: int) -> dict:

@@ -9,7 +9,10 @@
   (B,T+1,M), and returns the rewards (B,T,M) to learn from.
 
 Episodes run until every copy is done (or the horizon), so the spec sees
-whole traces. Arrays are (batch, time, agents, ...).
+whole traces. With ``refill_steps > 0`` a copy whose episode ends starts the
+next one at once (a fresh start drawn from the same provider), so no copy
+idles while others still run; the episodes are then repacked one per row,
+each still whole. Arrays are (batch, time, agents, ...).
 """
 
 from __future__ import annotations
@@ -43,9 +46,13 @@ def pick_rows(provider, n: int, k: int, rng: np.random.Generator) -> np.ndarray:
 class NominalStarts:
     """Uncertain parameters drawn from the env's ParamSpace, one seed per copy."""
 
+    def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Parameters (k,P) and seeds (k,) of k starts (what a refill of k copies uses)."""
+        seeds = rng.integers(0, 2**31 - 1, size=k)
+        return env.param_space.sample(k, rng), seeds
+
     def __call__(self, env, rng):
-        seeds = rng.integers(0, 2**31 - 1, size=env.num_envs)
-        params = env.param_space.sample(env.num_envs, rng)
+        params, seeds = self.draw(env, rng, env.num_envs)
         return env.reset(seed=seeds.tolist(), params=params), params, seeds
 
 
@@ -73,8 +80,8 @@ class ParamStarts:
         if len(self.seeds) != len(self.params):
             raise ValueError(f"ParamStarts: {len(self.params)} parameter rows but {len(self.seeds)} seeds")
 
-    def __call__(self, env, rng):
-        rows = pick_rows(self, len(self.params), env.num_envs, rng)
+    def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
+        rows = pick_rows(self, len(self.params), k, rng)
         params, seeds = self.params[rows], self.seeds[rows]
         if self.jitter > 0:
             space = env.param_space
@@ -82,6 +89,10 @@ class ParamStarts:
             moved = space.clip(params + noise)
             keep = (rng.random(len(params)) < 0.5) & space.valid(moved)
             params = np.where(keep[:, None], moved, params)
+        return params, seeds
+
+    def __call__(self, env, rng):
+        params, seeds = self.draw(env, rng, env.num_envs)
         return env.reset(seed=seeds.tolist(), params=params), params, seeds
 
 
@@ -94,12 +105,16 @@ class MixedStarts:
     seeds: np.ndarray
     fraction: float = 0.5
 
-    def __call__(self, env, rng):
-        nominal = env.param_space.sample(env.num_envs, rng)
-        pick = rng.random(env.num_envs) < self.fraction
-        rows = rng.integers(0, len(self.params), size=env.num_envs)
+    def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
+        nominal = env.param_space.sample(k, rng)
+        pick = rng.random(k) < self.fraction
+        rows = rng.integers(0, len(self.params), size=k)
         params = np.where(pick[:, None], np.asarray(self.params, float)[rows], nominal)
-        seeds = np.where(pick, np.asarray(self.seeds)[rows], rng.integers(0, 2**31 - 1, size=env.num_envs))
+        seeds = np.where(pick, np.asarray(self.seeds)[rows], rng.integers(0, 2**31 - 1, size=k))
+        return params, seeds
+
+    def __call__(self, env, rng):
+        params, seeds = self.draw(env, rng, env.num_envs)
         return env.reset(seed=seeds.tolist(), params=params), params, seeds
 
 
@@ -160,15 +175,36 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
                      generator: torch.Generator | None = None, deterministic: bool = False,
                      critic: Critic | None = None, specs: Sequence[Spec] = (),
                      reward_shaping: RewardShaping | None = None, epsilon: float = 0.0,
-                     epsilon_steps: int = 0, snapshots: bool = False) -> Episodes:
+                     epsilon_steps: int = 0, snapshots: bool = False, refill_steps: int = 0) -> Episodes:
     """Roll out B episodes in lock-step until all are done (at most ``env.horizon`` steps).
 
     ``epsilon`` > 0 explores: each agent acts uniformly at random with probability ε, in
     the first ``epsilon_steps`` steps of the episode only when that is > 0 (Type-2 explores
     the decision at the saddle state, then follows the policy). ``snapshots`` keeps
     ``env.snapshot()`` of every state (saddle-state search).
+
+    ``refill_steps > 0`` refills: a copy whose episode ends starts a new one at once from
+    ``start.draw`` (:meth:`VecEnv.reset_copies`), until it has stepped ``refill_steps`` times;
+    the episodes in flight then run to their end. Every episode is returned whole, one per row
+    (so B is the number of episodes), exactly as a lock-step rollout of the same starts gives it.
     """
-    B, M = env.num_envs, env.n_agents
+    if refill_steps > 0:
+        if snapshots or epsilon_steps > 0 or not hasattr(start, "draw"):
+            raise ValueError("refill_steps needs a start provider with draw() (nominal, params, mixed starts) "
+                             "and no snapshots or epsilon_steps")
+        raw = _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps)
+    else:
+        raw = _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, epsilon_steps, snapshots)
+    return _as_episodes(raw, env.n_agents, policy, critic, specs, reward_shaping)
+
+
+def _env_actions(policy: Policy, actions: np.ndarray) -> np.ndarray:
+    return actions.astype(np.int64) if policy.arch.action.kind == "discrete" else actions
+
+
+def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, epsilon_steps, snapshots) -> dict:
+    """Every copy steps until all are done; a finished copy stays frozen (the env's contract)."""
+    B = env.num_envs
     obs, params, seeds = start(env, rng)
     obs_l, state_l, act_l, logp_l, rew_l, active_l = [obs], [env.state()], [], [], [], [env.active()]
     sig_l = [env.signals()]
@@ -180,7 +216,7 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
     for t in range(env.horizon):
         eps = epsilon if (epsilon_steps <= 0 or t < epsilon_steps) else 0.0
         actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=eps)
-        obs, reward, step_done, info = env.step(actions.astype(np.int64) if policy.arch.action.kind == "discrete" else actions)
+        obs, reward, step_done, info = env.step(_env_actions(policy, actions))
         live = ~done
         lengths += live
         newly = step_done & live
@@ -198,17 +234,98 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
             snap_l.append(env.snapshot())
         if done.all():
             break
-    obs_a = np.stack(obs_l, 1)
-    T = len(act_l)
+    return {"obs": np.stack(obs_l, 1), "states": np.stack(state_l, 1), "actions": np.stack(act_l, 1),
+            "log_probs": np.stack(logp_l, 1), "rewards": np.stack(rew_l, 1), "active": np.stack(active_l, 1),
+            "signals": {k: np.stack([s[k] for s in sig_l], 1) for k in sig_l[0]}, "lengths": lengths,
+            "success": success, "truncated": truncated, "params": params, "seeds": np.asarray(seeds),
+            "snapshots": snap_l}
+
+
+def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps) -> dict:
+    """Step every copy, refilling finished ones (see :func:`collect_episodes`); then cut the
+    per-copy streams into whole episodes, one per row, with a finished episode's last state
+    repeated after its end as a frozen lock-step copy would show it."""
+    B = env.num_envs
+    obs, params, seeds = start(env, rng)
+    # after[k]: what the env shows after global step k-1 (after[0]: the first reset), before refills
+    after = {"obs": [obs], "states": [env.state()], "active": [env.active()], "signals": [env.signals()]}
+    act_l, logp_l, rew_l = [], [], []
+    first = {k: list(v) for k, v in after.items()}  # s_0 of each episode, appended per refill
+    ep_copy, ep_start = list(range(B)), [0] * B  # per episode: its copy and global start step
+    ep_params, ep_seeds = [params], [np.asarray(seeds)]
+    current = np.arange(B)  # the episode each copy is running
+    ep_end = {}  # episode -> (steps lived, success, truncated)
+    stepped = np.zeros(B, dtype=np.int64)
+    running = np.ones(B, dtype=bool)
+    k = 0
+    while running.any():
+        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=epsilon)
+        obs, reward, step_done, info = env.step(_env_actions(policy, actions))
+        k += 1
+        stepped += running
+        act_l.append(actions)
+        logp_l.append(np.where(running[:, None], logp, 0.0))
+        rew_l.append(np.where(running[:, None], reward, 0.0))
+        for name, value in (("obs", obs), ("states", env.state()), ("active", env.active()),
+                            ("signals", env.signals())):
+            after[name].append(value)
+        ended = np.flatnonzero(step_done & running)
+        for b in ended:
+            e = int(current[b])
+            ep_end[e] = (k - ep_start[e], bool(info["success"][b]), bool(info["truncated"][b]))
+        running[ended] = False
+        refill = ended[stepped[ended] < refill_steps]
+        if len(refill):
+            p, sd = start.draw(env, rng, len(refill))
+            obs = env.reset_copies(refill, sd, p)
+            fresh = {"obs": obs, "states": env.state(), "active": env.active(), "signals": env.signals()}
+            for name, value in fresh.items():
+                first[name].append({key: v[refill] for key, v in value.items()} if name == "signals" else value[refill])
+            n0 = len(ep_copy)
+            current[refill] = np.arange(n0, n0 + len(refill))
+            ep_copy += refill.tolist()
+            ep_start += [k] * len(refill)
+            ep_params.append(p)
+            ep_seeds.append(np.asarray(sd))
+            running[refill] = True
+    copy_of, start_of = np.array(ep_copy), np.array(ep_start)
+    lengths = np.array([ep_end[e][0] for e in range(len(ep_copy))], dtype=np.int64)
+    T = int(lengths.max())
+    t_idx = np.minimum(np.arange(T + 1)[None, :], lengths[:, None])  # frozen after the end
+    step_of = start_of[:, None] + t_idx  # (E,T+1) global step index of each episode's state t
+    act_idx = start_of[:, None] + np.minimum(np.arange(T)[None, :], np.maximum(lengths[:, None] - 1, 0))
+
+    def episode_view(stream: list, s0: list) -> np.ndarray:
+        arr = np.stack(stream)[step_of, copy_of[:, None]]  # (E,T+1,...)
+        arr[:, 0] = np.concatenate(s0)  # the episodes' first states, in episode order
+        return arr
+
+    out = {name: episode_view(after[name], first[name]) for name in ("obs", "states", "active")}
+    out["signals"] = {key: episode_view([s[key] for s in after["signals"]],
+                                        [s[key] for s in first["signals"]]) for key in after["signals"][0]}
+    lived = (np.arange(T)[None, :] < lengths[:, None])
+    for name, stream in (("actions", act_l), ("log_probs", logp_l), ("rewards", rew_l)):
+        arr = np.stack(stream)[act_idx, copy_of[:, None]]
+        mask = lived.reshape(lived.shape + (1,) * (arr.ndim - 2))
+        out[name] = np.where(mask, arr, 0).astype(arr.dtype) if name != "actions" else arr
+    return {**out, "lengths": lengths, "success": np.array([ep_end[e][1] for e in range(len(ep_copy))]),
+            "truncated": np.array([ep_end[e][2] for e in range(len(ep_copy))]),
+            "params": np.concatenate(ep_params), "seeds": np.concatenate(ep_seeds), "snapshots": None}
+
+
+def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs: Sequence[Spec],
+                 reward_shaping: RewardShaping | None) -> Episodes:
+    """Masks, spec robustness, shaped rewards and values of collected steps (both collectors)."""
+    lengths = raw["lengths"]
+    T = raw["actions"].shape[1]
     alive = np.arange(T + 1)[None, :] < lengths[:, None]  # acting steps 0..len-1
-    active = np.stack(active_l, 1) & alive[..., None]
-    signals = {k: np.stack([s[k] for s in sig_l], 1) for k in sig_l[0]}
+    active = raw["active"] & alive[..., None]
+    signals = raw["signals"]
     ep = Episodes(
-        obs=obs_a, features=policy.features(obs_a), states=np.stack(state_l, 1),
-        actions=np.stack(act_l, 1), log_probs=np.stack(logp_l, 1).astype(np.float32),
-        env_rewards=np.stack(rew_l, 1), rewards=np.stack(rew_l, 1), active=active, lengths=lengths,
-        success=success, truncated=truncated, signals=signals, params=params, seeds=np.asarray(seeds),
-        snapshots=snap_l,
+        obs=raw["obs"], features=policy.features(raw["obs"]), states=raw["states"], actions=raw["actions"],
+        log_probs=raw["log_probs"].astype(np.float32), env_rewards=raw["rewards"], rewards=raw["rewards"],
+        active=active, lengths=lengths, success=raw["success"], truncated=raw["truncated"], signals=signals,
+        params=raw["params"], seeds=raw["seeds"], snapshots=raw["snapshots"],
     )
     for spec in specs:
         ep.robustness[spec.name] = spec.agent_robustness(signals, lengths + 1, n_agents=M)

@@ -1,0 +1,102 @@
+"""Refilled collection: a finished copy starts its next episode at once, and every episode
+still comes back whole, exactly as a lock-step rollout of the same starts gives it."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from marlrefine.config import load_config
+from marlrefine.experiment import architecture_for, load_policy, new_networks
+from marlrefine.rl.mappo import MAPPOTrainer
+from marlrefine.rl.rollout import MixedStarts, NominalStarts, ParamStarts, SnapshotStarts, collect_episodes, gae
+
+
+def same_starts_in_lockstep(cfg, policy, critic, specs, ep, n_workers=None):
+    """The episodes of ``ep`` rolled out again, all at once, in lock-step."""
+    extra = {} if n_workers is None else {"n_workers": n_workers}
+    env = cfg.make_env(len(ep.lengths), **extra)
+    return collect_episodes(env, policy, ParamStarts(ep.params, ep.seeds, order="cycle"), np.random.default_rng(9),
+                            deterministic=True, critic=critic, specs=specs)
+
+
+def assert_same_episodes(ep, ref, specs):
+    T = ep.actions.shape[1]
+    assert ref.actions.shape[1] == T and np.array_equal(ep.lengths, ref.lengths)
+    alive = np.arange(T)[None, :] < ep.lengths[:, None]
+    assert np.array_equal(ep.actions[alive], ref.actions[alive])
+    assert np.array_equal(ep.env_rewards, ref.env_rewards) and np.array_equal(ep.active, ref.active)
+    assert np.array_equal(ep.success, ref.success) and np.array_equal(ep.truncated, ref.truncated)
+    for b, n in enumerate(ep.lengths):  # every visited state, s_0 (the refill's reset) to s_T
+        assert np.array_equal(ep.obs[b, : n + 1], ref.obs[b, : n + 1]), b
+        assert np.array_equal(ep.states[b, : n + 1], ref.states[b, : n + 1]), b
+        assert (ep.obs[b, n + 1:] == ep.obs[b, n]).all()  # after the end: the last state, frozen
+    for s in specs:  # the spec sees each episode's own trace, nothing of the next one
+        for f in (s.robustness, s.step_robustness, s.conjunct_robustness):
+            assert np.array_equal(f(ep.signals, ep.lengths + 1), f(ref.signals, ref.lengths + 1)), s.name
+        assert np.array_equal(ep.robustness[s.name], ref.robustness[s.name])
+    a1, r1 = gae(ep, 0.99, 0.95)
+    a2, r2 = gae(ref, 0.99, 0.95)
+    assert np.array_equal(a1, a2) and np.array_equal(r1, r2)
+
+
+def test_grid_refill_gives_whole_episodes_equal_to_lockstep():
+    policy, critic, cfg, _ = load_policy("policies/gridworld")
+    specs = cfg.build_specs()
+    env = cfg.make_env(8)
+    ep = collect_episodes(env, policy, NominalStarts(), np.random.default_rng(0), deterministic=True, critic=critic,
+                          specs=specs, refill_steps=env.horizon)
+    assert len(ep.lengths) > env.num_envs  # copies were refilled
+    assert ep.num_steps >= env.num_envs * env.horizon  # no copy stopped before it stepped horizon times
+    assert_same_episodes(ep, same_starts_in_lockstep(cfg, policy, critic, specs, ep), specs)
+
+
+@pytest.mark.parametrize("starts", ["params", "mixed"])
+def test_refill_draws_from_the_same_provider(starts):
+    policy, critic, cfg, _ = load_policy("policies/gridworld")
+    env = cfg.make_env(4)
+    rows = np.array([[5, 0, 5, 1], [4, 0, 5, 0]], float)
+    provider = ParamStarts(rows, np.array([3, 4])) if starts == "params" else MixedStarts(rows, np.array([3, 4]), 1.0)
+    ep = collect_episodes(env, policy, provider, np.random.default_rng(0), deterministic=True, critic=critic,
+                          refill_steps=env.horizon)
+    assert len(ep.lengths) > 4 and {tuple(p) for p in ep.params} <= {tuple(r) for r in rows}
+    assert_same_episodes(ep, same_starts_in_lockstep(cfg, policy, critic, [], ep), [])
+
+
+def test_multiwalker_refill_is_whole_and_the_same_for_any_n_workers():
+    cfg = load_config("configs/multiwalker.toml")
+    specs = cfg.build_specs()
+    policy, critic = new_networks(architecture_for(cfg.make_env(1, n_workers=1), cfg), 0)  # falls quickly
+    runs = {}
+    for n_workers in (1, 2):
+        env = cfg.make_env(4, n_workers=n_workers)
+        runs[n_workers] = collect_episodes(env, policy, NominalStarts(), np.random.default_rng(0),
+                                           torch.Generator().manual_seed(0), critic=critic, specs=specs,
+                                           refill_steps=150)
+        env.close()
+    a, b = runs[1], runs[2]
+    assert len(a.lengths) > 4 and np.array_equal(a.lengths, b.lengths)
+    assert np.array_equal(a.obs, b.obs) and np.array_equal(a.actions, b.actions)
+    det = collect_episodes(cfg.make_env(4, n_workers=2), policy, NominalStarts(), np.random.default_rng(1),
+                           deterministic=True, critic=critic, specs=specs, refill_steps=150)
+    assert_same_episodes(det, same_starts_in_lockstep(cfg, policy, critic, specs, det, n_workers=1), specs)
+
+
+def test_refill_needs_a_provider_that_can_draw():
+    policy, critic, cfg, _ = load_policy("policies/gridworld")
+    env = cfg.make_env(2)
+    snap = env.snapshot()
+    with pytest.raises(ValueError, match="refill_steps needs a start provider with draw"):
+        collect_episodes(env, policy, SnapshotStarts(snap, np.zeros((2, 4)), np.zeros(2)), np.random.default_rng(0),
+                         refill_steps=10)
+
+
+def test_the_trainer_with_refill_steps_every_copy_the_horizon():
+    cfg = load_config("configs/gridworld.toml")
+    train = dataclasses.replace(cfg.train, num_envs=8, iterations=1, refill=True)
+    env = cfg.make_env(8)
+    policy, critic = new_networks(architecture_for(env, cfg), 0)
+    trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
+    row = trainer.iteration(1)
+    assert trainer.env_steps >= 8 * env.horizon and row["episodes"] > 8
