@@ -1,5 +1,6 @@
 """Multiwalker on the generic PettingZoo adapter: tilt edits, exact replay, the API test, the README example."""
 
+import json
 import math
 import pathlib
 import subprocess
@@ -154,3 +155,12 @@ def test_replaying_a_stored_counterexample_twice_gives_identical_trajectories():
         assert np.array_equal(ep.obs, first.obs) and np.array_equal(ep.env_rewards, first.env_rewards)
         assert all(np.array_equal(ep.signals[k], first.signals[k]) for k in first.signals)
         assert np.array_equal(ep.lengths, first.lengths)
+
+
+def test_evaluate_reports_the_package_distance_under_task(tmp_path):
+    from marlrefine.cli import main
+
+    out = tmp_path / "ev.json"
+    assert main(["evaluate", "--policy", "policies/multiwalker", "--episodes", "3", "--json", str(out)]) == 0
+    task = json.loads(out.read_text())["task"]["package_distance_m"]
+    assert task["p10"] <= task["median"] and abs(task["median"]) < 50  # metres carried in 500 steps

@@ -126,12 +126,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         table.add_row(f"violation rate '{name}'", f"{v.mean():.1%} ({int(v.sum())}/{n})")
         q = np.percentile(ev.specs[name].robustness, [1, 10, 50])
         table.add_row("  robustness p1 / p10 / median", f"{q[0]:.3g} / {q[1]:.3g} / {q[2]:.3g}")
+    for name, v in ev.task.items():
+        table.add_row(f"task: {name} median / p10", f"{np.median(v):.3g} / {np.percentile(v, 10):.3g}")
     result = {"policy": str(args.policy), "episodes": n, "exhaustive": bool(args.exhaustive),
               "deterministic": not args.stochastic, "mean_return": float(ev.returns.mean()),
               "std_return": float(ev.returns.std()), "success_rate": float(ev.success.mean()),
               "violation_rate": {k: float(v.mean()) for k, v in ev.violated.items()},
               "robustness_percentiles_1_10_50": {k: np.percentile(s.robustness, [1, 10, 50]).tolist()
-                                                 for k, s in ev.specs.items()}}
+                                                 for k, s in ev.specs.items()},
+              "task": {name: {"median": float(np.median(v)), "p10": float(np.percentile(v, 10)),
+                              "mean": float(np.mean(v))} for name, v in ev.task.items()}}
     if args.exhaustive and hasattr(env, "exact_solution"):
         sol = env.exact_solution(cfg.build_specs())
         key = {tuple(p): k for k, p in enumerate(sol.params)}

@@ -194,6 +194,12 @@ class VecEnv(ABC):
     def restore(self, snapshot: dict[str, np.ndarray]) -> np.ndarray:
         """Return to a snapshot; gives the observations of that state."""
 
+    def task_measures(self, signals: dict[str, np.ndarray], lengths: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-episode task figures (name -> (B,)) from collected signals (B,T+1,...) and the
+        episode lengths, e.g. how far a package was carried; ``marlrefine evaluate`` reports them
+        under ``task``. The default has none."""
+        return {}
+
     def reset_copies(self, index: np.ndarray, seeds: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Start new episodes in copies ``index`` only, from ``params`` (k,P) and ``seeds`` (k,); the
         other copies are untouched. Returns the observations (B,M,O) of every copy.

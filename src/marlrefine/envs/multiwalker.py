@@ -21,7 +21,7 @@ carry the edit. ``n_workers`` shards the copies over processes (same results for
 Signals: ``hull_angle[i]`` (rad), ``gap[i,j]`` (horizontal clearance between the
 hull polygons, |x_i - x_j| - 64/30 m; ≤ 0 means the hulls overlap, i.e. collide),
 ``package_angle`` (rad), ``package_height`` (m above the start height, negative
-when it sinks) and ``fallen`` (1 once a walker touched the ground with its hull or
+when it sinks), ``package_x`` (m carried forward since the start) and ``fallen`` (1 once a walker touched the ground with its hull or
 the package the ground, PettingZoo's own failure test). ``info["success"]``: no
 fall and the package moved at least ``success_distance`` (default 3 m) forward.
 """
@@ -80,7 +80,7 @@ class Multiwalker(ParallelEnvVec):
         a, v = float(angle_bound), float(speed_bound)
         space = ParamSpace(PARAM_NAMES, [-a, -v, -v] * N_WALKERS, [a, v, v] * N_WALKERS)
         shapes = {"hull_angle": "agent", "gap": "pair", "package_angle": "global", "package_height": "global",
-                  "fallen": "global"}
+                  "package_x": "global", "fallen": "global"}
         super().__init__(make, num_envs, space, horizon, signals=self._walker_signals, signal_shapes=shapes,
                          set_params=self._set_start, success=self._carried, env_id="multiwalker",
                          n_workers=n_workers)
@@ -106,7 +106,12 @@ class Multiwalker(ParallelEnvVec):
         start = getattr(base, "package_start", (0.0, float(base.package.position[1])))
         fallen = bool(base.game_over or base.fallen_walkers.any())
         return {"hull_angle": angle, "gap": gap, "package_angle": float(base.package.angle),
-                "package_height": float(base.package.position[1]) - start[1], "fallen": float(fallen)}
+                "package_height": float(base.package.position[1]) - start[1],
+                "package_x": float(base.package.position[0]) - start[0], "fallen": float(fallen)}
+
+    def task_measures(self, signals, lengths) -> dict[str, np.ndarray]:
+        """How far each episode carried the package (m, at its last state)."""
+        return {"package_distance_m": signals["package_x"][np.arange(len(lengths)), lengths]}
 
     def _carried(self, env, by_horizon: bool) -> bool:
         base = _base(env)

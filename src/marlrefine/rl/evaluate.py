@@ -4,7 +4,7 @@ involved. Shared by ``marlrefine evaluate``, falsification and refinement."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -33,6 +33,7 @@ class Outcomes:
     lengths: np.ndarray  # (n,)
     success: np.ndarray  # (n,) bool
     specs: dict[str, SpecOutcome]
+    task: dict[str, np.ndarray] = field(default_factory=dict)  # env.task_measures per episode
 
     @property
     def violated(self) -> dict[str, np.ndarray]:
@@ -101,5 +102,7 @@ def rollout_outcomes(env: VecEnv, policy: Policy, specs: Sequence[Spec], params:
         outs[s.name] = SpecOutcome(cat([o.robustness[k] for o, k in per]), cat([o.conjuncts[k] for o, k in per]),
                                    cat([o.violated[k] for o, k in per]), cat([o.first_violation[k] for o, k in per]),
                                    [a for o, k in per for a in o.agents[k]])
+    measures = [(env.task_measures(ep.signals, ep.lengths), k) for ep, k in parts]
+    task = {name: cat([m[name][k] for m, k in measures]) for name in measures[0][0]} if measures else {}
     return Outcomes(params, seeds, cat([ep.returns()[k] for ep, k in parts]), cat([ep.lengths[k] for ep, k in parts]),
-                    cat([ep.success[k] for ep, k in parts]), outs)
+                    cat([ep.success[k] for ep, k in parts]), outs, task)
