@@ -243,7 +243,7 @@ def test_a_store_without_its_header_is_not_adopted(grid_store):
         falsify_policy(cfg, policy, store.parent.parent, ["flame"], progress=False)
 
 
-@pytest.mark.parametrize("line, why", [(b"42\n", "not an evaluation record (a int"),
+@pytest.mark.parametrize("line, why", [(b"42\n", "not an evaluation record (a JSON int"),
                                        (b'{"a": 1}\n', "not an evaluation record (no 'index'"),
                                        (b"{not json\n", "not valid JSON")])
 def test_a_damaged_store_is_one_line(grid_store, line, why):

@@ -40,7 +40,7 @@ def _is_number(x: Any) -> bool:
 def record_problem(rec: Any, position: int) -> str | None:
     """Why ``rec`` is not the evaluation record expected at ``position`` (None if it is)."""
     if not isinstance(rec, dict):
-        return f"a {type(rec).__name__}, not an object"
+        return f"a JSON {type(rec).__name__}, not an object"
     missing = [k for k in ("index", "batch", "batch_size", "params", "seed", "robustness", "conjuncts", "violated",
                            "violation_step") if k not in rec]
     if missing:
