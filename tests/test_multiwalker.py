@@ -12,7 +12,7 @@ from pettingzoo.test import parallel_api_test
 
 from marlrefine.config import load_config
 from marlrefine.envs import EnvError, make_env
-from marlrefine.envs.multiwalker import HULL_LENGTH, _base, as_parallel_env
+from marlrefine.envs.multiwalker import HULL_LENGTH, Multiwalker, _base, as_parallel_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -164,3 +164,32 @@ def test_evaluate_reports_the_package_distance_under_task(tmp_path):
     assert main(["evaluate", "--policy", "policies/multiwalker", "--episodes", "3", "--json", str(out)]) == 0
     task = json.loads(out.read_text())["task"]["package_distance_m"]
     assert task["p10"] <= task["median"] and abs(task["median"]) < 50  # metres carried in 500 steps
+
+
+def test_the_direct_env_steps_exactly_as_pettingzoos_wrapped_parallel_env():
+    import torch
+    from pettingzoo.sisl import multiwalker_v9
+
+    from marlrefine.envs.pettingzoo import ParallelEnvVec
+    from marlrefine.experiment import architecture_for, new_networks
+    from marlrefine.rl.rollout import NominalStarts, collect_episodes
+
+    direct = Multiwalker(6)
+
+    def wrapped():
+        return multiwalker_v9.parallel_env(n_walkers=2, position_noise=0.0, angle_noise=0.0, max_cycles=500,
+                                           remove_on_fall=False)
+
+    reference = ParallelEnvVec(wrapped, 6, direct.param_space, 500, signals=direct._walker_signals,
+                               signal_shapes=direct.signal_shapes, set_params=direct._set_start,
+                               success=direct._carried, env_id="multiwalker")
+    cfg = load_config("configs/multiwalker.toml")
+    policy, critic = new_networks(architecture_for(direct, cfg), 3)  # falls at different times
+    eps = [collect_episodes(env, policy, NominalStarts(), np.random.default_rng(5), torch.Generator().manual_seed(5),
+                            critic=critic, refill_steps=120) for env in (direct, reference)]
+    a, b = eps
+    assert len(a.lengths) > 6 and np.array_equal(a.lengths, b.lengths)
+    for name in ("obs", "states", "actions", "env_rewards", "active", "success", "truncated"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    for k in a.signals:
+        assert np.array_equal(a.signals[k], b.signals[k]), k

@@ -43,8 +43,77 @@ PARAM_NAMES = ("hull_angle0", "vx0", "vy0", "hull_angle1", "vx1", "vy1")
 
 
 def _base(env) -> Any:
-    """The MultiWalkerEnv under PettingZoo's parallel wrapper."""
+    """The MultiWalkerEnv under PettingZoo's parallel wrapper (or under :class:`DirectMultiwalker`)."""
     return env.unwrapped.env
+
+
+class DirectMultiwalker:
+    """``multiwalker_v9.parallel_env`` without its wrapper layers: the same ParallelEnv calls
+    (reset, step, agents, spaces, render, close, unwrapped) made straight on PettingZoo's
+    ``raw_env`` and its ``MultiWalkerEnv``.
+
+    PettingZoo's parallel env steps through ``aec_to_parallel``, the order-enforcing and
+    clip-out-of-bounds wrappers. Together they took 30 % of a training iteration, against
+    47 % for the Box2D step itself (BENCHMARKS.md). This class makes the same calls in the
+    same order: each walker's action, clipped to the box and cast to float32, goes to
+    ``MultiWalkerEnv.step(action, i, is_last)``. The rewards are ``get_last_rewards()`` and the
+    terminations ``get_last_dones()``, all of them True at ``max_cycles``, and the observations
+    are ``observe(i)``. The trajectories are therefore identical (a test compares them with
+    the wrapped env step by step). Multiwalker ends the episode for every walker together:
+    ``terminate_on_fall`` with ``remove_on_fall = False``, as we build it.
+    """
+
+    metadata = {"name": "multiwalker_v9_direct", "is_parallelizable": True}
+
+    def __init__(self, **kwargs):
+        from pettingzoo.sisl.multiwalker.multiwalker import raw_env
+
+        self._raw = raw_env(**kwargs)
+        self.possible_agents = list(self._raw.possible_agents)
+        self.agents: list[str] = []
+        self.render_mode = self._raw.render_mode
+        space = self._raw.action_space(self.possible_agents[0])
+        self._low, self._high = space.low, space.high
+
+    @property
+    def unwrapped(self):
+        return self._raw
+
+    def observation_space(self, agent):
+        return self._raw.observation_space(agent)
+
+    def action_space(self, agent):
+        return self._raw.action_space(agent)
+
+    def reset(self, seed=None, options=None):
+        self._raw.reset(seed=seed, options=options)
+        self.agents = self.possible_agents[:]
+        base = self._raw.env
+        return {a: base.observe(i) for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
+
+    def step(self, actions):
+        base = self._raw.env
+        n = len(self.agents)
+        for i, agent in enumerate(self.agents):
+            act = np.asarray(actions[agent], dtype=np.float32)
+            base.step(np.clip(act, self._low, self._high), i, i == n - 1)
+        rewards = {a: base.last_rewards[i] for i, a in enumerate(self.agents)}
+        over = base.frames >= base.max_cycles
+        terminations = {a: bool(over or base.last_dones[i]) for i, a in enumerate(self.agents)}
+        observations = {a: base.observe(i) for i, a in enumerate(self.agents)}
+        truncations = {a: False for a in self.agents}
+        infos = {a: {} for a in self.agents}
+        self.agents = [a for a in self.agents if not terminations[a]]
+        return observations, rewards, terminations, truncations, infos
+
+    def render(self):
+        return self._raw.render()
+
+    def state(self):
+        return self._raw.state()
+
+    def close(self):
+        self._raw.close()
 
 
 def tilt_walker(walker, angle: float, vx: float, vy: float) -> None:
@@ -68,14 +137,11 @@ class Multiwalker(ParallelEnvVec):
                  n_workers: int = 1):
         if not 0 < angle_bound <= math.pi or not speed_bound > 0:
             raise EnvError("multiwalker: need 0 < angle_bound <= pi and speed_bound > 0")
-        from pettingzoo.sisl import multiwalker_v9
-
         self.success_distance = float(success_distance)
 
         def make():
-            return multiwalker_v9.parallel_env(n_walkers=N_WALKERS, position_noise=0.0, angle_noise=0.0,
-                                               max_cycles=horizon, remove_on_fall=False,
-                                               render_mode=render_mode)
+            return DirectMultiwalker(n_walkers=N_WALKERS, position_noise=0.0, angle_noise=0.0, max_cycles=horizon,
+                                     remove_on_fall=False, render_mode=render_mode)
 
         a, v = float(angle_bound), float(speed_bound)
         space = ParamSpace(PARAM_NAMES, [-a, -v, -v] * N_WALKERS, [a, v, v] * N_WALKERS)
