@@ -151,6 +151,7 @@ class CACC(VecEnv):
         self._t = np.zeros(B, dtype=np.int64)
         self._collided = np.zeros(B, dtype=bool)
         self._reward = np.zeros((B, 3))
+        self._current_obs = self._obs()  # state() before the first reset: the all-zero state's
 
     # -- geometry ------------------------------------------------------------ #
     def _nearest(self) -> None:
@@ -195,7 +196,7 @@ class CACC(VecEnv):
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._collided = (self._gaps() <= 0).any(axis=(1, 2))
         self._reward = np.zeros((self.num_envs, 3))
-        return self._obs()
+        return self._observe()
 
     def episode_done(self) -> np.ndarray:
         return self._collided | (self._t >= self.horizon)
@@ -224,7 +225,7 @@ class CACC(VecEnv):
         self._reward = np.where(live[:, None], reward, 0.0)
         done = self.episode_done()
         success = done & ~self._collided
-        return self._obs(), self._reward.copy(), done, {"success": success, "truncated": success,
+        return self._observe(), self._reward.copy(), done, {"success": success, "truncated": success,
                                                          "active": self.active()}
 
     def _neighbour_gaps(self, gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,7 +262,13 @@ class CACC(VecEnv):
         return obs.astype(np.float32)
 
     def state(self) -> np.ndarray:
-        return self._obs().reshape(self.num_envs, -1)
+        return self._current_obs.reshape(self.num_envs, -1).copy()
+
+    def _observe(self) -> np.ndarray:
+        """Observations of the state just reached (reset, step, restore): computed once and kept
+        for state(), which is the same numbers flattened."""
+        self._current_obs = self._obs()
+        return self._current_obs.copy()
 
     def snapshot(self) -> dict[str, np.ndarray]:
         return {"car": self._car.copy(), "actuator": self._actuator.copy(), "idx": self._idx.copy(),
@@ -281,7 +288,7 @@ class CACC(VecEnv):
         self._car, self._idx, self._t = car.copy(), idx.copy(), t.copy()
         self._actuator = actuator.copy()
         self._collided, self._reward = collided.copy(), reward.copy()
-        return self._obs()
+        return self._observe()
 
     # -- rendering ------------------------------------------------------------ #
     def render_frame(self, index: int = 0, size: int = 400, half_width: float = 20.0) -> np.ndarray:

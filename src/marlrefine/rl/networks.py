@@ -125,7 +125,10 @@ class Policy(nn.Module):
 
     def log_prob_features(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """log π(a|s) on feature rows x (…, D); actions as sent to the env."""
-        out = self._head(x)
+        return self._log_prob_of_head(self._head(x), actions)
+
+    def _log_prob_of_head(self, out: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log π(a|s) from the head's output on the rows (the same arithmetic as log_prob_features)."""
         if self.arch.action.kind == "discrete":
             return torch.log_softmax(out, dim=-1).gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
         y = (2.0 * (actions - self.low) / (self.high - self.low) - 1.0).clamp(-1 + _EPS, 1 - _EPS)
@@ -176,7 +179,7 @@ class Policy(nn.Module):
             else:
                 uniform = self.low + torch.rand(a.shape, generator=generator) * (self.high - self.low)
             a = torch.where(explore.reshape(explore.shape + (1,) * (a.dim() - 2)), uniform, a)
-        logp = self.log_prob_features(x, a)
+        logp = self._log_prob_of_head(out, a)  # the head is a function of x alone: computed once
         return a.numpy(), logp.numpy()
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> torch.Tensor:
