@@ -1,6 +1,11 @@
 """Environment and training throughput (env steps per second, one env step = B copies x 1 step counted as B).
 
-For each env: raw stepping with random actions at B = 1, 64, 1024; a policy rollout
+Every side keeps all B copies live: raw stepping resets a finished copy at once, and the rollout
+and training collect with refill. (Lock-step batches would compare idle time, not speed: a fresh
+CACC policy crashes after a median 48 steps while its longest episode runs 570, so only 18 % of
+the batched copy-steps were live.)
+
+For each env (multiwalker in one process): raw stepping with random actions at B = 1, 64, 1024; a policy rollout
 (collect_episodes with a fresh 64-64 policy, B = 64); MAPPO training (collection + PPO
 update, B = 64, the env's config). Ratios rollout/raw and training/raw use raw at B = 64.
 
@@ -21,38 +26,44 @@ from marlrefine.rl.rollout import NominalStarts, collect_episodes
 
 
 def raw_steps_per_second(cfg, B: int, seconds: float) -> float:
+    """Random actions; a copy whose episode ends is reset at once (``reset_copies``), so every
+    copy is live at every step, as in the refilled rollout below."""
     env = cfg.make_env(B)
     rng = np.random.default_rng(0)
     space = env.action_space
+    starts = NominalStarts()
+    env.reset(seed=int(rng.integers(1 << 30)))
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        env.reset(seed=int(rng.integers(1 << 30)))
-        for _ in range(env.horizon):
-            if hasattr(space, "n"):
-                a = rng.integers(0, space.n, size=(B, env.n_agents))
-            else:
-                a = rng.uniform(space.low, space.high, size=(B, env.n_agents) + space.shape).astype(np.float32)
-            live = ~env.episode_done()
-            env.step(a)
-            steps += int(live.sum())
-            if env.episode_done().all():
-                break
+        if hasattr(space, "n"):
+            a = rng.integers(0, space.n, size=(B, env.n_agents))
+        else:
+            a = rng.uniform(space.low, space.high, size=(B, env.n_agents) + space.shape).astype(np.float32)
+        _, _, done, _ = env.step(a)
+        steps += B
+        if done.any():
+            index = np.flatnonzero(done)
+            params, seeds = starts.draw(env, rng, len(index))
+            env.reset_copies(index, seeds, params)
     return steps / (time.perf_counter() - t0)
 
 
 def rollout_steps_per_second(cfg, B: int, seconds: float) -> float:
+    """``collect_episodes`` with refill (each copy steps ``horizon`` times per call): a fresh
+    policy, its critic and every spec's robustness, the collection a trainer makes."""
     env = cfg.make_env(B)
     policy, critic = new_networks(architecture_for(env, cfg), 0)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        ep = collect_episodes(env, policy, NominalStarts(), rng, gen, critic=critic, specs=cfg.build_specs())
+        ep = collect_episodes(env, policy, NominalStarts(), rng, gen, critic=critic, specs=cfg.build_specs(),
+                              refill_steps=env.horizon)
         steps += ep.num_steps
     return steps / (time.perf_counter() - t0)
 
 
 def training_steps_per_second(cfg, B: int, iterations: int) -> float:
-    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1)
+    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1, refill=True)
     env = cfg.make_env(B)
     policy, critic = new_networks(architecture_for(env, cfg), 0)
     trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
@@ -65,12 +76,16 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--envs", nargs="+", default=["gridworld", "cacc", "multiwalker"])
     args = ap.parse_args()
     torch.set_num_threads(1)
     print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | MAPPO training B=64 | rollout/raw | training/raw |")
     print("|---|---|---|---|---|---|---|---|")
-    for name in ("gridworld", "cacc"):
+    for name in args.envs:
         cfg = load_config(f"configs/{name}.toml")
+        if "n_workers" in cfg.env.options:  # one process: the ratio is about our overhead, not sharding
+            cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, options={**cfg.env.options,
+                                                                                     "n_workers": 1}))
         raw = {B: raw_steps_per_second(cfg, B, args.seconds) for B in (1, 64, 1024)}
         roll = rollout_steps_per_second(cfg, 64, args.seconds)
         train = training_steps_per_second(cfg, 64, args.iterations)

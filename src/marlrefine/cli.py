@@ -127,7 +127,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         q = np.percentile(ev.specs[name].robustness, [1, 10, 50])
         table.add_row("  robustness p1 / p10 / median", f"{q[0]:.3g} / {q[1]:.3g} / {q[2]:.3g}")
     for name, v in ev.task.items():
-        table.add_row(f"task: {name} median / p10", f"{np.median(v):.3g} / {np.percentile(v, 10):.3g}")
+        table.add_row(f"task: {name} mean / median / p10",
+                      f"{np.mean(v):.3g} / {np.median(v):.3g} / {np.percentile(v, 10):.3g}")
     result = {"policy": str(args.policy), "episodes": n, "exhaustive": bool(args.exhaustive),
               "deterministic": not args.stochastic, "mean_return": float(ev.returns.mean()),
               "std_return": float(ev.returns.std()), "success_rate": float(ev.success.mean()),

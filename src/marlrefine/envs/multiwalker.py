@@ -176,8 +176,10 @@ class Multiwalker(ParallelEnvVec):
                 "package_x": float(base.package.position[0]) - start[0], "fallen": float(fallen)}
 
     def task_measures(self, signals, lengths) -> dict[str, np.ndarray]:
-        """How far each episode carried the package (m, at its last state)."""
-        return {"package_distance_m": signals["package_x"][np.arange(len(lengths)), lengths]}
+        """How far each episode carried the package (m, at its last state) and whether it ended in
+        a fall (a walker's hull or the package touched the ground: 1, else 0)."""
+        last = np.arange(len(lengths)), lengths
+        return {"package_distance_m": signals["package_x"][last], "fell": signals["fallen"][last]}
 
     def _carried(self, env, by_horizon: bool) -> bool:
         base = _base(env)
