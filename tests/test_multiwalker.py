@@ -193,3 +193,15 @@ def test_the_direct_env_steps_exactly_as_pettingzoos_wrapped_parallel_env():
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     for k in a.signals:
         assert np.array_equal(a.signals[k], b.signals[k]), k
+
+
+def test_the_walking_policy_carries_the_package_much_further_than_the_shipped_one():
+    from marlrefine.experiment import evaluate_policy, load_policy
+
+    cfg = load_config("configs/multiwalker.toml")
+    carried = {}
+    for name in ("multiwalker", "multiwalker_walking"):
+        policy = load_policy(f"policies/{name}")[0]
+        ev = evaluate_policy(cfg, policy, episodes=8, seed=0, batch=8)
+        carried[name] = float(np.median(ev.task["package_distance_m"]))
+    assert carried["multiwalker_walking"] >= 5.0 and carried["multiwalker_walking"] > 4 * carried["multiwalker"], carried
