@@ -205,3 +205,11 @@ def test_the_walking_policy_carries_the_package_much_further_than_the_shipped_on
         ev = evaluate_policy(cfg, policy, episodes=8, seed=0, batch=8)
         carried[name] = float(np.median(ev.task["package_distance_m"]))
     assert carried["multiwalker_walking"] >= 5.0 and carried["multiwalker_walking"] > 4 * carried["multiwalker"], carried
+
+
+def test_fall_penalties_are_env_options_that_reach_pettingzoo():
+    env = make_env("multiwalker", 1, terminate_reward=-400.0, fall_reward=-20.0)
+    base = _base(env.envs[0])
+    assert base.terminate_reward == -400.0 and base.fall_reward == -20.0
+    with pytest.raises(EnvError, match="option 'terminate_reward' must be a finite number"):
+        make_env("multiwalker", 1, terminate_reward="big")

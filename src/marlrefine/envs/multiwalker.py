@@ -4,7 +4,8 @@ Built on :class:`~marlrefine.envs.pettingzoo.ParallelEnvVec` over the current
 ``pettingzoo.sisl.multiwalker_v9`` with 2 walkers and observation noise off
 (``position_noise = angle_noise = 0``), PettingZoo's rewards (shared, forward
 progress of the package, -100 when a walker falls or the package drops) and
-``max_cycles = horizon``.
+``max_cycles = horizon``. ``terminate_reward`` (-100, PettingZoo's default) and ``fall_reward``
+(-10) are PettingZoo's penalties for a fall that ends the episode and for a fallen walker.
 
 Uncertain parameters (6): ``hull_angle0, vx0, vy0, hull_angle1, vx1, vy1``. The
 paper's table gives hull angle (0, 2π) and velocities (-1, 1). An initial tilt of
@@ -134,14 +135,15 @@ class Multiwalker(ParallelEnvVec):
 
     def __init__(self, num_envs: int = 1, horizon: int = HORIZON, angle_bound: float = 0.5,
                  speed_bound: float = 1.0, success_distance: float = 3.0, render_mode: str | None = None,
-                 n_workers: int = 1):
+                 n_workers: int = 1, terminate_reward: float = -100.0, fall_reward: float = -10.0):
         if not 0 < angle_bound <= math.pi or not speed_bound > 0:
             raise EnvError("multiwalker: need 0 < angle_bound <= pi and speed_bound > 0")
         self.success_distance = float(success_distance)
 
         def make():
             return DirectMultiwalker(n_walkers=N_WALKERS, position_noise=0.0, angle_noise=0.0, max_cycles=horizon,
-                                     remove_on_fall=False, render_mode=render_mode)
+                                     remove_on_fall=False, render_mode=render_mode,
+                                     terminate_reward=terminate_reward, fall_reward=fall_reward)
 
         a, v = float(angle_bound), float(speed_bound)
         space = ParamSpace(PARAM_NAMES, [-a, -v, -v] * N_WALKERS, [a, v, v] * N_WALKERS)
