@@ -223,12 +223,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_refine(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
-    from marlrefine.pipeline import run_pipeline
+    from marlrefine.pipeline import require_counterexamples, run_pipeline
 
     run = Path(args.run)
-    if not (run / "counterexamples.json").exists():
-        from marlrefine.config import ConfigError
-        raise ConfigError(f"'{run}' has no counterexamples.json; run `marlrefine falsify ... --out {run}` first")
+    require_counterexamples(run)  # before reading the run's config.toml
     cfg = load_config(args.config or run / "config.toml")
     if args.policy:
         cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, policy=args.policy))

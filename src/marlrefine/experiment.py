@@ -54,18 +54,20 @@ def check_trained_on(cfg: Config, directory: str | Path) -> dict:
     from marlrefine.rl.checkpoint import read_meta
 
     meta = read_meta(directory)
-    trained_on = (meta.get("env") or {}).get("id") if isinstance(meta.get("env"), dict) else None
+    env = meta.get("env")
+    trained_on = env.get("id") if isinstance(env, dict) else None
     if trained_on and trained_on != cfg.env.id:
         raise ConfigError(f"policy '{directory}' was trained on '{trained_on}', the config is for '{cfg.env.id}'; "
                           f"use a config for '{trained_on}' or a policy trained on '{cfg.env.id}'")
     return meta
 
 
-def check_policy_fits(cfg: Config, policy: Policy, name: str = "the policy") -> None:
-    """One-line error when ``policy`` cannot act in the config's env (another layout, agent count, action)."""
+def check_policy_fits(cfg: Config, policy: Policy, name: str = "the policy", env: VecEnv | None = None) -> None:
+    """One-line error when ``policy`` cannot act in the config's env (another layout, agent count, action);
+    ``env`` is one already built from the config (else one copy is built)."""
     from marlrefine.config import ConfigError
 
-    want, have = architecture_for(cfg.make_env(1), cfg), policy.arch
+    want, have = architecture_for(env if env is not None else cfg.make_env(1), cfg), policy.arch
     for key, what in (("n_agents", "agents"), ("obs_dim", "observation size"), ("action", "action space")):
         if getattr(want, key) != getattr(have, key):
             raise ConfigError(f"{name} was made for {what} {getattr(have, key)}, but the config's env "
@@ -180,7 +182,6 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
     specs = cfg.build_specs() if not spec_names else [cfg.spec(n) for n in spec_names]
     for spec in specs:
         check_name(spec.name, "spec name")
-    check_policy_fits(cfg, policy)
     with DirectoryLock(run / "falsify", "falsification store"):
         return _falsify_locked(cfg, policy, run, specs, progress, plots)
 
@@ -194,10 +195,11 @@ def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], p
     from marlrefine.progress import progress_bar
     from marlrefine.report.plots import plot_falsification
 
-    (run / "config.toml").write_text(cfg.to_toml())
     f = cfg.falsify
     local = cfg.parallel.backend == "local"
     env = cfg.make_env(f.batch) if local else single_process_env(cfg, 1)  # ray: the actors hold the envs
+    check_policy_fits(cfg, policy, env=env)
+    (run / "config.toml").write_text(cfg.to_toml())
     param = f.plot_param or env.param_space.names[0]
     fingerprint = policy_fingerprint(policy)
     if local:

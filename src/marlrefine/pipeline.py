@@ -32,7 +32,7 @@ from marlrefine.rl.checkpoint import load_checkpoint
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.rollout import MixedStarts
 from marlrefine.run_store import Run, counterexample_digest, phase_inputs
-from marlrefine.rundir import DirectoryLock, digest, prepare_dir, write_json
+from marlrefine.rundir import DirectoryLock, prepare_dir, write_json
 
 
 def _cex_arrays(cex: list[dict], names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -51,6 +51,14 @@ def _replay_from(d: dict) -> Replay:
                   np.array(d["returns"], float))
 
 
+def require_counterexamples(run: Path) -> Path:
+    """``run/counterexamples.json``, or a one-line error saying how to make it (refine without falsifying)."""
+    path = Path(run) / "counterexamples.json"
+    if not path.exists():
+        raise ConfigError(f"'{run}' has no counterexamples.json; run `marlrefine falsify ... --out {run}` first")
+    return path
+
+
 def given_policy(run: Run):
     """π_old from ``[run] policy`` (None when the run trains its own)."""
     if not run.cfg.run.policy:
@@ -62,13 +70,12 @@ def given_policy(run: Run):
 
 def obtain_policy(run: Run, given=None):
     """π_old: ``given`` (loaded from ``[run] policy``) or trained into ``run/policies/old``."""
-    cfg = run.cfg
     if given is not None:
         return given
     target = run.path / "policies" / "old"
     if run.done("train") is None:
         t0 = time.perf_counter()
-        train_policy(cfg, target, progress=run.progress)
+        train_policy(run.cfg, target, progress=run.progress)
         run.finish("train", {"seconds": time.perf_counter() - t0})
     policy, critic, _ = load_checkpoint(target, expect=run.arch)
     return policy, critic, target
@@ -251,14 +258,10 @@ def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: 
 def _run_locked(run: Run, falsify: bool, force: bool) -> dict:
     cfg, progress = run.cfg, run.progress
     given = given_policy(run)
-    identity = policy_fingerprint(given[0]) if given else "trained from " + digest(phase_inputs(cfg, "")["train"])
+    identity = policy_fingerprint(given[0]) if given else None
     cex_given = None
     if not falsify:
-        cex_path = run.path / "counterexamples.json"
-        if not cex_path.exists():
-            raise ConfigError(f"'{run.path}' has no counterexamples.json; run `marlrefine falsify ... --out "
-                              f"{run.path}` first")
-        cex_given = counterexample_digest(json.loads(cex_path.read_text()))
+        cex_given = counterexample_digest(json.loads(require_counterexamples(run.path).read_text()))
     run.reconcile(phase_inputs(cfg, identity, cex_given), force, given=not falsify)
     (run.path / "phases").mkdir(exist_ok=True)
     (run.path / "logs").mkdir(exist_ok=True)

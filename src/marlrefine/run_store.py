@@ -55,11 +55,12 @@ def counterexample_digest(cex: list[dict]) -> str:
     return digest([[c["spec"], c["params"], c["seed"]] for c in cex])
 
 
-def phase_inputs(cfg: Config, policy_identity: str, given: str | None = None) -> dict[str, dict[str, str]]:
+def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | None = None) -> dict[str, dict[str, str]]:
     """Per phase, ``{what it reads: digest}``; a phase's inputs include those of the phases it reads.
 
-    ``policy_identity`` names π_old (a digest of its weights, or of the config that trains it);
-    ``given`` is the digest of a ``counterexamples.json`` refined without falsifying (``refine``).
+    ``policy_identity`` names π_old loaded from ``[run] policy`` (a digest of its weights); None
+    means the run trains it, and then the inputs of that training name it. ``given`` is the
+    digest of a ``counterexamples.json`` refined without falsifying (``refine``).
     The ``[parallel]`` section is in none of them: results do not depend on the backend.
     """
     asdict = dataclasses.asdict
@@ -67,6 +68,8 @@ def phase_inputs(cfg: Config, policy_identity: str, given: str | None = None) ->
     specs = {f"spec '{s.name}'": digest([s.scope, s.formula]) for s in cfg.specs}
     specs["the list of specs"] = digest([s.name for s in cfg.specs])
     train = {**env, "[policy]": digest(asdict(cfg.policy)), "[train]": digest(asdict(cfg.train))}
+    if policy_identity is None:
+        policy_identity = "trained from " + digest(train)
     falsify = {"π_old": policy_identity, **env, **specs,
                **({"[falsify]": digest(asdict(cfg.falsify))} if given is None else {"counterexamples.json": given})}
     refine_all = asdict(cfg.refine)
@@ -136,11 +139,8 @@ class Run:
                 stale[phase] = changed
         return stale
 
-    def reconcile(self, current: dict[str, dict[str, str]], force: bool, given: bool = False) -> list[str]:
-        """Refuse, or (``force``, or only replays stale) delete the stale phases; record ``current``.
-
-        Returns the phases that will be recomputed.
-        """
+    def reconcile(self, current: dict[str, dict[str, str]], force: bool, given: bool = False) -> None:
+        """Refuse, or (``force``, or only replays stale) delete the stale phases; record ``current``."""
         stale = self.stale_phases(current, given)
         first = next((p for p in PHASES if p in stale), None)
         if first is not None and not force and any(p not in REDONE_SILENTLY for p in stale):
@@ -158,4 +158,3 @@ class Run:
             logging.getLogger("marlrefine").warning(
                 f"note: '{self.path}': recomputing {', '.join(stale)} ({stale[first][0]} changed)")
         write_json(self.path / "inputs.json", {"format": INPUTS_FORMAT, "phases": current})
-        return list(stale)

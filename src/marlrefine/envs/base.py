@@ -243,9 +243,13 @@ class VecEnv(ABC):
         if params is None:
             rng = np.random.default_rng(seed if np.isscalar(seed) or seed is None else list(seed))
             return self.param_space.sample(self.num_envs, rng)
+        return self.checked_params(params, self.num_envs)
+
+    def checked_params(self, params, rows: int) -> np.ndarray:
+        """``params`` as a (rows,P) array of valid starts, else a one-line EnvError naming the first bad row."""
         p = self.param_space.check_shape(params)
-        if p.shape[0] != self.num_envs:
-            raise EnvError(f"{self.env_id}: {p.shape[0]} parameter rows for {self.num_envs} envs; give one row per env")
+        if p.shape[0] != rows:
+            raise EnvError(f"{self.env_id}: {p.shape[0]} parameter rows for {rows} envs; give one row per env")
         bad = ~self.param_space.valid(p)
         if bad.any():
             row = self.param_space.as_dict(p[bad][:1])[0]

@@ -359,9 +359,7 @@ class ParallelEnvVec(VecEnv):
     def reset_copies(self, index, seeds, params) -> np.ndarray:
         """New episodes in copies ``index`` only (one env reset each; the others keep stepping)."""
         index = np.asarray(index, dtype=np.int64).reshape(-1)
-        p = self.param_space.check_shape(params)
-        if len(p) != len(index) or not self.param_space.valid(p).all():
-            raise EnvError(f"{self.env_id}: reset_copies needs one valid parameter row per copy")
+        p = self.checked_params(params, len(index))
         b = self._buf
         b["seeds"][index], b["params"][index] = np.asarray(seeds, np.int64), p
         b["refill"][:] = False

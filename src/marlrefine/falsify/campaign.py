@@ -14,9 +14,9 @@ import numpy as np
 from marlrefine.envs.base import ParamSpace, VecEnv
 from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.store import EvaluationStore
-from marlrefine.rundir import write_json
 from marlrefine.rl.evaluate import SpecOutcome, rollout_outcomes
 from marlrefine.rl.networks import Policy
+from marlrefine.rundir import write_json
 from marlrefine.specs import Spec
 
 

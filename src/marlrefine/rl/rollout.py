@@ -202,12 +202,33 @@ def _env_actions(policy: Policy, actions: np.ndarray) -> np.ndarray:
     return actions.astype(np.int64) if policy.arch.action.kind == "discrete" else actions
 
 
+_SIGNAL = "signal:"  # key prefix of the signals in a state view
+
+
+def _state_view(env: VecEnv, obs: np.ndarray) -> dict[str, np.ndarray]:
+    """What a collector keeps of the state just reached, flat: observations, the critic's
+    state, the active agents and every signal (under ``signal:<name>``)."""
+    return {"obs": obs, "states": env.state(), "active": env.active(),
+            **{_SIGNAL + k: v for k, v in env.signals().items()}}
+
+
+def _with_signals(arrays: dict[str, np.ndarray]) -> dict:
+    """A flat view's arrays with the signals gathered back under ``signals``."""
+    out = {k: v for k, v in arrays.items() if not k.startswith(_SIGNAL)}
+    out["signals"] = {k[len(_SIGNAL):]: v for k, v in arrays.items() if k.startswith(_SIGNAL)}
+    return out
+
+
+def _stacked(items: list[dict[str, np.ndarray]], axis: int) -> dict[str, np.ndarray]:
+    return {k: np.stack([item[k] for item in items], axis) for k in items[0]}
+
+
 def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, epsilon_steps, snapshots) -> dict:
     """Every copy steps until all are done; a finished copy stays frozen (the env's contract)."""
     B = env.num_envs
     obs, params, seeds = start(env, rng)
-    obs_l, state_l, act_l, logp_l, rew_l, active_l = [obs], [env.state()], [], [], [], [env.active()]
-    sig_l = [env.signals()]
+    seen = [_state_view(env, obs)]
+    moves = []  # per step: actions, behaviour log-probs and rewards
     snap_l = [env.snapshot()] if snapshots else None
     lengths = np.zeros(B, dtype=np.int64)
     done = np.zeros(B, dtype=bool)
@@ -223,22 +244,15 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
         success = np.where(newly, info["success"], success)
         truncated = np.where(newly, info["truncated"], truncated)
         done = done | step_done
-        obs_l.append(obs)
-        state_l.append(env.state())
-        act_l.append(actions)
-        logp_l.append(np.where(live[:, None], logp, 0.0))
-        rew_l.append(np.where(live[:, None], reward, 0.0))
-        active_l.append(env.active())
-        sig_l.append(env.signals())
+        seen.append(_state_view(env, obs))
+        moves.append({"actions": actions, "log_probs": np.where(live[:, None], logp, 0.0),
+                      "rewards": np.where(live[:, None], reward, 0.0)})
         if snapshots:
             snap_l.append(env.snapshot())
         if done.all():
             break
-    return {"obs": np.stack(obs_l, 1), "states": np.stack(state_l, 1), "actions": np.stack(act_l, 1),
-            "log_probs": np.stack(logp_l, 1), "rewards": np.stack(rew_l, 1), "active": np.stack(active_l, 1),
-            "signals": {k: np.stack([s[k] for s in sig_l], 1) for k in sig_l[0]}, "lengths": lengths,
-            "success": success, "truncated": truncated, "params": params, "seeds": np.asarray(seeds),
-            "snapshots": snap_l}
+    return {**_with_signals(_stacked(seen, 1)), **_stacked(moves, 1), "lengths": lengths, "success": success,
+            "truncated": truncated, "params": params, "seeds": np.asarray(seeds), "snapshots": snap_l}
 
 
 def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps) -> dict:
@@ -247,14 +261,13 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     repeated after its end as a frozen lock-step copy would show it."""
     B = env.num_envs
     obs, params, seeds = start(env, rng)
-    # after[k]: what the env shows after global step k-1 (after[0]: the first reset), before refills
-    after = {"obs": [obs], "states": [env.state()], "active": [env.active()], "signals": [env.signals()]}
-    act_l, logp_l, rew_l = [], [], []
-    first = {k: list(v) for k, v in after.items()}  # s_0 of each episode, appended per refill
-    ep_copy, ep_start = list(range(B)), [0] * B  # per episode: its copy and global start step
-    ep_params, ep_seeds = [params], [np.asarray(seeds)]
+    seen = [_state_view(env, obs)]  # seen[k]: the copies after global step k-1, before refills
+    firsts = [seen[0]]  # every episode's s_0, in episode order (per refill: the refilled rows)
+    moves = []
+    # per episode: its copy, global start step, length, success, truncation
+    ep = {"copy": np.arange(B), "start": np.zeros(B, np.int64), "length": np.zeros(B, np.int64),
+          "success": np.zeros(B, bool), "truncated": np.zeros(B, bool)}
     current = np.arange(B)  # the episode each copy is running
-    ep_end = {}  # episode -> (steps lived, success, truncated)
     stepped = np.zeros(B, dtype=np.int64)
     running = np.ones(B, dtype=bool)
     k = 0
@@ -263,54 +276,41 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
         obs, reward, step_done, info = env.step(_env_actions(policy, actions))
         k += 1
         stepped += running
-        act_l.append(actions)
-        logp_l.append(np.where(running[:, None], logp, 0.0))
-        rew_l.append(np.where(running[:, None], reward, 0.0))
-        for name, value in (("obs", obs), ("states", env.state()), ("active", env.active()),
-                            ("signals", env.signals())):
-            after[name].append(value)
+        seen.append(_state_view(env, obs))
+        moves.append({"actions": actions, "log_probs": np.where(running[:, None], logp, 0.0),
+                      "rewards": np.where(running[:, None], reward, 0.0)})
         ended = np.flatnonzero(step_done & running)
-        for b in ended:
-            e = int(current[b])
-            ep_end[e] = (k - ep_start[e], bool(info["success"][b]), bool(info["truncated"][b]))
+        e = current[ended]
+        ep["length"][e] = k - ep["start"][e]
+        ep["success"][e], ep["truncated"][e] = info["success"][ended], info["truncated"][ended]
         running[ended] = False
         refill = ended[stepped[ended] < refill_steps]
         if len(refill):
             p, sd = start.draw(env, rng, len(refill))
             obs = env.reset_copies(refill, sd, p)
-            fresh = {"obs": obs, "states": env.state(), "active": env.active(), "signals": env.signals()}
-            for name, value in fresh.items():
-                first[name].append({key: v[refill] for key, v in value.items()} if name == "signals" else value[refill])
-            n0 = len(ep_copy)
-            current[refill] = np.arange(n0, n0 + len(refill))
-            ep_copy += refill.tolist()
-            ep_start += [k] * len(refill)
-            ep_params.append(p)
-            ep_seeds.append(np.asarray(sd))
+            firsts.append({name: v[refill] for name, v in _state_view(env, obs).items()})
+            current[refill] = len(ep["copy"]) + np.arange(len(refill))
+            n = len(refill)
+            new = {"copy": refill, "start": np.full(n, k, np.int64), "length": np.zeros(n, np.int64),
+                   "success": np.zeros(n, bool), "truncated": np.zeros(n, bool)}
+            ep = {key: np.concatenate([ep[key], new[key]]) for key in ep}
+            params, seeds = np.concatenate([params, p]), np.concatenate([np.asarray(seeds), np.asarray(sd)])
             running[refill] = True
-    copy_of, start_of = np.array(ep_copy), np.array(ep_start)
-    lengths = np.array([ep_end[e][0] for e in range(len(ep_copy))], dtype=np.int64)
+    copy_of, start_of, lengths = ep["copy"][:, None], ep["start"][:, None], ep["length"]
     T = int(lengths.max())
-    t_idx = np.minimum(np.arange(T + 1)[None, :], lengths[:, None])  # frozen after the end
-    step_of = start_of[:, None] + t_idx  # (E,T+1) global step index of each episode's state t
-    act_idx = start_of[:, None] + np.minimum(np.arange(T)[None, :], np.maximum(lengths[:, None] - 1, 0))
-
-    def episode_view(stream: list, s0: list) -> np.ndarray:
-        arr = np.stack(stream)[step_of, copy_of[:, None]]  # (E,T+1,...)
-        arr[:, 0] = np.concatenate(s0)  # the episodes' first states, in episode order
-        return arr
-
-    out = {name: episode_view(after[name], first[name]) for name in ("obs", "states", "active")}
-    out["signals"] = {key: episode_view([s[key] for s in after["signals"]],
-                                        [s[key] for s in first["signals"]]) for key in after["signals"][0]}
-    lived = (np.arange(T)[None, :] < lengths[:, None])
-    for name, stream in (("actions", act_l), ("log_probs", logp_l), ("rewards", rew_l)):
-        arr = np.stack(stream)[act_idx, copy_of[:, None]]
+    step_of = start_of + np.minimum(np.arange(T + 1)[None, :], lengths[:, None])  # frozen after the end
+    act_of = start_of + np.minimum(np.arange(T)[None, :], np.maximum(lengths[:, None] - 1, 0))
+    out = {}
+    for name, stream in _stacked(seen, 0).items():  # (K+1, B, ...) -> (E, T+1, ...)
+        out[name] = stream[step_of, copy_of]
+        out[name][:, 0] = np.concatenate([f[name] for f in firsts])
+    lived = np.arange(T)[None, :] < lengths[:, None]
+    for name, stream in _stacked(moves, 0).items():  # (K, B, ...) -> (E, T, ...)
+        arr = stream[act_of, copy_of]
         mask = lived.reshape(lived.shape + (1,) * (arr.ndim - 2))
-        out[name] = np.where(mask, arr, 0).astype(arr.dtype) if name != "actions" else arr
-    return {**out, "lengths": lengths, "success": np.array([ep_end[e][1] for e in range(len(ep_copy))]),
-            "truncated": np.array([ep_end[e][2] for e in range(len(ep_copy))]),
-            "params": np.concatenate(ep_params), "seeds": np.concatenate(ep_seeds), "snapshots": None}
+        out[name] = arr if name == "actions" else np.where(mask, arr, 0).astype(arr.dtype)
+    return {**_with_signals(out), "lengths": lengths, "success": ep["success"], "truncated": ep["truncated"],
+            "params": params, "seeds": np.asarray(seeds), "snapshots": None}
 
 
 def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs: Sequence[Spec],
