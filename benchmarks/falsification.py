@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config
 from marlrefine.envs.base import ParamSpace
 from marlrefine.experiment import load_policy
@@ -38,8 +39,8 @@ def main() -> None:
     policy, _, _, _ = load_policy(args.policy)
     cfg = load_config(args.config)
     f = cfg.falsify
-    env = cfg.make_env(args.batch)
-    truth = exhaustive_counterexamples(cfg.make_env(128), policy, cfg.build_specs())
+    env = env_from(cfg, args.batch)
+    truth = exhaustive_counterexamples(env_from(cfg, 128), policy, specs_from(cfg))
     space = env.param_space
     print(f"policy {args.policy}; {len(space.enumerate())} valid starts; exact counterexamples: "
           + ", ".join(f"{k} {len(v)}" for k, v in truth.items()))
@@ -48,7 +49,7 @@ def main() -> None:
     print(header)
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        for spec in cfg.build_specs():
+        for spec in specs_from(cfg):
             exact = {tuple(p) for p in truth[spec.name].astype(int)}
             for method in ("bo", "random", "sobol"):
                 recalls, firsts, falsified, secs = [], [], 0, []

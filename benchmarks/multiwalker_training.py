@@ -25,6 +25,7 @@ import warnings
 import numpy as np
 import torch
 
+from marlrefine.builders import env_from
 from marlrefine.config import load_config
 from marlrefine.experiment import architecture_for, load_policy, new_networks
 from marlrefine.rl.mappo import MAPPOTrainer
@@ -55,7 +56,7 @@ def ours_agent_steps_per_second(B: int, horizon: int, iterations: int, n_workers
                                 refill: bool = False) -> float:
     cfg = load_config("configs/multiwalker.toml")
     train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1, refill=refill)
-    env = cfg.make_env(B, n_workers=n_workers)
+    env = env_from(cfg, B, n_workers=n_workers)
     env_horizon = env.horizon
     assert env_horizon == horizon, f"configs/multiwalker.toml has horizon {env_horizon}, the benchmark {horizon}"
     policy, critic = new_networks(architecture_for(env, cfg), 0)

@@ -19,6 +19,7 @@ import time
 import numpy as np
 import torch
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config
 from marlrefine.experiment import architecture_for, new_networks
 from marlrefine.rl.mappo import MAPPOTrainer
@@ -28,7 +29,7 @@ from marlrefine.rl.rollout import NominalStarts, collect_episodes
 def raw_steps_per_second(cfg, B: int, seconds: float) -> float:
     """Random actions; a copy whose episode ends is reset at once (``reset_copies``), so every
     copy is live at every step, as in the refilled rollout below."""
-    env = cfg.make_env(B)
+    env = env_from(cfg, B)
     rng = np.random.default_rng(0)
     space = env.action_space
     starts = NominalStarts()
@@ -51,12 +52,12 @@ def raw_steps_per_second(cfg, B: int, seconds: float) -> float:
 def rollout_steps_per_second(cfg, B: int, seconds: float) -> float:
     """``collect_episodes`` with refill (each copy steps ``horizon`` times per call): a fresh
     policy, its critic and every spec's robustness, the collection a trainer makes."""
-    env = cfg.make_env(B)
+    env = env_from(cfg, B)
     policy, critic = new_networks(architecture_for(env, cfg), 0)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        ep = collect_episodes(env, policy, NominalStarts(), rng, gen, critic=critic, specs=cfg.build_specs(),
+        ep = collect_episodes(env, policy, NominalStarts(), rng, gen, critic=critic, specs=specs_from(cfg),
                               refill_steps=env.horizon)
         steps += ep.num_steps
     return steps / (time.perf_counter() - t0)
@@ -64,7 +65,7 @@ def rollout_steps_per_second(cfg, B: int, seconds: float) -> float:
 
 def training_steps_per_second(cfg, B: int, iterations: int) -> float:
     train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1, refill=True)
-    env = cfg.make_env(B)
+    env = env_from(cfg, B)
     policy, critic = new_networks(architecture_for(env, cfg), 0)
     trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
     t0 = time.perf_counter()

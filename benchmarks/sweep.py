@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import ParallelConfig, load_config
 from marlrefine.experiment import architecture_for, new_networks
 from marlrefine.parallel import LocalEvaluator, RayEvaluator, ensure_ray
@@ -49,12 +50,12 @@ def ray_resident_mb() -> float:
 def per_evaluation_overhead_ms(batch: int = 8, repeats: int = 30) -> tuple[float, float]:
     """(local, ray) milliseconds per evaluation on the same grid-world batch (one actor)."""
     cfg = load_config("configs/gridworld.toml")
-    spec = cfg.build_specs()[0]
-    policy, _ = new_networks(architecture_for(cfg.make_env(1), cfg), 0)
+    spec = specs_from(cfg)[0]
+    policy, _ = new_networks(architecture_for(env_from(cfg, 1), cfg), 0)
     rng = np.random.default_rng(0)
-    space = cfg.make_env(1).param_space
+    space = env_from(cfg, 1).param_space
     batches = [(space.sample(batch, rng), rng.integers(0, 2**31 - 1, size=batch)) for _ in range(repeats)]
-    local = LocalEvaluator(cfg.make_env(batch), policy, spec)
+    local = LocalEvaluator(env_from(cfg, batch), policy, spec)
     remote = RayEvaluator(cfg, policy, spec, batch, workers=1)
     out = []
     for ev in (local, remote):

@@ -6,8 +6,8 @@ import pytest
 
 pytest.importorskip("gymnasium_robotics", reason="the ant needs the mujoco extra: pip install -e '.[mujoco]'")
 
-from pettingzoo.test import parallel_api_test  # noqa: E402
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config  # noqa: E402
 from marlrefine.envs import EnvError, make_env  # noqa: E402
 from marlrefine.envs.ant import WalledAnt, _mamujoco  # noqa: E402
@@ -114,25 +114,25 @@ def test_snapshot_restore_is_exact_without_replay_and_sharding_changes_nothing()
             assert all(np.array_equal(at_snap[k], target.signals()[k]) for k in at_snap)
             again = [target.step(a) for a in acts[15:]]
             assert all(np.array_equal(x[0], y[0]) and np.array_equal(x[1], y[1]) and np.array_equal(x[2], y[2])
-                       for x, y in zip(trace, again))
+                       for x, y in zip(trace, again, strict=True))
             assert all(np.array_equal(sig[k], target.signals()[k]) for k in sig)
         replayed = {k: v for k, v in snap.items() if k not in ("sim", "done", "success")}
         assert np.array_equal(env.restore(replayed), obs0)  # the replay path reaches the same state
-        assert all(np.array_equal(x[0], env.step(a)[0]) for x, a in zip(trace, acts[15:]))
+        assert all(np.array_equal(x[0], env.step(a)[0]) for x, a in zip(trace, acts[15:], strict=True))
         runs.append([x[0] for x in trace])
         env.close()
         other.close()
-    assert all(np.array_equal(x, y) for x, y in zip(*runs))
+    assert all(np.array_equal(x, y) for x, y in zip(*runs, strict=True))
 
 
-def test_pettingzoo_parallel_api():
-    parallel_api_test(WalledAnt(horizon=50), num_cycles=60)
+def test_pettingzoo_parallel_api(strict_api_test):
+    strict_api_test(WalledAnt(horizon=50), num_cycles=60)
 
 
 def test_config_specs_parse_on_the_ant_signals():
     cfg = load_config("configs/ant.toml")
-    env = cfg.make_env(2, n_workers=1)
+    env = env_from(cfg, 2, n_workers=1)
     env.reset(seed=0, params=np.zeros((2, 4)))
     sig = {k: v[:, None] for k, v in env.signals().items()}
-    for spec in cfg.build_specs():
+    for spec in specs_from(cfg):
         assert spec.satisfied(sig, np.ones(2, dtype=int)).all()  # a standing ant in the middle is safe

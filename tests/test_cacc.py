@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
 
+from marlrefine.builders import specs_from
 from marlrefine.config import load_config
 from marlrefine.envs import EnvError, make_env
 from marlrefine.envs.cacc import (ACCEL_LAG, CACC, CAR_LENGTH, DT, L_F, L_R, STEER_LAG, actuator_step,
@@ -87,20 +87,20 @@ def test_snapshot_restore_exact_and_deterministic():
     env.restore(snap)
     rng.bit_generator.state = state
     second = drive(env, 30, rng)
-    for (o1, r1, d1, _), (o2, r2, d2, _) in zip(first, second):
+    for (o1, r1, d1, _), (o2, r2, d2, _) in zip(first, second, strict=True):
         assert np.array_equal(o1, o2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
     a, b = CACC(2), CACC(2)
     p = np.array([[2.0, 1.0, 0.5, -0.5], [0.0, 0.0, 0.0, 0.0]])
     assert np.array_equal(a.reset(params=p), b.reset(params=p))
 
 
-def test_parallel_env_passes_pettingzoo_api_test():
-    parallel_api_test(as_parallel_env(horizon=60), num_cycles=80)
+def test_parallel_env_passes_pettingzoo_api_test(strict_api_test):
+    strict_api_test(as_parallel_env(horizon=60), num_cycles=80)
 
 
 def test_signals_and_specs_on_a_constructed_collision():
     cfg = load_config("configs/cacc.toml")
-    specs = {s.name: s for s in cfg.build_specs()}
+    specs = {s.name: s for s in specs_from(cfg)}
     env = CACC(2)
     env.reset(params=np.array([[5.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]]))  # middle car 0.5 m behind the front
     sig0 = env.signals()

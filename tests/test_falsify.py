@@ -11,10 +11,12 @@ import time
 import numpy as np
 import pytest
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.cli import main
 from marlrefine.config import load_config
 from marlrefine.envs.base import ParamSpace
-from marlrefine.experiment import falsify_policy, load_policy
+from marlrefine.experiment import load_policy
+from marlrefine.falsification import falsify_policy
 from marlrefine.falsify import BOFalsifier, BOFitWarning, make_falsifier
 from marlrefine.falsify.campaign import exhaustive_counterexamples
 from marlrefine.falsify.store import StoreError, read_records
@@ -148,8 +150,8 @@ def test_store_refuses_other_options(tmp_path, shipped):
 
 def test_ground_truth_exact_counterexample_set(tmp_path, shipped):
     policy, cfg = shipped
-    env = cfg.make_env(64)
-    truth = exhaustive_counterexamples(env, policy, cfg.build_specs())
+    env = env_from(cfg, 64)
+    truth = exhaustive_counterexamples(env, policy, specs_from(cfg))
     assert len(truth["flame"]) == 336 and len(truth["collision"]) == 53  # measured on the shipped policy
     # a random campaign with a budget above the space size evaluates every start: it finds exactly that set
     res = falsify_policy(with_falsify(cfg, method="random", budget=700, batch=64), policy, tmp_path, progress=False)

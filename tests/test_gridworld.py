@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
 
 from marlrefine.envs import EnvError, make_env
 from marlrefine.envs.gridworld import DEFAULT_LAYOUT, NOOP, RIGHT, UP, GridWorld, as_parallel_env, solve_gridworld
@@ -40,7 +39,7 @@ def test_trajectory_2_is_type2_and_start_on_flame_irrecoverable():
     assert sol.of([2, 2, 0, 0]) == "irrecoverable" and sol.of([0, 0, 2, 2]) == "irrecoverable"
     assert sol.of([1, 1, 1, 1]) == "irrecoverable"  # a shared start cell collides at t = 0
     # rows 4-5 have no goal path that avoids the flame
-    for (r0, c0, r1, c1), lab in zip(sol.params.astype(int), sol.label):
+    for (r0, c0, r1, c1), lab in zip(sol.params.astype(int), sol.label, strict=True):
         if lab != "irrecoverable" and (r0 >= 4 or r1 >= 4):
             assert lab == "type2"
     counts = sol.counts()
@@ -98,7 +97,7 @@ def test_vectorised_equals_one_by_one_and_snapshot_restore_exact():
     tail = [vec.step(acts[t]) for t in range(4, 10)]
     vec.restore(snap)
     again = [vec.step(acts[t]) for t in range(4, 10)]
-    for (o1, r1, d1, _), (o2, r2, d2, _) in zip(tail, again):
+    for (o1, r1, d1, _), (o2, r2, d2, _) in zip(tail, again, strict=True):
         assert np.array_equal(o1, o2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
     for b, e in enumerate(singles):
         for t in range(10):
@@ -121,8 +120,42 @@ def test_layout_is_data_and_params_validated():
         make_env("nope")
 
 
-def test_parallel_env_passes_pettingzoo_api_test():
-    parallel_api_test(as_parallel_env(), num_cycles=100)
+def test_parallel_env_passes_pettingzoo_api_test(strict_api_test):
+    strict_api_test(as_parallel_env(), num_cycles=100)
     env = as_parallel_env(layout=DEFAULT_LAYOUT)
     obs, _ = env.reset(seed=3, options={"params": [4, 0, 5, 0]})
     assert set(obs) == {"agent_0", "agent_1"}
+
+
+def test_strict_api_test_fails_on_pettingzoo_warnings(strict_api_test):
+    """The fixture used for our envs' API tests turns PettingZoo's warnings into failures."""
+    import numpy as np
+    from gymnasium import spaces
+    from pettingzoo import ParallelEnv
+
+    obs_space, act_space = spaces.Box(-1, 1, (2,), np.float32), spaces.Discrete(2)
+
+    class ForgetsAnInfo(ParallelEnv):
+        metadata = {"name": "forgets_v0"}
+        possible_agents = ["a", "b"]
+
+        def observation_space(self, agent):
+            return obs_space
+
+        def action_space(self, agent):
+            return act_space
+
+        def reset(self, seed=None, options=None):
+            self.agents, self.t = list(self.possible_agents), 0
+            return {a: np.full(2, 0.5, np.float32) for a in self.agents}, {a: {} for a in self.agents}
+
+        def step(self, actions):
+            self.t += 1
+            done = self.t >= 5
+            out = ({a: np.full(2, 0.5, np.float32) for a in self.agents}, {a: 0.0 for a in self.agents},
+                   {a: done for a in self.agents}, {a: False for a in self.agents}, {"a": {}})  # no info for "b"
+            self.agents = [] if done else self.agents
+            return out
+
+    with pytest.raises(UserWarning, match="Live agent was not given"):
+        strict_api_test(ForgetsAnInfo(), num_cycles=10)

@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
 
+from marlrefine.builders import specs_from
 from marlrefine.config import load_config
 from marlrefine.envs import EnvError, make_env
 from marlrefine.envs.multiwalker import HULL_LENGTH, Multiwalker, _base, as_parallel_env
@@ -54,7 +54,7 @@ def test_replay_from_a_snapshot_is_exact_and_episodes_are_deterministic():
             if t == 40:
                 snap = {k: np.array(v, copy=True) for k, v in env.snapshot().items()}
         runs.append(out)
-    for (o1, r1, d1), (o2, r2, d2) in zip(*runs):
+    for (o1, r1, d1), (o2, r2, d2) in zip(*runs, strict=True):
         assert np.array_equal(o1, o2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
     other = make_env("multiwalker", 3, angle_bound=0.3)
     other.reset(seed=[7, 7, 7])
@@ -65,8 +65,8 @@ def test_replay_from_a_snapshot_is_exact_and_episodes_are_deterministic():
         assert np.array_equal(o, runs[0][t][0]) and np.array_equal(r, runs[0][t][1])
 
 
-def test_parallel_env_passes_pettingzoo_api_test():
-    parallel_api_test(as_parallel_env(horizon=40), num_cycles=60)
+def test_parallel_env_passes_pettingzoo_api_test(strict_api_test):
+    strict_api_test(as_parallel_env(horizon=40), num_cycles=60)
 
 
 def test_fall_ends_the_episode_and_the_signals_freeze():
@@ -85,7 +85,7 @@ def test_fall_ends_the_episode_and_the_signals_freeze():
 
 def test_config_specs_parse_and_bad_params_fail_in_one_line():
     cfg = load_config(ROOT / "configs/multiwalker.toml")
-    assert {s.name for s in cfg.build_specs()} == {"fall", "collision", "package"}
+    assert {s.name for s in specs_from(cfg)} == {"fall", "collision", "package"}
     env = make_env("multiwalker", 1, angle_bound=0.3)
     with pytest.raises(EnvError, match="hull_angle0"):
         env.reset(params=np.array([[1.0, 0, 0, 0, 0, 0]]))
@@ -94,11 +94,11 @@ def test_config_specs_parse_and_bad_params_fail_in_one_line():
     assert math.isclose(env.param_space.high[0], 0.3)
 
 
-def test_readme_custom_env_example_runs_and_is_the_one_shown():
+def test_docs_custom_env_example_runs_and_is_the_one_shown():
     example = (ROOT / "examples/custom_env.py").read_text()
-    readme = (ROOT / "README.md").read_text()
+    page = (ROOT / "docs/own-env.md").read_text()
     body = example.split('"""', 2)[2].strip()
-    assert body in readme, "README's custom-env example is out of date with examples/custom_env.py"
+    assert body in page, "docs/own-env.md's custom-env example is out of date with examples/custom_env.py"
     out = subprocess.run([sys.executable, str(ROOT / "examples/custom_env.py")], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
@@ -123,7 +123,7 @@ def test_sharded_copies_give_identical_results_for_any_n_workers():
         env.close()
         runs.append(out)
     for other in runs[1:]:
-        assert len(other) == len(runs[0]) and all(np.array_equal(x, y) for x, y in zip(runs[0], other))
+        assert len(other) == len(runs[0]) and all(np.array_equal(x, y) for x, y in zip(runs[0], other, strict=True))
 
 
 def test_replaying_a_stored_counterexample_twice_gives_identical_trajectories():
@@ -147,7 +147,7 @@ def test_replaying_a_stored_counterexample_twice_gives_identical_trajectories():
         for _ in range(2):
             ep = collect_episodes(env, policy, ParamStarts(np.repeat(params, 2, 0), np.array([stored["seed"]] * 2),
                                                            order="cycle"),
-                                  np.random.default_rng(0), None, deterministic=True, specs=cfg.build_specs())
+                                  np.random.default_rng(0), None, deterministic=True, specs=specs_from(cfg))
             runs.append(ep)
         env.close()
     first = runs[0]

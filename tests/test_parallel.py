@@ -12,19 +12,24 @@ import time
 import numpy as np
 import pytest
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import ConfigError, ParallelConfig, load_config
-from marlrefine.experiment import architecture_for, falsify_policy, new_networks
+from marlrefine.experiment import architecture_for, new_networks
+from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.store import read_records
 from marlrefine.parallel import PositionedPolicy, map_tasks
 from marlrefine.rl.checkpoint import save_checkpoint
 from marlrefine.sweep import aggregate, run_sweep
 
-ray = pytest.importorskip("ray", reason="the ray backend needs the ray extra: pip install -e '.[ray]'")
+# Only the tests that take the ray_cluster fixture need the ray extra; the local backend's
+# tests run without it.
+RAY_MISSING = "the ray backend needs the ray extra: pip install -e '.[ray]'"
 
 
 @pytest.fixture(scope="module")
 def ray_cluster(tmp_path_factory):
     """A local 2-CPU Ray cluster for this module, its files under the test's tmp path."""
+    ray = pytest.importorskip("ray", reason=RAY_MISSING)
     from marlrefine.parallel import ensure_ray
 
     temp = tmp_path_factory.mktemp("ray")
@@ -42,7 +47,7 @@ def small(env_id, method="random", budget=10, batch=5, **falsify):
 
 
 def fresh_policy(cfg, directory=None):
-    policy, critic = new_networks(architecture_for(cfg.make_env(1), cfg), 0)
+    policy, critic = new_networks(architecture_for(env_from(cfg, 1), cfg), 0)
     if directory is not None:
         save_checkpoint(directory, policy, critic, {"env": {"id": cfg.env.id, "options": cfg.env.options},
                                                     "config": cfg.to_dict(), "command": "test"})
@@ -171,15 +176,17 @@ def test_a_killed_rollout_actor_is_restarted_and_the_campaign_unchanged(ray_clus
 
     cfg = small("cacc", budget=40, batch=4)
     policy = fresh_policy(cfg)
-    spec = cfg.build_specs()[-1]
+    spec = specs_from(cfg)[-1]
     stores = {}
     for name in ("local", "ray"):
         store = EvaluationStore(tmp_path / f"{name}.jsonl", {"test": 1})
-        falsifier = make_falsifier("random", cfg.make_env(1).param_space, 0)
+        falsifier = make_falsifier("random", env_from(cfg, 1).param_space, 0)
         if name == "local":
-            run_campaign(LocalEvaluator(cfg.make_env(4), policy, spec), falsifier, store, 40, 4, 0)
+            run_campaign(LocalEvaluator(env_from(cfg, 4), policy, spec), falsifier, store, 40, 4, 0)
         else:
             ev = RayEvaluator(cfg, policy, spec, 4, workers=2)
+            import ray
+
             pid = ray.get(ev.actors[1].pid.remote())
             killed = []
 

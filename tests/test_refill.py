@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config
 from marlrefine.experiment import architecture_for, load_policy, new_networks
 from marlrefine.rl.mappo import MAPPOTrainer
@@ -16,7 +17,7 @@ from marlrefine.rl.rollout import MixedStarts, NominalStarts, ParamStarts, Snaps
 def same_starts_in_lockstep(cfg, policy, critic, specs, ep, n_workers=None):
     """The episodes of ``ep`` rolled out again, all at once, in lock-step."""
     extra = {} if n_workers is None else {"n_workers": n_workers}
-    env = cfg.make_env(len(ep.lengths), **extra)
+    env = env_from(cfg, len(ep.lengths), **extra)
     return collect_episodes(env, policy, ParamStarts(ep.params, ep.seeds, order="cycle"), np.random.default_rng(9),
                             deterministic=True, critic=critic, specs=specs)
 
@@ -43,8 +44,8 @@ def assert_same_episodes(ep, ref, specs):
 
 def test_grid_refill_gives_whole_episodes_equal_to_lockstep():
     policy, critic, cfg, _ = load_policy("policies/gridworld")
-    specs = cfg.build_specs()
-    env = cfg.make_env(8)
+    specs = specs_from(cfg)
+    env = env_from(cfg, 8)
     ep = collect_episodes(env, policy, NominalStarts(), np.random.default_rng(0), deterministic=True, critic=critic,
                           specs=specs, refill_steps=env.horizon)
     assert len(ep.lengths) > env.num_envs  # copies were refilled
@@ -55,7 +56,7 @@ def test_grid_refill_gives_whole_episodes_equal_to_lockstep():
 @pytest.mark.parametrize("starts", ["params", "mixed"])
 def test_refill_draws_from_the_same_provider(starts):
     policy, critic, cfg, _ = load_policy("policies/gridworld")
-    env = cfg.make_env(4)
+    env = env_from(cfg, 4)
     rows = np.array([[5, 0, 5, 1], [4, 0, 5, 0]], float)
     provider = ParamStarts(rows, np.array([3, 4])) if starts == "params" else MixedStarts(rows, np.array([3, 4]), 1.0)
     ep = collect_episodes(env, policy, provider, np.random.default_rng(0), deterministic=True, critic=critic,
@@ -66,11 +67,11 @@ def test_refill_draws_from_the_same_provider(starts):
 
 def test_multiwalker_refill_is_whole_and_the_same_for_any_n_workers():
     cfg = load_config("configs/multiwalker.toml")
-    specs = cfg.build_specs()
-    policy, critic = new_networks(architecture_for(cfg.make_env(1, n_workers=1), cfg), 0)  # falls quickly
+    specs = specs_from(cfg)
+    policy, critic = new_networks(architecture_for(env_from(cfg, 1, n_workers=1), cfg), 0)  # falls quickly
     runs = {}
     for n_workers in (1, 2):
-        env = cfg.make_env(4, n_workers=n_workers)
+        env = env_from(cfg, 4, n_workers=n_workers)
         runs[n_workers] = collect_episodes(env, policy, NominalStarts(), np.random.default_rng(0),
                                            torch.Generator().manual_seed(0), critic=critic, specs=specs,
                                            refill_steps=150)
@@ -78,14 +79,14 @@ def test_multiwalker_refill_is_whole_and_the_same_for_any_n_workers():
     a, b = runs[1], runs[2]
     assert len(a.lengths) > 4 and np.array_equal(a.lengths, b.lengths)
     assert np.array_equal(a.obs, b.obs) and np.array_equal(a.actions, b.actions)
-    det = collect_episodes(cfg.make_env(4, n_workers=2), policy, NominalStarts(), np.random.default_rng(1),
+    det = collect_episodes(env_from(cfg, 4, n_workers=2), policy, NominalStarts(), np.random.default_rng(1),
                            deterministic=True, critic=critic, specs=specs, refill_steps=150)
     assert_same_episodes(det, same_starts_in_lockstep(cfg, policy, critic, specs, det, n_workers=1), specs)
 
 
 def test_refill_needs_a_provider_that_can_draw():
     policy, critic, cfg, _ = load_policy("policies/gridworld")
-    env = cfg.make_env(2)
+    env = env_from(cfg, 2)
     snap = env.snapshot()
     with pytest.raises(ValueError, match="refill_steps needs a start provider with draw"):
         collect_episodes(env, policy, SnapshotStarts(snap, np.zeros((2, 4)), np.zeros(2)), np.random.default_rng(0),
@@ -95,7 +96,7 @@ def test_refill_needs_a_provider_that_can_draw():
 def test_the_trainer_with_refill_steps_every_copy_the_horizon():
     cfg = load_config("configs/gridworld.toml")
     train = dataclasses.replace(cfg.train, num_envs=8, iterations=1, refill=True)
-    env = cfg.make_env(8)
+    env = env_from(cfg, 8)
     policy, critic = new_networks(architecture_for(env, cfg), 0)
     trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
     row = trainer.iteration(1)

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import tomllib
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config, parse_config
 from marlrefine.envs.gridworld import GridWorld, solve_gridworld
 from marlrefine.refine.classify import Replay, classify, corrected_by
 from marlrefine.refine.shaping import ShapingConfig, importance_factor, type1_reward, type2_reward
 from marlrefine.refine.type2 import find_saddle_states
-from marlrefine.rl.networks import ActionSpec, Architecture
 from marlrefine.rl.rollout import Episodes
 from marlrefine.specs import Spec
 
@@ -72,11 +72,12 @@ def test_rewards_attribute_penalties_per_agent():
 
 
 class Scripted:
-    """A 'policy' that plays fixed joint actions (for saddle-state tests)."""
+    """A 'policy' that plays fixed joint actions (for saddle-state tests): an ActingPolicy, no network."""
+
+    n_agents, action_kind = 2, "discrete"
 
     def __init__(self, plan):
         self.plan, self.t = plan, 0
-        self.arch = Architecture(obs_dim=61, state_dim=61, n_agents=2, action=ActionSpec("discrete", n=3))
 
     def features(self, obs):
         return np.asarray(obs, np.float32)
@@ -129,8 +130,8 @@ def test_grid_loop_end_to_end_seeded(tmp_path):
     cfg = small_config(tmp_path)
     metrics = run_pipeline(cfg, tmp_path / "run", progress=False)
     cex = json.loads((tmp_path / "run" / "counterexamples.json").read_text())
-    sol = solve_gridworld(cfg.build_specs())
-    names = cfg.make_env(1).param_space.names
+    sol = solve_gridworld(specs_from(cfg))
+    names = env_from(cfg, 1).param_space.names
     truth = [sol.of([c["params"][n] for n in names]) for c in cex]
     assert [c["class"] for c in cex] == truth
     for name, s in metrics["specs"].items():
@@ -154,13 +155,13 @@ def test_grid_full_run_meets_the_issue_targets(tmp_path):
     cfg = load_config("configs/gridworld.toml")
     metrics = run_pipeline(cfg, tmp_path / "run", progress=False)
     cex = json.loads((tmp_path / "run" / "counterexamples.json").read_text())
-    sol = solve_gridworld(cfg.build_specs())
-    names = cfg.make_env(1).param_space.names
+    sol = solve_gridworld(specs_from(cfg))
+    names = env_from(cfg, 1).param_space.names
     assert [c["class"] for c in cex] == [sol.of([c["params"][n] for n in names]) for c in cex]
     for s in metrics["specs"].values():
         assert s["after_type2"] == s["irrecoverable"] and s["retest_recoverable"] == 0
     safe, _, _ = load_checkpoint(tmp_path / "run" / "policies" / "safe")
-    starts = cfg.make_env(1).param_space.enumerate()
+    starts = env_from(cfg, 1).param_space.enumerate()
     ev = evaluate_policy(cfg, safe, params=starts)
     assert ev.success[sol.label == "type1"].mean() >= 0.95
     assert set(metrics["baselines"]) == {"A", "B", "C"} and metrics["baselines"]["C"]["corrected_pct"] == 100.0
@@ -198,8 +199,9 @@ def test_sub_policy_stops_once_converged_and_trains_on_otherwise():
     torch.manual_seed(0)
     sub, critic = new_networks(architecture_for(env, load_config("configs/gridworld.toml")), 0)
     cfg = TrainConfig(iterations=20, num_envs=8, checkpoint_every=3)
-    tr = train_sub_policy(env, sub, critic, SPECS, params, np.zeros(1), cfg, ShapingConfig(), progress=False,
-                          converged=converged_at_second_check)
+    tr = train_sub_policy(env, sub, critic, specs=SPECS, params=params, seeds=np.zeros(1), train=cfg,
+                          shaping=ShapingConfig(), progress=False, converged=converged_at_second_check)
     assert len(tr.history) == 6 and len(calls) == 2
-    tr = train_sub_policy(env, sub, critic, SPECS, params, np.zeros(1), cfg, ShapingConfig(), progress=False)
+    tr = train_sub_policy(env, sub, critic, specs=SPECS, params=params, seeds=np.zeros(1), train=cfg,
+                          shaping=ShapingConfig(), progress=False)
     assert len(tr.history) == 20

@@ -13,9 +13,11 @@ import tomllib
 
 import pytest
 
+from marlrefine.builders import env_from
 from marlrefine.cli import build_parser, main
 from marlrefine.config import ConfigError, dumps_toml, parse_config
-from marlrefine.experiment import architecture_for, falsify_policy, load_policy, new_networks
+from marlrefine.experiment import architecture_for, load_policy, new_networks
+from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.store import EvaluationStore, StoreError
 from marlrefine.pipeline import run_pipeline
 from marlrefine.rl.checkpoint import save_checkpoint
@@ -100,7 +102,7 @@ def test_another_policy_is_refused(finished_run, tmp_path):
     run = copy_run(finished_run[0], tmp_path / "run")
     cfg = grid_config()
     other = tmp_path / "other"
-    policy, critic = new_networks(architecture_for(cfg.make_env(1), cfg), 7)
+    policy, critic = new_networks(architecture_for(env_from(cfg, 1), cfg), 7)
     save_checkpoint(other, policy, critic, {"env": {"id": "gridworld", "options": cfg.env.options},
                                             "config": cfg.to_dict()})
     with pytest.raises(RunDirError, match="π_old"):
@@ -354,7 +356,7 @@ def test_episode_and_iteration_counts(tmp_path, capsys):
     for n in ("0", "-3"):
         one_line_error(capsys, ["evaluate", "--policy", POLICY, "--episodes", n], "--episodes must be >= 1")
     one_line_error(capsys, ["train", "configs/gridworld.toml", "--iterations", "-2", "--out", str(tmp_path / "n"),
-                            "--quiet"], "train.iterations >= 0")
+                            "--quiet"], "train.iterations must be >= 0, got -2")
     assert main(["train", "configs/gridworld.toml", "--iterations", "0", "--out", str(tmp_path / "p"),
                  "--quiet"]) == 0
     assert "no iterations trained" in capsys.readouterr().out

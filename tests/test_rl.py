@@ -8,6 +8,7 @@ import pytest
 import torch
 from gymnasium import spaces
 
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config
 from marlrefine.experiment import architecture_for, evaluate_policy, load_policy, new_networks, train_policy
 from marlrefine.rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -123,10 +124,10 @@ def test_grid_policy_reaches_goal_from_95pct_of_reachable_starts(tmp_path):
     """The full gridworld config, trained from scratch (about 15 s here)."""
     cfg = load_config("configs/gridworld.toml")
     policy, _, _ = train_policy(cfg, tmp_path / "p", progress=False)
-    env = cfg.make_env(1)
+    env = env_from(cfg, 1)
     starts = env.param_space.enumerate()
     ev = evaluate_policy(cfg, policy, params=starts)
-    sol = env.exact_solution(cfg.build_specs())
+    sol = env.exact_solution(specs_from(cfg))
     assert np.array_equal(sol.params, starts)
     assert ev.success[sol.goal_reachable].mean() >= 0.95
     # reward-optimised, not safe: it does walk through the flame from rows 4-5
@@ -135,9 +136,9 @@ def test_grid_policy_reaches_goal_from_95pct_of_reachable_starts(tmp_path):
 
 def test_shipped_policy_loads_and_meets_the_target():
     policy, critic, cfg, meta = load_policy("policies/gridworld")
-    env = cfg.make_env(1)
+    env = env_from(cfg, 1)
     ev = evaluate_policy(cfg, policy, params=env.param_space.enumerate())
-    sol = env.exact_solution(cfg.build_specs())
+    sol = env.exact_solution(specs_from(cfg))
     assert ev.success[sol.goal_reachable].mean() >= 0.95
     assert meta["steps"] > 0 and "command" in meta
 
@@ -146,7 +147,7 @@ def test_checkpoint_errors_are_clear(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint directory"):
         load_checkpoint(tmp_path / "missing")
     cfg = small_cfg(iterations=0)
-    env = cfg.make_env(1)
+    env = env_from(cfg, 1)
     arch = architecture_for(env, cfg)
     pol, crit = new_networks(arch, 0)
     save_checkpoint(tmp_path / "ok", pol, crit, {"env": {"id": "gridworld"}, "config": cfg.to_dict()})
@@ -161,7 +162,7 @@ def test_checkpoint_errors_are_clear(tmp_path):
     meta["architecture"]["hidden"] = [32, 32]
     (tmp_path / "ok" / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="does not match the architecture"):
-        Policy.load(tmp_path / "ok")
+        load_checkpoint(tmp_path / "ok")
     (tmp_path / "ok" / "actor.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="weights-only"):
         load_checkpoint(tmp_path / "ok")
@@ -169,11 +170,11 @@ def test_checkpoint_errors_are_clear(tmp_path):
 
 def test_param_starts_and_deterministic_rollout_repeat():
     cfg = small_cfg()
-    env = cfg.make_env(4)
+    env = env_from(cfg, 4)
     pol, crit = new_networks(architecture_for(env, cfg), 0)
     params = np.array([[1, 0, 2, 1], [4, 0, 5, 0]], float)
     runs = [collect_episodes(env, pol, ParamStarts(params, order="cycle"), np.random.default_rng(0),
-                             deterministic=True, critic=crit, specs=cfg.build_specs()) for _ in range(2)]
+                             deterministic=True, critic=crit, specs=specs_from(cfg)) for _ in range(2)]
     assert np.array_equal(runs[0].params, [[1, 0, 2, 1], [4, 0, 5, 0]] * 2)
     assert np.array_equal(runs[0].actions, runs[1].actions) and np.array_equal(runs[0].values, runs[1].values)
     assert runs[0].robustness["flame"].shape == (4, runs[0].actions.shape[1] + 1, 2)
@@ -202,7 +203,7 @@ def test_ppo_update_survives_outlier_ratios_and_skips_non_finite_minibatches():
     out = ppo_update(p3, crit, make_optimizer(p3, crit, 1e-3), bad, PPOConfig(normalize_advantage=False),
                      torch.Generator().manual_seed(0))
     assert out["skipped_minibatches"] > 0
-    assert all(torch.equal(a, b) for a, b in zip(p3.state_dict().values(), pol.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(p3.state_dict().values(), pol.state_dict().values(), strict=True))
 
 
 def test_param_starts_jitter_stays_near_the_rows_and_valid():

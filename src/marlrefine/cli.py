@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from marlrefine.builders import env_from, spec_from, specs_from
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -44,8 +45,9 @@ def _overridden(cfg, section: str, **values):
     values = {k: v for k, v in values.items() if v is not None}
     if not values:
         return cfg
-    cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})
-    return parse_config(cfg.to_dict(), cfg.source)
+    data = cfg.to_dict()
+    data[section] = {**data[section], **values}
+    return parse_config(data, cfg.source)
 
 
 def _with_parallel(cfg, args):
@@ -109,7 +111,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         prepare_parent(args.json, "--json")
     policy, _, trained_cfg, meta = load_policy(args.policy)
     cfg = _config_for_policy(args, trained_cfg, policy)  # another config's specs, e.g. to calibrate thresholds
-    env = cfg.make_env(1)
+    env = env_from(cfg, 1)
     params = env.param_space.enumerate() if args.exhaustive else None
     ev = evaluate_policy(cfg, policy, params=params, episodes=args.episodes, seed=args.seed,
                          deterministic=not args.stochastic)
@@ -138,7 +140,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
               "task": {name: {"median": float(np.median(v)), "p10": float(np.percentile(v, 10)),
                               "mean": float(np.mean(v))} for name, v in ev.task.items()}}
     if args.exhaustive and hasattr(env, "exact_solution"):
-        sol = env.exact_solution(cfg.build_specs())
+        sol = env.exact_solution(specs_from(cfg))
         key = {tuple(p): k for k, p in enumerate(sol.params)}
         order = np.array([key[tuple(p)] for p in ev.params])
         reach = sol.goal_reachable[order]
@@ -162,7 +164,8 @@ def cmd_falsify(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from marlrefine.experiment import falsify_policy, load_policy
+    from marlrefine.experiment import load_policy
+    from marlrefine.falsification import falsify_policy
     from marlrefine.falsify.campaign import distinct_counterexamples
 
     from marlrefine.experiment import require_specs
@@ -172,11 +175,11 @@ def cmd_falsify(args: argparse.Namespace) -> int:
     cfg = _overridden(_config_for_policy(args, trained_cfg, policy), "falsify", method=args.method,
                       budget=args.budget, batch=args.batch, seed=args.seed)
     cfg = _with_parallel(cfg, args)
-    names = None if args.spec in (None, "all") else [cfg.spec(args.spec).name]
+    names = None if args.spec in (None, "all") else [spec_from(cfg, args.spec).name]
     require_specs(cfg)
     with DirectoryLock(args.out):
         results = falsify_policy(cfg, policy, args.out, names, progress=not args.quiet)
-    space = cfg.make_env(1).param_space
+    space = env_from(cfg, 1).param_space
     table = Table(title=f"falsification of {args.policy} ({cfg.falsify.method}, seed {cfg.falsify.seed})")
     for col in ("spec", "evaluations", "counterexamples", "distinct", "lowest robustness", "evals to first"):
         table.add_column(col, justify="right" if col != "spec" else "left")
@@ -272,7 +275,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 FORCE_HELP = ("recompute the phases whose inputs (config, specs, policy) changed since they ran, "
-              "instead of refusing (see README: Run directories and stores)")
+              "instead of refusing (see docs/run-directories.md)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,14 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from marlrefine.envs import make_env
-from marlrefine.envs.base import VecEnv
+from marlrefine.builders import env_from, specs_from
 from marlrefine.refine.shaping import ShapingConfig
 from marlrefine.rl.mappo import TrainConfig
 from marlrefine.rl.networks import ACTIVATIONS
 from marlrefine.rl.ppo import PPOConfig
 from marlrefine.rundir import RunDirError, check_name
-from marlrefine.specs import Spec
 
 
 class ConfigError(ValueError):
@@ -52,6 +50,16 @@ class PolicyConfig:
     critic: str = "central"
     log_std_init: float = -0.5
 
+    def __post_init__(self):
+        if self.critic not in ("central", "local"):
+            raise ValueError(f"critic must be 'central' or 'local', got '{self.critic}'")
+        hidden = self.hidden
+        if not hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096 for h in hidden):
+            raise ValueError(f"hidden must be a non-empty list of layer widths in 1..4096, e.g. [64, 64], "
+                             f"got {list(hidden)!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got '{self.activation}'")
+
 
 @dataclass(frozen=True)
 class FalsifyConfig:
@@ -67,6 +75,12 @@ class FalsifyConfig:
     mc_samples: int = 128
     deterministic: bool = True  # policy actions during falsification
     plot_param: str = ""  # parameter on the x axis of the Fig. 4 plot (default: the first)
+
+    def __post_init__(self):
+        if self.method not in ("bo", "random", "sobol"):
+            raise ValueError(f"method must be bo, random or sobol, got '{self.method}'")
+        if self.budget < 1 or self.batch < 1 or self.initial < 1 or self.candidates < 1 or self.exclusion_radius < 0:
+            raise ValueError("budget, batch, initial and candidates must be >= 1 and exclusion_radius >= 0")
 
     def bo_options(self) -> dict:
         return {"initial": self.initial, "candidates": self.candidates,
@@ -127,6 +141,18 @@ class RefineConfig:
     retest: bool = True  # fresh falsification campaign of π_safe (falsify.budget per spec)
     distance_episodes: int = 1000  # n of D_v and the return kept
 
+    def __post_init__(self):
+        if not 0 <= self.neighbourhood <= 1:
+            raise ValueError(f"neighbourhood is a fraction of each parameter's range in [0, 1], got {self.neighbourhood}")
+        if self.sub_check_every < 0:
+            raise ValueError(f"sub_check_every must be >= 0 (0 = no early stop), got {self.sub_check_every}")
+        if self.refine_horizon < 0:
+            raise ValueError(f"refine_horizon must be >= 0 (0 = the env's horizon), got {self.refine_horizon}")
+        if self.sub_init not in ("fresh", "old"):
+            raise ValueError(f"sub_init must be 'fresh' or 'old', got '{self.sub_init}'")
+        if self.type2_critic not in ("fresh", "copy"):
+            raise ValueError(f"type2_critic must be 'fresh' or 'copy', got '{self.type2_critic}'")
+
     def train_config(self, iterations: int, train: TrainConfig, ppo: PPOConfig | None = None,
                      epsilon: float = 0.0) -> TrainConfig:
         """A TrainConfig for the refinement trainers (same γ, λ as π_old's training)."""
@@ -149,6 +175,12 @@ class ParallelConfig:
     workers: int = 2  # Ray actors a falsification batch is split over / sweep runs at a time
     address: str = ""  # "" starts a local Ray; "auto" or HOST:PORT joins a running cluster
 
+    def __post_init__(self):
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"backend must be 'local' or 'ray', got '{self.backend}'")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+
 
 @dataclass(frozen=True)
 class Config:
@@ -161,18 +193,6 @@ class Config:
     run: RunConfig = field(default_factory=RunConfig)
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
     source: str = ""
-
-    def spec(self, name: str) -> Spec:
-        for s in self.build_specs():
-            if s.name == name:
-                return s
-        raise ConfigError(f"unknown spec '{name}'; the config has {', '.join(s.name for s in self.specs)} (or use 'all')")
-
-    def build_specs(self) -> list[Spec]:
-        return [Spec(s.name, s.scope, s.formula) for s in self.specs]
-
-    def make_env(self, num_envs: int | None = None, **overrides) -> VecEnv:
-        return make_env(self.env.id, num_envs or self.train.num_envs, **{**self.env.options, **overrides})
 
     def to_dict(self) -> dict:
         return {
@@ -231,7 +251,12 @@ def _build(cls, data: Any, where: str, base: Any = None):
         elif want in (int, float, str, bool) and (not isinstance(value, want) or (want is int and isinstance(value, bool))):
             raise ConfigError(f"'{where}.{f.name}' must be {want.__name__}, got {value!r}")
         kwargs[f.name] = value
-    return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
+    try:  # the dataclass's own checks (__post_init__) name the key; prefix where it sits
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as e:
+        raise ConfigError(f"{where}.{e}") from None
 
 
 def parse_config(data: dict, source: str = "<dict>") -> Config:
@@ -266,47 +291,12 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
                  _build(RefineConfig, data.get("refine", {}), "refine"),
                  _build(RunConfig, data.get("run", {}), "run"),
                  _build(ParallelConfig, data.get("parallel", {}), "parallel"), source)
-    for where, p in (("train.ppo", cfg.train.ppo), ("refine.ppo", cfg.refine.ppo),
-                     ("refine.update_ppo", cfg.refine.update_ppo), ("refine.type2_ppo", cfg.refine.type2_ppo)):
-        if p.surrogate not in ("ratio", "log"):
-            raise ConfigError(f"{where}.surrogate must be 'ratio' or 'log', got '{p.surrogate}'")
-        if p.dual_clip and p.dual_clip <= 1:
-            raise ConfigError(f"{where}.dual_clip must be 0 (off) or > 1 (e.g. 3), got {p.dual_clip}")
-    if not 0 <= cfg.refine.neighbourhood <= 1:
-        raise ConfigError(f"refine.neighbourhood is a fraction of each parameter's range in [0, 1], "
-                          f"got {cfg.refine.neighbourhood}")
-    if cfg.refine.sub_check_every < 0:
-        raise ConfigError(f"refine.sub_check_every must be >= 0 (0 = no early stop), got {cfg.refine.sub_check_every}")
-    if cfg.refine.refine_horizon < 0:
-        raise ConfigError(f"refine.refine_horizon must be >= 0 (0 = the env's horizon), got {cfg.refine.refine_horizon}")
-    if cfg.refine.sub_init not in ("fresh", "old"):
-        raise ConfigError(f"refine.sub_init must be 'fresh' or 'old', got '{cfg.refine.sub_init}'")
-    if cfg.refine.type2_critic not in ("fresh", "copy"):
-        raise ConfigError(f"refine.type2_critic must be 'fresh' or 'copy', got '{cfg.refine.type2_critic}'")
-    if cfg.policy.critic not in ("central", "local"):
-        raise ConfigError(f"policy.critic must be 'central' or 'local', got '{cfg.policy.critic}'")
-    hidden = cfg.policy.hidden
-    if not hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096 for h in hidden):
-        raise ConfigError(f"policy.hidden must be a non-empty list of layer widths in 1..4096, e.g. [64, 64], "
-                          f"got {list(hidden)!r}")
-    if cfg.policy.activation not in ACTIVATIONS:
-        raise ConfigError(f"policy.activation must be one of {', '.join(ACTIVATIONS)}, got '{cfg.policy.activation}'")
-    if cfg.train.num_envs < 1 or cfg.train.iterations < 0 or cfg.train.rollouts < 1:
-        raise ConfigError("train.num_envs and train.rollouts must be >= 1, train.iterations >= 0")
-    if cfg.parallel.backend not in ("local", "ray"):
-        raise ConfigError(f"parallel.backend must be 'local' or 'ray', got '{cfg.parallel.backend}'")
-    if cfg.parallel.workers < 1:
-        raise ConfigError(f"parallel.workers must be >= 1, got {cfg.parallel.workers}")
     f = cfg.falsify
-    if f.method not in ("bo", "random", "sobol"):
-        raise ConfigError(f"falsify.method must be bo, random or sobol, got '{f.method}'")
-    if f.budget < 1 or f.batch < 1 or f.initial < 1 or f.candidates < 1 or f.exclusion_radius < 0:
-        raise ConfigError("falsify.budget, batch, initial and candidates must be >= 1 and exclusion_radius >= 0")
-    env = cfg.make_env(1)  # validates env options
+    env = env_from(cfg, 1)  # validates env options
     if f.plot_param and f.plot_param not in env.param_space.names:
         raise ConfigError(f"falsify.plot_param '{f.plot_param}' is not a parameter; use one of "
                           f"{', '.join(env.param_space.names)}")
-    for spec in cfg.build_specs():  # parses formulas (SpecError names the column)
+    for spec in specs_from(cfg):  # parses formulas (SpecError names the column)
         spec.check_signals(list(env.signal_shapes))
     return cfg
 

@@ -1,12 +1,12 @@
-"""Training and evaluation driven by a :class:`~marlrefine.config.Config`.
+"""Training, loading and evaluation driven by a :class:`~marlrefine.config.Config`, and the
+checks that a policy fits a config.
 
-Used by the CLI and by later stages (falsification, refinement) that need a
-policy trained, loaded or evaluated the same way.
+Used by the CLI and by later stages (falsification, refinement) that need a policy trained,
+loaded or evaluated the same way. Falsifying a policy is :mod:`marlrefine.falsification`.
 """
 
 from __future__ import annotations
 
-import hashlib
 import platform
 import time
 from pathlib import Path
@@ -15,8 +15,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from typing import TYPE_CHECKING
-
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import Config, parse_config
 from marlrefine.envs.base import VecEnv
 from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
@@ -26,8 +25,6 @@ from marlrefine.rl.evaluate import Outcomes, rollout_outcomes
 from marlrefine.rl.rollout import NominalStarts
 from marlrefine.specs import Spec
 
-if TYPE_CHECKING:
-    from marlrefine.falsify.campaign import CampaignResult
 
 
 def architecture_for(env: VecEnv, cfg: Config) -> Architecture:
@@ -67,7 +64,7 @@ def check_policy_fits(cfg: Config, policy: Policy, name: str = "the policy", env
     ``env`` is one already built from the config (else one copy is built)."""
     from marlrefine.config import ConfigError
 
-    want, have = architecture_for(env if env is not None else cfg.make_env(1), cfg), policy.arch
+    want, have = architecture_for(env if env is not None else env_from(cfg, 1), cfg), policy.arch
     for key, what in (("n_agents", "agents"), ("obs_dim", "observation size"), ("action", "action space")):
         if getattr(want, key) != getattr(have, key):
             raise ConfigError(f"{name} was made for {what} {getattr(have, key)}, but the config's env "
@@ -76,9 +73,11 @@ def check_policy_fits(cfg: Config, policy: Policy, name: str = "the policy", env
 
 
 def new_networks(arch: Architecture, seed: int) -> tuple[Policy, Critic]:
-    """Freshly initialised actor and critic, deterministic in ``seed``."""
-    torch.manual_seed(seed)
-    return Policy(arch), Critic(arch)
+    """Freshly initialised actor and critic, deterministic in ``seed`` (torch's global generator
+    is seeded for the initialisation and restored afterwards)."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return Policy(arch), Critic(arch)
 
 
 def train_policy(cfg: Config, out: str | Path, progress: bool = True, command: str | None = None,
@@ -93,7 +92,7 @@ def train_policy(cfg: Config, out: str | Path, progress: bool = True, command: s
     command = command or f"marlrefine train {cfg.source or 'CONFIG'} --out {out}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(cfg.to_toml())
-    env = cfg.make_env()
+    env = env_from(cfg)
     arch = architecture_for(env, cfg)
     earlier: list[dict] = []
     if init is not None:
@@ -139,7 +138,7 @@ def load_policy(directory: str | Path) -> tuple[Policy, Critic, Config, dict]:
 
     meta = read_meta(directory)
     cfg = parse_config(meta["config"], f"{directory}/meta.json")
-    env = cfg.make_env(1)
+    env = env_from(cfg, 1)
     policy, critic, meta = load_checkpoint(directory, expect=architecture_for(env, cfg))
     return policy, critic, cfg, meta
 
@@ -148,8 +147,8 @@ def evaluate_policy(cfg: Config, policy: Policy, params: np.ndarray | None = Non
                     seed: int = 0, deterministic: bool = True, specs: Sequence[Spec] | None = None,
                     batch: int | None = None) -> Outcomes:
     """Roll ``policy`` out from ``params`` (or ``episodes`` nominal draws with ``seed``)."""
-    specs = cfg.build_specs() if specs is None else list(specs)
-    probe = cfg.make_env(1)
+    specs = specs_from(cfg) if specs is None else list(specs)
+    probe = env_from(cfg, 1)
     rng = np.random.default_rng(seed)
     if params is None:
         params = probe.param_space.sample(episodes, rng)
@@ -157,79 +156,6 @@ def evaluate_policy(cfg: Config, policy: Policy, params: np.ndarray | None = Non
     else:
         params = probe.param_space.check_shape(params)
         seeds = np.arange(len(params), dtype=np.int64) + seed
-    env = cfg.make_env(min(batch or cfg.train.num_envs, len(params)))
+    env = env_from(cfg, min(batch or cfg.train.num_envs, len(params)))
     return rollout_outcomes(env, policy, specs, params, seeds, deterministic,
                             torch.Generator().manual_seed(seed))
-
-
-def policy_fingerprint(policy: Policy) -> str:
-    """A short hash of the actor's weights (ties a falsification store to its policy)."""
-    h = hashlib.sha256()
-    for k, v in sorted(policy.state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().cpu().numpy().tobytes())
-    return h.hexdigest()[:16]
-
-
-def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Sequence[str] | None = None,
-                   progress: bool = True, plots: bool = True) -> dict[str, "CampaignResult"]:
-    """One resumable campaign per spec (cfg.falsify, on the backend of cfg.parallel), stores under
-    ``run/falsify/``, ``counterexamples.json`` and the Fig. 4 plots under ``run/figures/``."""
-    from marlrefine.rundir import DirectoryLock, check_name, prepare_dir
-
-    run = prepare_dir(run)
-    require_specs(cfg)
-    specs = cfg.build_specs() if not spec_names else [cfg.spec(n) for n in spec_names]
-    for spec in specs:
-        check_name(spec.name, "spec name")
-    with DirectoryLock(run / "falsify", "falsification store"):
-        return _falsify_locked(cfg, policy, run, specs, progress, plots)
-
-
-def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], progress: bool,
-                    plots: bool) -> dict[str, "CampaignResult"]:
-    from marlrefine.falsify import make_falsifier
-    from marlrefine.falsify.campaign import run_campaign, write_counterexamples
-    from marlrefine.falsify.store import EvaluationStore
-    from marlrefine.parallel import LocalEvaluator, RayEvaluator, ensure_ray, single_process_env
-    from marlrefine.progress import progress_bar
-    from marlrefine.report.plots import plot_falsification
-
-    f = cfg.falsify
-    local = cfg.parallel.backend == "local"
-    env = cfg.make_env(f.batch) if local else single_process_env(cfg, 1)  # ray: the actors hold the envs
-    check_policy_fits(cfg, policy, env=env)
-    (run / "config.toml").write_text(cfg.to_toml())
-    param = f.plot_param or env.param_space.names[0]
-    fingerprint = policy_fingerprint(policy)
-    if local:
-        evaluator = LocalEvaluator(env, policy, specs[0], f.deterministic)
-    else:
-        ensure_ray(cfg.parallel)
-        evaluator = RayEvaluator(cfg, policy, specs[0], f.batch, f.deterministic, cfg.parallel.workers)
-    results = {}
-    try:
-        for spec in specs:
-            identity = {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, "method": f.method,
-                        "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic, "policy": fingerprint,
-                        "env": {"id": cfg.env.id, **cfg.env.options},
-                        **({"bo": f.bo_options()} if f.method == "bo" else {})}
-            store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl", identity)
-            falsifier = make_falsifier(f.method, env.param_space, f.seed, **(f.bo_options() if f.method == "bo" else {}))
-            with progress_bar(f"falsify {spec.name} ({f.method})", total=f.budget, enabled=progress) as bar:
-                done = [0]
-
-                def on_batch(res, bar=bar, done=done):
-                    bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
-                                n=res.evaluations - done[0])
-                    done[0] = res.evaluations
-
-                results[spec.name] = run_campaign(evaluator.with_spec(spec), falsifier, store, f.budget, f.batch,
-                                                  f.seed, on_batch)
-            if plots and results[spec.name].records:
-                plot_falsification(results[spec.name].records, param, run / "figures" / f"falsify_{spec.name}.png",
-                                   f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")
-    finally:
-        evaluator.close()
-    write_counterexamples(run, results, env.param_space, f.exclusion_radius)
-    return results

@@ -30,6 +30,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from marlrefine.builders import env_from
 from marlrefine.config import Config, ConfigError, ParallelConfig, parse_config
 from marlrefine.rl.evaluate import SpecOutcome, rollout_outcomes
 from marlrefine.rl.networks import Architecture, Policy
@@ -55,7 +56,7 @@ def policy_from_payload(payload: dict) -> Policy:
 
 def single_process_env(cfg: Config, num_envs: int):
     """``num_envs`` copies in this process (a Ray actor is one process: no nested shards)."""
-    return cfg.make_env(num_envs, **({"n_workers": 1} if "n_workers" in cfg.env.options else {}))
+    return env_from(cfg, num_envs, **({"n_workers": 1} if "n_workers" in cfg.env.options else {}))
 
 
 class PositionedPolicy:
@@ -65,7 +66,14 @@ class PositionedPolicy:
 
     def __init__(self, policy: Policy, offset: int, chunk: int, total: int):
         self.policy, self.offset, self.chunk, self.total = policy, int(offset), int(chunk), int(total)
-        self.arch = policy.arch
+
+    @property
+    def n_agents(self) -> int:
+        return self.policy.n_agents
+
+    @property
+    def action_kind(self) -> str:
+        return self.policy.action_kind
 
     def features(self, obs):
         return self.policy.features(obs)

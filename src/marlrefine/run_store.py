@@ -1,6 +1,6 @@
 """The run directory of ``marlrefine run`` / ``refine``: resumable phases and the inputs they read.
 
-Layout (see README "Run directories and stores")::
+Layout (docs/run-directories.md, docs/ARCHITECTURE.md)::
 
     RUN/.lock                  held while a process writes the run (one writer at a time)
     RUN/inputs.json            per phase, a digest of every input it reads (see :func:`phase_inputs`)
@@ -26,6 +26,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from marlrefine.builders import env_from
 from marlrefine.config import Config
 from marlrefine.experiment import architecture_for
 from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
@@ -93,7 +94,7 @@ class Run:
 
     def __init__(self, path: str | Path, cfg: Config, progress: bool = True):
         self.path, self.cfg, self.progress = Path(path), cfg, progress
-        self.arch = architecture_for(cfg.make_env(1), cfg)
+        self.arch = architecture_for(env_from(cfg, 1), cfg)
 
     # -- phase results --------------------------------------------------------- #
     def phase_file(self, name: str) -> Path:

@@ -20,7 +20,7 @@ import os
 import re
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 NAME_PATTERN = re.compile(r"[A-Za-z_][A-Za-z0-9_-]{0,63}")
 
@@ -43,16 +43,30 @@ def digest(value: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def write_json(path: str | os.PathLike, data: Any) -> Path:
-    """Write ``data`` as indented JSON, atomically; non-finite floats are refused (not valid JSON)."""
+def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
+    """Replace ``path`` atomically: ``write(tmp)`` fills ``PATH.tmp``, which is then renamed over
+    ``path`` (a reader, or a run that is killed, sees the old file or the new one)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        fh.write(json.dumps(data, indent=2, allow_nan=False) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
+    write(tmp)
     os.replace(tmp, path)
     return path
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Replace ``path`` by ``text`` atomically, fsync'd before the rename."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    return write_atomic(path, write)
+
+
+def write_json(path: str | os.PathLike, data: Any, sort_keys: bool = False) -> Path:
+    """Write ``data`` as indented JSON, atomically; non-finite floats are refused (not valid JSON)."""
+    return write_text(path, json.dumps(data, indent=2, allow_nan=False, sort_keys=sort_keys) + "\n")
 
 
 def prepare_dir(path: str | os.PathLike, flag: str = "--out") -> Path:

@@ -25,6 +25,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
+from marlrefine.builders import spec_from
 from marlrefine.config import Config, ConfigError, ParallelConfig, parse_config
 from marlrefine.rundir import DirectoryLock, RunDirError, digest, prepare_dir, write_json
 
@@ -40,7 +41,8 @@ def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, 
     """One falsification campaign in this process; its summary (also ``out/result.json``)."""
     import torch
 
-    from marlrefine.experiment import falsify_policy, load_policy
+    from marlrefine.experiment import load_policy
+    from marlrefine.falsification import falsify_policy
     from marlrefine.falsify.campaign import distinct_counterexamples
     from marlrefine.parallel import single_process_env
 
@@ -219,7 +221,8 @@ def run_sweep(cfg: Config, policy: str, out: str | Path, seeds: int = 10, method
 def _sweep_locked(cfg: Config, policy: str, out: Path, seeds: int, methods: Sequence[str],
                   specs: Sequence[str] | None, refine: bool, parallel: ParallelConfig | None, progress: bool,
                   force: bool) -> dict:
-    from marlrefine.experiment import check_trained_on, load_policy, policy_fingerprint
+    from marlrefine.experiment import check_trained_on, load_policy
+    from marlrefine.rl.checkpoint import policy_fingerprint
     from marlrefine.parallel import TaskFailure, map_tasks
     from marlrefine.progress import progress_bar
 
@@ -231,7 +234,7 @@ def _sweep_locked(cfg: Config, policy: str, out: Path, seeds: int, methods: Sequ
     parallel = parallel or cfg.parallel
     spec_names = list(specs) if specs else [s.name for s in cfg.specs]
     for s in spec_names:
-        cfg.spec(s)  # unknown names fail here, in one line
+        spec_from(cfg, s)  # unknown names fail here, in one line
     if not (Path(policy) / "meta.json").exists():
         raise ConfigError(f"policy '{policy}' has no meta.json; train one (marlrefine train) or pass --policy DIR")
     check_trained_on(cfg, policy)

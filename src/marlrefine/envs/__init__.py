@@ -1,4 +1,7 @@
-"""Environments: the VecEnv protocol, parameter spaces and the env registry."""
+"""Environments: the VecEnv protocol, parameter spaces and the env registry.
+
+Adding an env: docs/ARCHITECTURE.md ("How to add"), and docs/own-env.md for a PettingZoo one.
+"""
 
 from __future__ import annotations
 

@@ -7,6 +7,7 @@ wrappers, other trainers) can drive marlrefine's native envs.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -67,16 +68,28 @@ class VecEnvParallel(ParallelEnv):
         return out
 
 
+@dataclass(frozen=True)
+class _Callbacks:
+    """The env-specific functions of a :class:`ParallelEnvVec` (see its docstring)."""
+
+    signals: Callable[[ParallelEnv], dict[str, Any]]
+    signal_names: tuple[str, ...]
+    set_params: Callable | None
+    success: Callable[[ParallelEnv, bool], bool]
+    state: Callable[[ParallelEnv], np.ndarray] | None
+    sim_state: tuple[Callable, Callable] | None
+
+
 class _Copies:
     """The simulator side of :class:`ParallelEnvVec`: ``len(envs)`` PettingZoo envs and the
     buffers they write (in the parent process, or in a worker over shared memory)."""
 
     def __init__(self, envs: list, buffers: dict[str, np.ndarray], agent_names: tuple[str, ...], horizon: int,
-                 signals, signal_shapes, set_params, success, state, act_dtype, sim_state=None):
-        self.envs, self.buf, self.agent_names, self.horizon = envs, buffers, agent_names, horizon
-        self.signals_fn, self.signal_names = signals, list(signal_shapes)
-        self.set_params, self.success_fn, self.state_fn, self.act_dtype = set_params, success, state, act_dtype
-        self.get_sim, self.set_sim = sim_state if sim_state is not None else (None, None)
+                 act_dtype, callbacks: _Callbacks):
+        self.envs, self.buf, self.agent_names, self.horizon, self.act_dtype = envs, buffers, agent_names, horizon, act_dtype
+        self.signals_fn, self.signal_names = callbacks.signals, list(callbacks.signal_names)
+        self.set_params, self.success_fn, self.state_fn = callbacks.set_params, callbacks.success, callbacks.state
+        self.get_sim, self.set_sim = callbacks.sim_state if callbacks.sim_state is not None else (None, None)
 
     def _write_obs(self, b: int, obs: dict) -> None:
         self.buf["obs"][b] = 0.0
@@ -237,7 +250,7 @@ class ParallelEnvVec(VecEnv):
     own simulator, so the results do not depend on ``n_workers``.
     """
 
-    def __init__(self, make_env: Callable[[], ParallelEnv], num_envs: int, param_space, horizon: int,
+    def __init__(self, make_env: Callable[[], ParallelEnv], num_envs: int, param_space, horizon: int, *,
                  signals: Callable[[ParallelEnv], dict[str, Any]], signal_shapes: dict[str, str],
                  set_params: Callable[[ParallelEnv, np.ndarray], dict | None] | None = None,
                  success: Callable[[ParallelEnv, bool], bool] | None = None,
@@ -280,14 +293,14 @@ class ParallelEnvVec(VecEnv):
         self._buf = {k: alloc(shape, dtype) for k, (shape, dtype) in spec.items()}
         self._buf["done"][:] = True
         self._log = np.zeros_like(self._buf["log"])  # the current episode's actions (snapshots share it)
-        success = success or (lambda env, by_horizon: by_horizon)
+        callbacks = _Callbacks(signals, tuple(self.signal_shapes), set_params,
+                               success or (lambda env, by_horizon: by_horizon), state, sim_state)
         self._shards = np.array_split(np.arange(B), self.n_workers)
 
         def copies(idx, envs=None):
             view = {k: v[idx[0]: idx[-1] + 1] for k, v in self._buf.items()}
             envs = envs if envs is not None else [make_env() for _ in idx]
-            return _Copies(envs, view, self.agent_names, self.horizon, signals, self.signal_shapes, set_params,
-                           success, state, act_dtype, sim_state)
+            return _Copies(envs, view, self.agent_names, self.horizon, act_dtype, callbacks)
 
         # shard 0 is stepped here, shards 1.. in forked workers (n_workers processes in all)
         self._conns, self._procs = [], []

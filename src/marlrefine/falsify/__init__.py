@@ -1,5 +1,7 @@
 """Falsification (paper §3.2, step (1) of §4): search the uncertain initial
-conditions for counterexamples with BO, random or Sobol search."""
+conditions for counterexamples with BO, random or Sobol search.
+
+Adding a falsifier: docs/ARCHITECTURE.md ("How to add")."""
 
 from __future__ import annotations
 

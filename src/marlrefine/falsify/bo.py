@@ -98,7 +98,8 @@ class BOFalsifier(Falsifier):
         if len(self.X) < 2:
             return self._space_filling(cand, n)
         try:
-            return self._log_ei(cand, n)
+            with torch.random.fork_rng():  # the fit seeds torch's global generator: restore it after
+                return self._log_ei(cand, n)
         except Exception as e:  # numerical trouble in fitting or acquisition: never crash a campaign
             self.fallbacks += 1
             warnings.warn(f"bo: GP fit/acquisition failed at {len(self.X)} observations ({type(e).__name__}: "
@@ -106,7 +107,8 @@ class BOFalsifier(Falsifier):
             return self._space_filling(cand, n)
 
     def fit_model(self):
-        """ModelListGP with one standardised SingleTaskGP per conjunct."""
+        """ModelListGP with one standardised SingleTaskGP per conjunct (seeds torch's global generator:
+        call it under ``torch.random.fork_rng``)."""
         from botorch.fit import fit_gpytorch_mll
         from botorch.models import ModelListGP, SingleTaskGP
         from botorch.models.transforms.outcome import Standardize

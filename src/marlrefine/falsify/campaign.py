@@ -16,7 +16,8 @@ from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.store import EvaluationStore
 from marlrefine.rl.evaluate import SpecOutcome, rollout_outcomes
 from marlrefine.rl.networks import Policy
-from marlrefine.rundir import write_json
+from marlrefine import records
+from marlrefine.records import Counterexample, params_array
 from marlrefine.specs import Spec
 
 
@@ -70,7 +71,7 @@ def run_campaign(evaluator: BatchEvaluator, falsifier: Falsifier, store: Evaluat
             f"note: '{store.path}' already holds {len(result.records)} evaluations, more than the budget of "
             f"{budget}; nothing new is evaluated and all {len(result.records)} are reported")
     for group in _batches(result.records):
-        falsifier.tell(np.array([[r["params"][n] for n in space.names] for r in group]),
+        falsifier.tell(params_array(group, space.names)[0],
                        np.array([r["conjuncts"] for r in group]), np.array([r["violated"] for r in group]))
     if on_batch is not None and result.records:
         on_batch(result)
@@ -112,7 +113,7 @@ def distinct_counterexamples(records: Sequence[dict], space: ParamSpace, radius:
     for r in records:
         if not r["violated"]:
             continue
-        u = space.to_unit(np.array([[r["params"][n] for n in space.names]]))[0]
+        u = space.to_unit(params_array([r], space.names)[0])[0]
         if all(((u - v) ** 2).sum() > radius ** 2 for v in units):
             kept.append(r)
             units.append(u)
@@ -121,13 +122,9 @@ def distinct_counterexamples(records: Sequence[dict], space: ParamSpace, radius:
 
 def write_counterexamples(run: str | Path, results: dict[str, CampaignResult], space: ParamSpace, radius: float) -> Path:
     """``counterexamples.json``: the distinct counterexamples of every spec, refinement fields still null."""
-    items = []
-    for name, res in results.items():
-        for r in distinct_counterexamples(res.records, space, radius):
-            items.append({"spec": name, "params": r["params"], "seed": r["seed"], "robustness": r["robustness"],
-                          "conjuncts": r["conjuncts"], "violation_step": r["violation_step"], "agents": r["agents"],
-                          "method": r["method"], "index": r["index"], "class": None, "corrected_by": None})
-    return write_json(Path(run) / "counterexamples.json", items)
+    items = [Counterexample.from_evaluation(name, r) for name, res in results.items()
+             for r in distinct_counterexamples(res.records, space, radius)]
+    return records.write_counterexamples(Path(run) / "counterexamples.json", items)
 
 
 def exhaustive_counterexamples(env: VecEnv, policy: Policy, specs: Sequence[Spec], seed: int = 0,

@@ -21,6 +21,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from marlrefine.rundir import write_text
+
 FORMAT = "marlrefine-evaluations/1"
 log = logging.getLogger("marlrefine")
 
@@ -81,12 +83,7 @@ class EvaluationStore:
                              f"rerun with {hint} to resume it, or use a new --out")
 
     def _write_header(self) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w") as fh:
-            fh.write(json.dumps({"store": FORMAT, "identity": self.identity}, sort_keys=True) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.path)
+        write_text(self.path, json.dumps({"store": FORMAT, "identity": self.identity}, sort_keys=True) + "\n")
 
     def load(self) -> list[dict]:
         """The complete batches on disk (the file is truncated to them); creates the store if new."""

@@ -9,28 +9,15 @@ violation but the task is not completed (the agents hold a safe region);
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from marlrefine.envs.base import VecEnv
+from marlrefine.records import Replay
 from marlrefine.rl.evaluate import rollout_outcomes
 from marlrefine.rl.networks import Policy
 from marlrefine.specs import Spec, earliest_violation
 
 CLASSES = ("type1", "type2", "irrecoverable", "uncorrected")
-
-
-@dataclass
-class Replay:
-    violated: np.ndarray  # (n,) any spec
-    first_violation: np.ndarray  # (n,) earliest step over specs, -1 if none
-    success: np.ndarray  # (n,)
-    returns: np.ndarray  # (n,)
-
-    @property
-    def irrecoverable(self) -> np.ndarray:
-        return self.first_violation == 0
 
 
 def replay(env: VecEnv, policy: Policy, specs: list[Spec], params: np.ndarray, seeds: np.ndarray) -> Replay:

@@ -38,13 +38,22 @@ class UpdateStats:
     positive: int
 
 
-def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, specs: list[Spec], params: np.ndarray,
+def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, *, specs: list[Spec], params: np.ndarray,
                      seeds: np.ndarray, train: TrainConfig, shaping: ShapingConfig, progress: bool = True,
                      log_path=None, label: str = "type-1 sub-policy",
                      converged: Callable[[Policy], bool] | None = None, jitter: float = 0.0) -> MAPPOTrainer:
-    """Alg. 1: train π_sub, V_sub in place from the counterexample starts (``jitter``: and their
-    neighbourhood, see ParamStarts); with ``converged`` (checked every ``train.checkpoint_every``
-    iterations) stop once it returns True."""
+    """Alg. 1: train π_sub, V_sub in place from the counterexample starts.
+
+    Args:
+        env: the copies to train in.
+        policy, critic: π_sub and V_sub (fresh, or copies of π_old), trained in place.
+        specs: the specs whose combined robustness φ_X shapes the reward (Eq. 3).
+        params, seeds: (n, P) counterexample starts and (n,) their episode seeds.
+        train: iterations, copies and PPO settings; ``train.checkpoint_every`` paces ``converged``.
+        shaping: β and the penalty (:class:`ShapingConfig`).
+        converged: called on π_sub every ``train.checkpoint_every`` iterations; True stops training.
+        jitter: also start from the counterexamples' neighbourhood (see :class:`ParamStarts`).
+    """
     trainer = MAPPOTrainer(env, policy, critic, train, ParamStarts(params, seeds, order="random", jitter=jitter),
                            specs, type1_reward(shaping))
     trainer.train(log_path, progress=progress, label=label,
@@ -52,30 +61,53 @@ def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, specs: list[Sp
     return trainer
 
 
-def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic,
-                  specs: list[Spec], params: np.ndarray, seeds: np.ndarray, shaping: ShapingConfig,
-                  ppo: PPOConfig, rounds: int, rollouts: int, gamma: float, lam: float, seed: int,
-                  advantage: str = "sub", jitter: float = 0.0,
+@dataclass(frozen=True)
+class PolicyUpdate:
+    """Settings of one Alg. 2 update.
+
+    ``advantage="sub"`` (ours: V_sub's GAE, positive samples only) or ``"one"`` (Policy B, the
+    single-agent method: every sample, advantage 1); ``rounds`` x ``rollouts`` batches of π_sub
+    episodes; ``gamma``/``lam`` for V_sub's GAE; ``seed`` for the rollouts and minibatches;
+    ``jitter`` as in Alg. 1.
+    """
+
+    ppo: PPOConfig
+    shaping: ShapingConfig
+    rounds: int
+    rollouts: int
+    gamma: float
+    lam: float
+    seed: int
+    advantage: str = "sub"
+    jitter: float = 0.0
+
+    def __post_init__(self):
+        if self.advantage not in ("sub", "one"):
+            raise ValueError("advantage must be 'sub' (from V_sub, positive only) or 'one' (Policy B)")
+
+
+def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic, *,
+                  specs: list[Spec], params: np.ndarray, seeds: np.ndarray, settings: PolicyUpdate,
                   anchor: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[Policy, Critic, UpdateStats]:
-    """Alg. 2 on copies of π_old, V_old; ``advantage="sub"`` (ours) or ``"one"`` (Policy B);
-    ``jitter`` as in Alg. 1; ``anchor`` (state features, actions) of π_old where it is safe, weighted
-    by ``ppo.anchor_coef``, keeps the update from moving π_old elsewhere (the minimal change)."""
-    if advantage not in ("sub", "one"):
-        raise ValueError("advantage must be 'sub' (from V_sub, positive only) or 'one' (Policy B)")
+    """Alg. 2 on copies of π_old, V_old: the clipped surrogate with ratio π_old/π_sub (Eq. 4) on
+    π_sub's actions from the counterexample starts ``params``/``seeds``; V_old regressed to the
+    returns. ``anchor`` (state features, actions) of π_old where it is safe, weighted by
+    ``settings.ppo.anchor_coef``, keeps the update from moving π_old elsewhere (the minimal change)."""
+    s = settings
     policy, critic = copy.deepcopy(old), copy.deepcopy(old_critic)
-    ppo = dataclasses.replace(ppo, normalize_advantage=False)  # all kept advantages are > 0: keep their sign
+    ppo = dataclasses.replace(s.ppo, normalize_advantage=False)  # all kept advantages are > 0: keep their sign
     optimizer = make_optimizer(policy, critic, ppo.lr)
-    rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
-    start = ParamStarts(params, seeds, order="random", jitter=jitter)
+    rng = np.random.default_rng(s.seed)
+    gen = torch.Generator().manual_seed(s.seed)
+    start = ParamStarts(params, seeds, order="random", jitter=s.jitter)
     steps = n_samples = n_positive = 0
-    for _ in range(rounds):
+    for _ in range(s.rounds):
         batches = [collect_episodes(env, sub, start, rng, gen, critic=sub_critic, specs=specs,
-                                    reward_shaping=type1_reward(shaping)) for _ in range(rollouts)]
+                                    reward_shaping=type1_reward(s.shaping)) for _ in range(s.rollouts)]
         steps += sum(ep.num_steps for ep in batches)
-        samples = concat_samples([episodes_to_samples(ep, gamma, lam, sub_critic) for ep in batches])
+        samples = concat_samples([episodes_to_samples(ep, s.gamma, s.lam, sub_critic) for ep in batches])
         n_samples += len(samples)
-        if advantage == "sub":
+        if s.advantage == "sub":
             samples = samples.select(samples.advantages > 0)
         else:
             samples.advantages = torch.ones_like(samples.advantages)
@@ -85,4 +117,4 @@ def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub
         ppo_update(policy, critic, optimizer, samples, ppo, gen, n_agents=env.n_agents, anchor=anchor)
         policy.eval()
         critic.eval()
-    return policy, critic, UpdateStats(rounds, steps, n_samples, n_positive)
+    return policy, critic, UpdateStats(s.rounds, steps, n_samples, n_positive)

@@ -97,10 +97,10 @@ def safe_behaviour(env: VecEnv, policy: Policy, specs: list[Spec], episodes: int
     return torch.as_tensor(np.concatenate(feats)), torch.as_tensor(np.concatenate(acts))
 
 
-def train_type2(env: VecEnv, updated: Policy, critic: Critic, saddles: SaddleStates, specs: list[Spec],
+def train_type2(env: VecEnv, updated: Policy, critic: Critic, *, saddles: SaddleStates, specs: list[Spec],
                 train: TrainConfig, shaping: ShapingConfig, progress: bool = True, log_path=None,
                 label: str = "type-2 safe policy", anchor: tuple[torch.Tensor, torch.Tensor] | None = None,
-                failures: Callable[[Policy], int] | None = None) -> tuple[Policy, Critic, MAPPOTrainer]:
+                failures: Callable[[Policy], int] | None = None) -> tuple[Policy, Critic, MAPPOTrainer, int | None]:
     """Alg. 3: π_safe <- a copy of π_updated, trained by PPO from the saddle states with the
     Type-2 reward, its advantage from the critic given (V_safe: a copy of V_updated as in the
     paper, or a fresh one, see RefineConfig.type2_critic); anchored, if given, to π_updated's
@@ -108,7 +108,8 @@ def train_type2(env: VecEnv, updated: Policy, critic: Critic, saddles: SaddleSta
 
     ``failures(policy)`` (how many counterexamples a policy still fails, replayed
     deterministically, plus how many it no longer completes that π_updated completed) is checked every ``train.checkpoint_every`` iterations; the first
-    iterate with the fewest failures is returned (stochastic training wobbles).
+    iterate with the fewest failures is returned (stochastic training wobbles), with its
+    iteration (0: the start; None without ``failures``, when the last iterate is returned).
     """
     policy, critic = copy.deepcopy(updated), copy.deepcopy(critic)
     trainer = MAPPOTrainer(env, policy, critic, train, saddles.starts(), specs, type2_reward(shaping), anchor)
@@ -122,8 +123,8 @@ def train_type2(env: VecEnv, updated: Policy, critic: Critic, saddles: SaddleSta
                         critic=copy.deepcopy(tr.critic.state_dict()), iteration=len(tr.history))
 
     trainer.train(log_path, progress=progress, label=label, on_checkpoint=keep_best if failures else None)
-    if failures is not None:
-        policy.load_state_dict(best["state"])
-        critic.load_state_dict(best["critic"])
-        trainer.best_iteration = best["iteration"]
-    return policy, critic, trainer
+    if failures is None:
+        return policy, critic, trainer, None
+    policy.load_state_dict(best["state"])
+    critic.load_state_dict(best["critic"])
+    return policy, critic, trainer, best["iteration"]

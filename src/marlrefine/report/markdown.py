@@ -13,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from marlrefine.builders import env_from
 from marlrefine.report.plots import save_figure  # noqa: E402
 from marlrefine.rl.mappo import read_log  # noqa: E402
 
@@ -86,7 +87,7 @@ def plot_grid_counterexamples(run: Path, path: Path) -> Path | None:
         return None
     old, _, _ = load_checkpoint(metrics["policy"])
     safe, _, _ = load_checkpoint(run / "policies" / "safe")
-    env = cfg.make_env(1)
+    env = env_from(cfg, 1)
     lay = env.layout
     fig, axes = plt.subplots(len(picks), 2, figsize=(7, 3.6 * len(picks)), dpi=110, squeeze=False)
     for row, (kind, c) in enumerate(picks):

@@ -4,6 +4,7 @@ options, architecture, training config, steps, mean return, version)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -13,6 +14,7 @@ import torch
 
 from marlrefine import __version__
 from marlrefine.rl.networks import Architecture, Critic, Policy
+from marlrefine.rundir import write_atomic, write_json
 
 FILES = ("actor.pt", "critic.pt", "meta.json")
 
@@ -28,12 +30,8 @@ def save_checkpoint(directory: str | os.PathLike, policy: Policy, critic: Critic
     full = {"format": "marlrefine-checkpoint/1", "version": __version__, **meta,
             "architecture": policy.arch.to_dict()}
     for name, obj in (("actor.pt", policy.state_dict()), ("critic.pt", critic.state_dict())):
-        tmp = d / (name + ".tmp")
-        torch.save(obj, tmp)
-        os.replace(tmp, d / name)
-    tmp = d / "meta.json.tmp"
-    tmp.write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, d / "meta.json")
+        write_atomic(d / name, lambda tmp, obj=obj: torch.save(obj, tmp))
+    write_json(d / "meta.json", full, sort_keys=True)
     return d
 
 
@@ -85,3 +83,12 @@ def load_checkpoint(directory: str | os.PathLike, expect: Architecture | None = 
     policy.eval()
     critic.eval()
     return policy, critic, meta
+
+
+def policy_fingerprint(policy: Policy) -> str:
+    """A short hash of the actor's weights (ties a falsification store or a run to its π_old)."""
+    h = hashlib.sha256()
+    for k, v in sorted(policy.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]

@@ -43,6 +43,11 @@ class TrainConfig:
     refill: bool = False
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
+    def __post_init__(self):
+        for key, least in (("num_envs", 1), ("rollouts", 1), ("iterations", 0)):
+            if getattr(self, key) < least:
+                raise ValueError(f"{key} must be >= {least}, got {getattr(self, key)}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 

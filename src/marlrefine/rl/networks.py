@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -96,6 +97,25 @@ def agent_onehot(shape_prefix: tuple, n_agents: int) -> np.ndarray:
     return np.broadcast_to(np.eye(n_agents, dtype=np.float32), shape_prefix + (n_agents, n_agents))
 
 
+class ActingPolicy(Protocol):
+    """What rollouts, evaluation and falsification need of a policy (:class:`Policy` is one; so is
+    a wrapper such as :class:`marlrefine.parallel.PositionedPolicy`)."""
+
+    @property
+    def n_agents(self) -> int: ...
+
+    @property
+    def action_kind(self) -> str:
+        """``"box"`` (continuous actions, (B,M,A)) or ``"discrete"`` (integer actions, (B,M))."""
+
+    def features(self, obs: np.ndarray) -> np.ndarray:
+        """Actor inputs (…, M, D) for observations (…, M, O)."""
+
+    def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None,
+            epsilon: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (B,M[,A]) and their log-probs (B,M) for observations (B,M,O)."""
+
+
 class Policy(nn.Module):
     """The shared actor. Inputs are ``features(obs)``: obs (…, M, O) plus the id one-hot."""
 
@@ -107,6 +127,14 @@ class Policy(nn.Module):
             self.log_std = nn.Parameter(torch.full((arch.action.dim,), float(arch.log_std_init)))
             self.register_buffer("low", torch.tensor(arch.action.low, dtype=torch.float32))
             self.register_buffer("high", torch.tensor(arch.action.high, dtype=torch.float32))
+
+    @property
+    def n_agents(self) -> int:
+        return self.arch.n_agents
+
+    @property
+    def action_kind(self) -> str:
+        return self.arch.action.kind
 
     def features(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float32)
@@ -184,12 +212,6 @@ class Policy(nn.Module):
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> torch.Tensor:
         return self.log_prob_features(torch.as_tensor(self.features(obs)), torch.as_tensor(actions))
-
-    @classmethod
-    def load(cls, directory) -> "Policy":
-        """The actor of a checkpoint directory (see :mod:`marlrefine.rl.checkpoint`)."""
-        from marlrefine.rl.checkpoint import load_checkpoint
-        return load_checkpoint(directory)[0]
 
 
 class Critic(nn.Module):

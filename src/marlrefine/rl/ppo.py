@@ -42,6 +42,12 @@ class PPOConfig:
     # ratio on a bad action cannot dominate the step (0 = off; 3 is the usual value)
     dual_clip: float = 0.0
 
+    def __post_init__(self):
+        if self.surrogate not in ("ratio", "log"):
+            raise ValueError(f"surrogate must be 'ratio' or 'log', got '{self.surrogate}'")
+        if self.dual_clip and self.dual_clip <= 1:
+            raise ValueError(f"dual_clip must be 0 (off) or > 1 (e.g. 3), got {self.dual_clip}")
+
 
 @dataclass
 class Samples:
@@ -66,13 +72,74 @@ def make_optimizer(policy: Policy, critic: Critic, lr: float) -> torch.optim.Opt
     return torch.optim.Adam([*policy.parameters(), *critic.parameters()], lr=lr, eps=1e-5)
 
 
+def normalised_advantages(adv: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
+    """Per-minibatch standardisation (CleanRL's ``norm_adv``), when the config asks for it."""
+    if cfg.normalize_advantage and len(adv) > 1:
+        return (adv - adv.mean()) / (adv.std() + 1e-8)
+    return adv
+
+
+def policy_surrogate(logp: torch.Tensor, behaviour_logp: torch.Tensor, adv: torch.Tensor, eps: float,
+                     cfg: PPOConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The per-sample surrogate L(θ) of Eq. 2 and the ratio ρ = π_θ/π_behaviour (and log ρ).
+
+    Args:
+        logp: (N,) log π_θ(a|s) of the minibatch.
+        behaviour_logp: (N,) log-prob of the behaviour policy that acted (π_old, or π_sub in Alg. 2).
+        adv: (N,) advantages.
+        eps: the clip range ε (ε/M per agent with ``per_agent_clip``).
+
+    ``"ratio"``: min(ρA, clip(ρ, 1±ε)A), with dual clip max(·, cA) for A < 0 (Ye et al. 2020);
+    ``"log"``: A·log π inside the trust region, 0 outside it.
+    """
+    # bounded: a saturated tanh action recomputed in float32 can give a log-prob far from
+    # the behaviour one when the std is small; exp() of that must not overflow
+    log_ratio = (logp - behaviour_logp).clamp(-20.0, 20.0)
+    ratio = log_ratio.exp()
+    if cfg.surrogate == "log":
+        outside = ((adv > 0) & (ratio > 1 + eps)) | ((adv < 0) & (ratio < 1 - eps))
+        return torch.where(outside, torch.zeros_like(logp), adv * logp), ratio, log_ratio
+    surrogate = torch.min(ratio * adv, ratio.clamp(1 - eps, 1 + eps) * adv)
+    if cfg.dual_clip:  # for A < 0 the objective is bounded below by c·A
+        surrogate = torch.where(adv < 0, torch.max(surrogate, cfg.dual_clip * adv), surrogate)
+    return surrogate, ratio, log_ratio
+
+
+def anchor_loss(policy: Policy, anchor: tuple[torch.Tensor, torch.Tensor], n: int,
+                generator: torch.Generator) -> torch.Tensor:
+    """−log π(a*|s*) on ``n`` (s*, a*) pairs drawn from a reference policy's safe behaviour."""
+    pick = torch.randint(0, len(anchor[0]), (n,), generator=generator)
+    return -policy.log_prob_features(anchor[0][pick], anchor[1][pick]).mean()
+
+
+def value_loss(critic: Critic, samples: Samples, idx: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
+    """½(V − R)² on the normalised return scale (identity when value_norm is off), clipped
+    around the old values with ``clip_value`` (as in PPO's reference implementation)."""
+    v = critic.normalized(samples.critic_features[idx])
+    ret = critic.normalize(samples.returns[idx])
+    if cfg.clip_value:
+        old = critic.normalize(samples.old_values[idx])
+        v_clip = old + (v - old).clamp(-cfg.clip, cfg.clip)
+        return 0.5 * torch.max((v - ret) ** 2, (v_clip - ret) ** 2).mean()
+    return 0.5 * ((v - ret) ** 2).mean()
+
+
 def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer, samples: Samples,
                cfg: PPOConfig, generator: torch.Generator, n_agents: int = 1,
                update_actor: bool = True, update_critic: bool = True,
                anchor: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, float]:
-    """Clipped-surrogate epochs over shuffled minibatches; returns mean losses.
+    """``cfg.epochs`` passes over shuffled minibatches of the loss
+    −L(θ) − c_ent·H + c_anchor·L_anchor + c_v·L_V; returns the mean losses.
 
-    ``anchor`` = (features, actions) of a reference policy, used when ``cfg.anchor_coef`` > 0.
+    Args:
+        samples: N flat per-agent samples; ``behaviour_log_prob`` is the ratio's denominator.
+        generator: shuffles the minibatches and draws the anchor pairs.
+        n_agents: M, for the per-agent clip ε/M.
+        update_actor, update_critic: which of the two losses to include.
+        anchor: (features, actions) of a reference policy, used when ``cfg.anchor_coef`` > 0.
+
+    A minibatch whose loss is not finite is skipped (counted in ``skipped_minibatches``);
+    actor and critic gradients are clipped separately.
     """
     N = len(samples)
     if N == 0:
@@ -91,45 +158,24 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
             loss = torch.zeros(())
             if update_actor:
                 logp = policy.log_prob_features(samples.features[idx], samples.actions[idx])
-                # bounded: a saturated tanh action recomputed in float32 can give a log-prob far from
-                # the behaviour one when the std is small; exp() of that must not overflow
-                log_ratio = (logp - samples.behaviour_log_prob[idx]).clamp(-20.0, 20.0)
-                ratio = log_ratio.exp()
-                adv = samples.advantages[idx]
-                if cfg.normalize_advantage and len(idx) > 1:
-                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                if cfg.surrogate == "log":
-                    outside = ((adv > 0) & (ratio > 1 + eps)) | ((adv < 0) & (ratio < 1 - eps))
-                    surrogate = torch.where(outside, torch.zeros_like(logp), adv * logp)
-                else:
-                    surrogate = torch.min(ratio * adv, ratio.clamp(1 - eps, 1 + eps) * adv)
-                    if cfg.dual_clip:  # Ye et al. 2020: for A < 0 the objective is bounded below by c·A
-                        surrogate = torch.where(adv < 0, torch.max(surrogate, cfg.dual_clip * adv), surrogate)
+                adv = normalised_advantages(samples.advantages[idx], cfg)
+                surrogate, ratio, log_ratio = policy_surrogate(logp, samples.behaviour_log_prob[idx], adv, eps, cfg)
                 entropy = policy.entropy_features(samples.features[idx]).mean()
                 policy_loss = -surrogate.mean()
                 loss = loss + policy_loss - cfg.ent_coef * entropy
                 if use_anchor:
-                    pick = torch.randint(0, len(anchor[0]), (len(idx),), generator=generator)
-                    anchor_loss = -policy.log_prob_features(anchor[0][pick], anchor[1][pick]).mean()
-                    loss = loss + cfg.anchor_coef * anchor_loss
-                    stats["anchor_loss"].append(anchor_loss.item())
+                    l_anchor = anchor_loss(policy, anchor, len(idx), generator)
+                    loss = loss + cfg.anchor_coef * l_anchor
+                    stats["anchor_loss"].append(l_anchor.item())
                 with torch.no_grad():
                     stats["policy_loss"].append(policy_loss.item())
                     stats["entropy"].append(entropy.item())
                     stats["approx_kl"].append(((ratio - 1) - log_ratio).mean().item())
                     stats["clip_frac"].append(((ratio - 1).abs() > eps).float().mean().item())
             if update_critic:
-                # on the normalised scale (identity when value_norm is off and the stats are untouched)
-                v = critic.normalized(samples.critic_features[idx])
-                ret = critic.normalize(samples.returns[idx])
-                if cfg.clip_value:
-                    old = critic.normalize(samples.old_values[idx])
-                    v_clip = old + (v - old).clamp(-cfg.clip, cfg.clip)
-                    value_loss = 0.5 * torch.max((v - ret) ** 2, (v_clip - ret) ** 2).mean()
-                else:
-                    value_loss = 0.5 * ((v - ret) ** 2).mean()
-                loss = loss + cfg.vf_coef * value_loss
-                stats["value_loss"].append(value_loss.item())
+                l_value = value_loss(critic, samples, idx, cfg)
+                loss = loss + cfg.vf_coef * l_value
+                stats["value_loss"].append(l_value.item())
             optimizer.zero_grad()
             if not torch.isfinite(loss):  # never let one bad minibatch write NaN into the weights
                 stats["skipped"].append(1.0)

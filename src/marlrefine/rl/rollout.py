@@ -33,23 +33,20 @@ class StartProvider(Protocol):
         """Reset/restore ``env``; return obs (B,M,O), params (B,P) and seeds (B,)."""
 
 
-def pick_rows(provider, n: int, k: int, rng: np.random.Generator) -> np.ndarray:
-    """k of n rows: in order from ``provider._next`` (``order="cycle"``, which it advances) or at random."""
-    if provider.order == "cycle":
-        rows = (provider._next + np.arange(k)) % n
-        provider._next = (provider._next + k) % n
-        return rows
-    return rng.integers(0, n, size=k)
+def pick_rows(order: str, cursor: int, n: int, k: int, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """k of n rows and the next cursor: in order from ``cursor`` (``order="cycle"``) or uniformly
+    at random with ``rng`` (the cursor unchanged)."""
+    if order == "cycle":
+        return (cursor + np.arange(k)) % n, (cursor + k) % n
+    return rng.integers(0, n, size=k), cursor
 
 
-@dataclass
-class NominalStarts:
-    """Uncertain parameters drawn from the env's ParamSpace, one seed per copy."""
+class DrawnStarts:
+    """Starts drawn as parameter rows and seeds by ``draw(env, rng, k)``; a call resets all B
+    copies from B of them (refill draws k at a time)."""
 
     def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Parameters (k,P) and seeds (k,) of k starts (what a refill of k copies uses)."""
-        seeds = rng.integers(0, 2**31 - 1, size=k)
-        return env.param_space.sample(k, rng), seeds
+        raise NotImplementedError
 
     def __call__(self, env, rng):
         params, seeds = self.draw(env, rng, env.num_envs)
@@ -57,7 +54,17 @@ class NominalStarts:
 
 
 @dataclass
-class ParamStarts:
+class NominalStarts(DrawnStarts):
+    """Uncertain parameters drawn from the env's ParamSpace, one seed per copy."""
+
+    def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Parameters (k,P) and seeds (k,) of k starts (what a refill of k copies uses)."""
+        seeds = rng.integers(0, 2**31 - 1, size=k)
+        return env.param_space.sample(k, rng), seeds
+
+
+@dataclass
+class ParamStarts(DrawnStarts):
     """Given parameter rows (and seeds), e.g. counterexamples; B rows drawn per call.
 
     ``order="cycle"`` walks the rows in order (evaluation, exhaustive checks);
@@ -70,7 +77,7 @@ class ParamStarts:
     seeds: np.ndarray | None = None
     order: str = "random"
     jitter: float = 0.0
-    _next: int = field(default=0, repr=False)
+    cursor: int = field(default=0, repr=False)  # the next row of a "cycle"
 
     def __post_init__(self):
         self.params = np.atleast_2d(np.asarray(self.params, dtype=np.float64))
@@ -81,7 +88,7 @@ class ParamStarts:
             raise ValueError(f"ParamStarts: {len(self.params)} parameter rows but {len(self.seeds)} seeds")
 
     def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
-        rows = pick_rows(self, len(self.params), k, rng)
+        rows, self.cursor = pick_rows(self.order, self.cursor, len(self.params), k, rng)
         params, seeds = self.params[rows], self.seeds[rows]
         if self.jitter > 0:
             space = env.param_space
@@ -91,13 +98,9 @@ class ParamStarts:
             params = np.where(keep[:, None], moved, params)
         return params, seeds
 
-    def __call__(self, env, rng):
-        params, seeds = self.draw(env, rng, env.num_envs)
-        return env.reset(seed=seeds.tolist(), params=params), params, seeds
-
 
 @dataclass
-class MixedStarts:
+class MixedStarts(DrawnStarts):
     """Each copy starts from one of ``params`` with probability ``fraction``, else nominally
     (Policy A: nominal plus counterexample starts)."""
 
@@ -113,10 +116,6 @@ class MixedStarts:
         seeds = np.where(pick, np.asarray(self.seeds)[rows], rng.integers(0, 2**31 - 1, size=k))
         return params, seeds
 
-    def __call__(self, env, rng):
-        params, seeds = self.draw(env, rng, env.num_envs)
-        return env.reset(seed=seeds.tolist(), params=params), params, seeds
-
 
 @dataclass
 class SnapshotStarts:
@@ -127,10 +126,10 @@ class SnapshotStarts:
     params: np.ndarray
     seeds: np.ndarray
     order: str = "random"
-    _next: int = field(default=0, repr=False)
+    cursor: int = field(default=0, repr=False)  # the next row of a "cycle"
 
     def __call__(self, env, rng):
-        rows = pick_rows(self, len(self.params), env.num_envs, rng)
+        rows, self.cursor = pick_rows(self.order, self.cursor, len(self.params), env.num_envs, rng)
         return env.restore({k: v[rows] for k, v in self.snapshot.items()}), self.params[rows], self.seeds[rows]
 
 
@@ -172,7 +171,7 @@ RewardShaping = Callable[[Episodes], np.ndarray]
 
 @torch.no_grad()
 def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.random.Generator,
-                     generator: torch.Generator | None = None, deterministic: bool = False,
+                     generator: torch.Generator | None = None, *, deterministic: bool = False,
                      critic: Critic | None = None, specs: Sequence[Spec] = (),
                      reward_shaping: RewardShaping | None = None, epsilon: float = 0.0,
                      epsilon_steps: int = 0, snapshots: bool = False, refill_steps: int = 0) -> Episodes:
@@ -199,7 +198,7 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
 
 
 def _env_actions(policy: Policy, actions: np.ndarray) -> np.ndarray:
-    return actions.astype(np.int64) if policy.arch.action.kind == "discrete" else actions
+    return actions.astype(np.int64) if policy.action_kind == "discrete" else actions
 
 
 _SIGNAL = "signal:"  # key prefix of the signals in a state view

@@ -1,0 +1,81 @@
+"""Falsify a policy against every spec of a config (paper §3.2, step (1) of §4).
+
+One resumable campaign per spec on the config's ``[falsify]`` method and ``[parallel]``
+backend: the stores under ``RUN/falsify/``, ``RUN/counterexamples.json`` (the distinct
+counterexamples) and the Fig. 4 plots under ``RUN/figures/``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+from marlrefine.builders import env_from, spec_from, specs_from
+from marlrefine.config import Config
+from marlrefine.experiment import check_policy_fits, require_specs
+from marlrefine.falsify import make_falsifier
+from marlrefine.falsify.campaign import CampaignResult, run_campaign, write_counterexamples
+from marlrefine.falsify.store import EvaluationStore
+from marlrefine.parallel import LocalEvaluator, RayEvaluator, ensure_ray, single_process_env
+from marlrefine.progress import progress_bar
+from marlrefine.rl.checkpoint import policy_fingerprint
+from marlrefine.rl.networks import Policy
+from marlrefine.rundir import DirectoryLock, check_name, prepare_dir
+from marlrefine.specs import Spec
+
+
+def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Sequence[str] | None = None,
+                   progress: bool = True, plots: bool = True) -> dict[str, CampaignResult]:
+    """One resumable campaign per spec (cfg.falsify, on the backend of cfg.parallel), stores under
+    ``run/falsify/``, ``counterexamples.json`` and the Fig. 4 plots under ``run/figures/``."""
+    run = prepare_dir(run)
+    require_specs(cfg)
+    specs = specs_from(cfg) if not spec_names else [spec_from(cfg, n) for n in spec_names]
+    for spec in specs:
+        check_name(spec.name, "spec name")
+    with DirectoryLock(run / "falsify", "falsification store"):
+        return _falsify_locked(cfg, policy, run, specs, progress, plots)
+
+
+def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], progress: bool,
+                    plots: bool) -> dict[str, CampaignResult]:
+    from marlrefine.report.plots import plot_falsification  # matplotlib: only when plotting
+
+    f = cfg.falsify
+    local = cfg.parallel.backend == "local"
+    env = env_from(cfg, f.batch) if local else single_process_env(cfg, 1)  # ray: the actors hold the envs
+    check_policy_fits(cfg, policy, env=env)
+    (run / "config.toml").write_text(cfg.to_toml())
+    param = f.plot_param or env.param_space.names[0]
+    fingerprint = policy_fingerprint(policy)
+    if local:
+        evaluator = LocalEvaluator(env, policy, specs[0], f.deterministic)
+    else:
+        ensure_ray(cfg.parallel)
+        evaluator = RayEvaluator(cfg, policy, specs[0], f.batch, f.deterministic, cfg.parallel.workers)
+    results = {}
+    try:
+        for spec in specs:
+            identity = {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, "method": f.method,
+                        "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic, "policy": fingerprint,
+                        "env": {"id": cfg.env.id, **cfg.env.options},
+                        **({"bo": f.bo_options()} if f.method == "bo" else {})}
+            store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl", identity)
+            falsifier = make_falsifier(f.method, env.param_space, f.seed, **(f.bo_options() if f.method == "bo" else {}))
+            with progress_bar(f"falsify {spec.name} ({f.method})", total=f.budget, enabled=progress) as bar:
+                done = [0]
+
+                def on_batch(res, bar=bar, done=done):
+                    bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
+                                n=res.evaluations - done[0])
+                    done[0] = res.evaluations
+
+                results[spec.name] = run_campaign(evaluator.with_spec(spec), falsifier, store, f.budget, f.batch,
+                                                  f.seed, on_batch)
+            if plots and results[spec.name].records:
+                plot_falsification(results[spec.name].records, param, run / "figures" / f"falsify_{spec.name}.png",
+                                   f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")
+    finally:
+        evaluator.close()
+    write_counterexamples(run, results, env.param_space, f.exclusion_radius)
+    return results

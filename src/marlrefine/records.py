@@ -1,0 +1,246 @@
+"""Typed records that the phases of a run hand to each other, with their JSON forms in one place.
+
+- :class:`Counterexample`: one entry of ``RUN/counterexamples.json`` (a distinct violating start
+  found by falsification, and after refinement its class);
+- :class:`Replay`: every counterexample replayed under one policy (``phases/initial.json`` and
+  the ``after`` of later phases);
+- :class:`Type1Result`, :class:`Type2Result`, :class:`BaselineResult`, :class:`Measurement`:
+  ``phases/<name>.json``;
+- :class:`SpecCounts`, :class:`RunMetrics`: ``metrics.json``;
+- :func:`params_array`: the (n, P) parameter rows and (n,) seeds of any records that carry
+  ``params`` (a name -> value mapping) and ``seed``, in the env's parameter order.
+
+Every ``to_json`` writes the keys in the order the files have always had (so files stay
+byte-identical across versions); ``from_json`` reads them back. ``docs/ARCHITECTURE.md`` lists
+the fields.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from marlrefine.rundir import write_json
+
+
+@dataclass
+class Counterexample:
+    """A distinct counterexample of one spec (paper §3): the start ``params`` (with the episode
+    ``seed``) under which π_old violated ``spec``.
+
+    ``robustness``/``conjuncts`` are the spec's value (and its top-level conjuncts') on that
+    episode, ``violation_step`` the first step at which it failed, ``agents`` which agents (or pairs)
+    violated it, ``method``/``index`` which falsifier evaluation found it. Refinement fills in
+    ``cls`` (``type1``, ``type2``, ``irrecoverable``, ``uncorrected``; JSON key ``class``), the
+    phase that ``corrected_by`` fixed it, and whether it still failed after each refinement type.
+    """
+
+    spec: str
+    params: dict[str, float]
+    seed: int
+    robustness: float
+    conjuncts: list[float]
+    violation_step: int
+    agents: Any
+    method: str
+    index: int
+    cls: str | None = None
+    corrected_by: str | None = None
+    violated_after_type1: bool | None = None
+    violated_after_type2: bool | None = None
+
+    @classmethod
+    def from_evaluation(cls, spec: str, record: Mapping[str, Any]) -> "Counterexample":
+        """From a falsification store record (:mod:`marlrefine.falsify.store`) that violated ``spec``."""
+        return cls(spec, dict(record["params"]), int(record["seed"]), record["robustness"], record["conjuncts"],
+                   record["violation_step"], record["agents"], record["method"], record["index"])
+
+    def to_json(self) -> dict[str, Any]:
+        out = {"spec": self.spec, "params": self.params, "seed": self.seed, "robustness": self.robustness,
+               "conjuncts": self.conjuncts, "violation_step": self.violation_step, "agents": self.agents,
+               "method": self.method, "index": self.index, "class": self.cls, "corrected_by": self.corrected_by}
+        if self.violated_after_type1 is not None or self.violated_after_type2 is not None:
+            out.update(violated_after_type1=self.violated_after_type1, violated_after_type2=self.violated_after_type2)
+        return out
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Counterexample":
+        return cls(d["spec"], dict(d["params"]), int(d["seed"]), d["robustness"], d["conjuncts"], d["violation_step"],
+                   d["agents"], d["method"], d["index"], d.get("class"), d.get("corrected_by"),
+                   d.get("violated_after_type1"), d.get("violated_after_type2"))
+
+
+def _field(record, name: str):
+    return record[name] if isinstance(record, Mapping) else getattr(record, name)
+
+
+def params_array(records: Sequence, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(n, P) float parameter rows in the order ``names`` and (n,) int seeds, from store records
+    (dicts) or :class:`Counterexample` objects alike."""
+    params = np.array([[_field(r, "params")[n] for n in names] for r in records], dtype=np.float64)
+    seeds = np.array([_field(r, "seed") for r in records], dtype=np.int64)
+    return params.reshape(-1, len(names)), seeds
+
+
+def read_counterexamples(path: str | Path) -> list[Counterexample]:
+    return [Counterexample.from_json(d) for d in json.loads(Path(path).read_text())]
+
+
+def write_counterexamples(path: str | Path, items: Sequence[Counterexample]) -> Path:
+    return write_json(path, [c.to_json() for c in items])
+
+
+@dataclass
+class Replay:
+    """Every counterexample replayed deterministically under one policy (exact params and seed)."""
+
+    violated: np.ndarray  # (n,) any spec
+    first_violation: np.ndarray  # (n,) earliest step over specs, -1 if none
+    success: np.ndarray  # (n,)
+    returns: np.ndarray  # (n,)
+
+    @property
+    def irrecoverable(self) -> np.ndarray:
+        """A spec already fails at the initial state: no policy can help (paper §4)."""
+        return self.first_violation == 0
+
+    def to_json(self) -> dict:
+        return {"violated": self.violated.tolist(), "first_violation": self.first_violation.tolist(),
+                "success": self.success.tolist(), "returns": self.returns.tolist()}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Replay":
+        return cls(np.array(d["violated"], bool), np.array(d["first_violation"], int), np.array(d["success"], bool),
+                   np.array(d["returns"], float))
+
+
+@dataclass
+class Type1Result:
+    """``phases/type1.json``: π_sub (Alg. 1) and the ratio update of π_old (Alg. 2)."""
+
+    steps_sub: int
+    steps_update: int
+    positive_samples: int  # samples with a positive V_sub advantage that the update kept
+    sub_iterations: int
+    seconds: dict[str, float]  # "type1_sub", "type1_update"
+    after: Replay  # π_updated on every counterexample
+
+    def to_json(self) -> dict:
+        return {"steps_sub": self.steps_sub, "steps_update": self.steps_update,
+                "positive_samples": self.positive_samples, "sub_iterations": self.sub_iterations,
+                "seconds": dict(self.seconds), "after": self.after.to_json()}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Type1Result":
+        return cls(d["steps_sub"], d["steps_update"], d["positive_samples"], d["sub_iterations"], dict(d["seconds"]),
+                   Replay.from_json(d["after"]))
+
+
+@dataclass
+class Type2Round:
+    saddles: int  # saddle states found this round
+    still_failing: int  # recoverable counterexamples π_safe still fails after it
+    kept_iteration: int | None  # the iterate kept (fewest failures); 0 = the round's start
+
+    def to_json(self) -> dict:
+        return {"saddles": self.saddles, "still_failing": self.still_failing, "kept_iteration": self.kept_iteration}
+
+
+@dataclass
+class Type2Result:
+    """``phases/type2.json``: π_safe trained from the saddle states (Alg. 3), round by round."""
+
+    steps: int
+    rounds: list[Type2Round]
+    seconds: float
+    saddle_times: list[int]  # the step of each saddle state of the last round's set
+    after: Replay  # π_safe on every counterexample
+
+    def to_json(self) -> dict:
+        return {"steps": self.steps, "rounds": [r.to_json() for r in self.rounds], "seconds": self.seconds,
+                "saddle_times": list(self.saddle_times), "after": self.after.to_json()}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Type2Result":
+        return cls(d["steps"], [Type2Round(**r) for r in d["rounds"]], d["seconds"], list(d["saddle_times"]),
+                   Replay.from_json(d["after"]))
+
+
+@dataclass
+class BaselineResult:
+    """One entry of ``phases/baselines.json`` (Policy A, B or ours, C; paper Fig. 5)."""
+
+    steps: int
+    seconds: float
+    after: Replay
+
+    def to_json(self) -> dict:
+        return {"steps": self.steps, "seconds": self.seconds, "after": self.after.to_json()}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "BaselineResult":
+        return cls(d["steps"], d["seconds"], Replay.from_json(d["after"]))
+
+
+@dataclass
+class Measurement:
+    """``phases/measure.json``: D_v (Eq. 7) between π_old and π_safe and both mean returns."""
+
+    distance: dict[str, float]  # mean, std, n
+    return_old: float
+    return_new: float
+    seconds: float
+
+    def to_json(self) -> dict:
+        return {"distance": dict(self.distance), "return_old": self.return_old, "return_new": self.return_new,
+                "seconds": self.seconds}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Measurement":
+        return cls(dict(d["distance"]), d["return_old"], d["return_new"], d["seconds"])
+
+
+@dataclass
+class SpecCounts:
+    """Per spec in ``metrics.json``: evaluations that violated it, distinct counterexamples, how
+    many still failed after each refinement type, and the retest of π_safe."""
+
+    found: int
+    distinct: int
+    after_type1: int
+    after_type2: int
+    irrecoverable: int
+    retest_found: int
+    retest_recoverable: int
+    retest_evaluations: int
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class RunMetrics:
+    """``metrics.json`` of a run (the report reads it; fields in docs/ARCHITECTURE.md)."""
+
+    env: str
+    policy: str
+    specs: dict[str, SpecCounts]
+    distance: dict[str, float]
+    return_kept: float | None
+    return_old: float
+    return_new: float
+    steps: dict[str, int]  # sub, update, type2
+    seconds: dict[str, float]
+    baselines: dict[str, dict]  # A, B, C -> corrected_pct, steps, seconds
+    classes: dict[str, int]
+    replays: list[dict] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {"env": self.env, "policy": self.policy, "specs": {k: v.to_json() for k, v in self.specs.items()},
+                "distance": self.distance, "return_kept": self.return_kept, "return_old": self.return_old,
+                "return_new": self.return_new, "steps": self.steps, "seconds": self.seconds,
+                "baselines": self.baselines, "classes": self.classes, "replays": self.replays}

@@ -1,0 +1,144 @@
+"""Direct tests of small pieces the loop is built from: Alg. 2 with advantage 1 (Policy B), the
+Type-2 keep-best selection, MixedStarts, the ``log`` surrogate, the typed records and seeds."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from marlrefine.config import load_config
+from marlrefine.envs.gridworld import GridWorld
+from marlrefine.experiment import architecture_for, new_networks
+from marlrefine.phases import SeedStreams
+from marlrefine.records import Counterexample, Replay, Type1Result, Type2Result, params_array
+from marlrefine.refine.shaping import ShapingConfig
+from marlrefine.refine.type1 import PolicyUpdate, update_policy
+from marlrefine.refine.type2 import SaddleStates, train_type2
+from marlrefine.rl.mappo import TrainConfig
+from marlrefine.rl.ppo import PPOConfig, policy_surrogate
+from marlrefine.rl.rollout import MixedStarts, ParamStarts, collect_episodes
+from marlrefine.specs import Spec
+
+SPECS = [Spec("flame", "local", "always(reward[i] + 2 >= 0)"), Spec("collision", "mutual", "always(dist[i,j] > 0)")]
+STARTS = np.array([[5, 0, 5, 1], [4, 2, 5, 3]], float)
+
+
+def grid_networks(seed):
+    return new_networks(architecture_for(GridWorld(1), load_config("configs/gridworld.toml")), seed)
+
+
+def sub_log_prob(policy, sub, env, seed=3):
+    """Mean log π(a|s) of ``policy`` on π_sub's actions from the two starts."""
+    ep = collect_episodes(env, sub, ParamStarts(STARTS, order="cycle"), np.random.default_rng(seed),
+                          torch.Generator().manual_seed(seed))
+    T = ep.actions.shape[1]
+    mask = ep.active[:, :T]
+    with torch.no_grad():
+        logp = policy.log_prob_features(torch.as_tensor(ep.features[:, :T][mask]), torch.as_tensor(ep.actions[mask]))
+    return float(logp.mean())
+
+
+def test_policy_b_update_keeps_every_sample_and_moves_pi_old_towards_pi_sub():
+    env = GridWorld(8)
+    old, old_critic = grid_networks(0)
+    sub, sub_critic = grid_networks(1)
+    with torch.no_grad():  # π_sub mostly plays action 0
+        sub.body[-1].bias.copy_(torch.tensor([3.0, 0.0, 0.0]))
+    settings = PolicyUpdate(ppo=PPOConfig(lr=3e-3, epochs=4, minibatch_size=64), shaping=ShapingConfig(), rounds=3,
+                            rollouts=1, gamma=0.99, lam=0.95, seed=0, advantage="one")
+    before = sub_log_prob(old, sub, env)
+    new, _, stats = update_policy(env, old, old_critic, sub, sub_critic, specs=SPECS, params=STARTS,
+                                  seeds=np.zeros(2, np.int64), settings=settings)
+    assert stats.positive == stats.samples > 0  # advantage 1: nothing is filtered out
+    assert sub_log_prob(new, sub, env) > before + 0.2  # imitation of π_sub's actions
+    assert sub_log_prob(old, sub, env) == before  # π_old itself is untouched (a copy is updated)
+    ours = update_policy(env, old, old_critic, sub, sub_critic, specs=SPECS, params=STARTS,
+                         seeds=np.zeros(2, np.int64), settings=PolicyUpdate(**{**settings.__dict__, "advantage": "sub"}))
+    assert ours[2].positive < ours[2].samples  # V_sub's advantage keeps only the positive samples
+    with pytest.raises(ValueError, match="advantage must be"):
+        PolicyUpdate(**{**settings.__dict__, "advantage": "two"})
+
+
+def test_type2_returns_the_iterate_with_the_fewest_failures():
+    env = GridWorld(4)
+    policy, critic = grid_networks(0)
+    ep = collect_episodes(env, policy, ParamStarts(STARTS, order="cycle"), np.random.default_rng(0), snapshots=True)
+    snap = {k: v[[0, 1]] for k, v in ep.snapshots[1].items()}
+    saddles = SaddleStates(np.arange(2), np.ones(2, int), snap, STARTS, np.zeros(2, np.int64))
+    scripted = iter([5, 3, 4, 1, 2])  # start, then after iterations 2, 4, 6, 8
+    seen = {}
+
+    def failures(p):
+        n = next(scripted)
+        seen[n] = {k: v.clone() for k, v in p.state_dict().items()}
+        return n
+
+    cfg = TrainConfig(iterations=8, num_envs=4, checkpoint_every=2, ppo=PPOConfig(lr=1e-2, epochs=2))
+    safe, _, trainer, kept = train_type2(env, policy, critic, saddles=saddles, specs=SPECS, train=cfg,
+                                         shaping=ShapingConfig(), progress=False, failures=failures)
+    assert kept == 6 and len(trainer.history) == 8
+    assert all(torch.equal(v, seen[1][k]) for k, v in safe.state_dict().items())
+    assert not all(torch.equal(v, seen[2][k]) for k, v in safe.state_dict().items())
+    _, _, _, none_kept = train_type2(env, policy, critic, saddles=saddles, specs=SPECS, train=cfg,
+                                     shaping=ShapingConfig(), progress=False)
+    assert none_kept is None
+
+
+def test_mixed_starts_draw_counterexamples_with_the_given_fraction_and_their_seeds():
+    env = GridWorld(1)
+    given, seeds = np.array([[5, 0, 5, 1]], float), np.array([77])
+    rng = np.random.default_rng(0)
+    p, s = MixedStarts(given, seeds, fraction=1.0).draw(env, rng, 50)
+    assert (p == given).all() and (s == 77).all()
+    p, s = MixedStarts(given, seeds, fraction=0.0).draw(env, np.random.default_rng(0), 500)
+    assert env.param_space.valid(p).all() and not (p == given).all(axis=1).all() and (s != 77).all()
+    p, s = MixedStarts(given, seeds, fraction=0.5).draw(env, np.random.default_rng(1), 2000)
+    share = ((p == given).all(axis=1) & (s == 77)).mean()
+    assert 0.45 < share < 0.55
+    again = MixedStarts(given, seeds, fraction=0.5).draw(env, np.random.default_rng(1), 2000)
+    assert np.array_equal(again[0], p) and np.array_equal(again[1], s)  # seeded
+
+
+def test_log_surrogate_is_a_log_pi_inside_the_trust_region_and_zero_outside():
+    cfg = PPOConfig(surrogate="log", clip=0.2)
+    behaviour = torch.log(torch.tensor([0.5, 0.5, 0.5, 0.5]))
+    logp = torch.log(torch.tensor([0.55, 0.7, 0.45, 0.3])).requires_grad_()
+    adv = torch.tensor([1.0, 1.0, -1.0, -1.0])
+    surrogate, ratio, _ = policy_surrogate(logp, behaviour, adv, 0.2, cfg)
+    # ratios 1.1 (in), 1.4 with A > 0 (out: clipped), 0.9 (in), 0.6 with A < 0 (out)
+    assert torch.allclose(ratio, torch.tensor([1.1, 1.4, 0.9, 0.6]))
+    assert torch.allclose(surrogate, torch.stack([logp[0], torch.tensor(0.0), -logp[2], torch.tensor(0.0)]))
+    surrogate.sum().backward()
+    assert torch.allclose(logp.grad, torch.tensor([1.0, 0.0, -1.0, 0.0]))  # A·∇log π, not ρ·A·∇log π
+    ratio_form, _, _ = policy_surrogate(logp.detach(), behaviour, adv, 0.2, PPOConfig(surrogate="ratio", clip=0.2))
+    assert torch.allclose(ratio_form, torch.tensor([1.1, 1.2, -0.9, -0.8]))  # min(ρA, clip(ρ)A)
+
+
+def test_records_round_trip_in_the_file_order():
+    record = {"index": 3, "batch": 0, "batch_size": 8, "method": "bo", "params": {"row0": 5, "col0": 0},
+              "seed": 11, "robustness": -1.0, "conjuncts": [-1.0], "violated": True, "violation_step": 2,
+              "agents": [0]}
+    c = Counterexample.from_evaluation("flame", record)
+    assert list(c.to_json()) == ["spec", "params", "seed", "robustness", "conjuncts", "violation_step", "agents",
+                                 "method", "index", "class", "corrected_by"]
+    done = Counterexample.from_json({**c.to_json(), "class": "type1", "corrected_by": "type1",
+                                     "violated_after_type1": False, "violated_after_type2": False})
+    assert Counterexample.from_json(json.loads(json.dumps(done.to_json()))) == done
+    params, seeds = params_array([record, c], ("col0", "row0"))
+    assert params.tolist() == [[0.0, 5.0], [0.0, 5.0]] and seeds.tolist() == [11, 11]
+    replay = Replay(np.array([True]), np.array([2]), np.array([False]), np.array([-3.5]))
+    t1 = Type1Result(1, 2, 3, 4, {"type1_sub": 0.5}, replay)
+    assert Type1Result.from_json(json.loads(json.dumps(t1.to_json()))).to_json() == t1.to_json()
+    t2 = {"steps": 5, "rounds": [{"saddles": 2, "still_failing": 0, "kept_iteration": 10}], "seconds": 1.0,
+          "saddle_times": [3, 4], "after": replay.to_json()}
+    assert Type2Result.from_json(t2).to_json() == t2
+
+
+def test_seed_streams_name_the_legacy_offsets_and_rounds_get_their_own():
+    s = SeedStreams(7)
+    assert (s.sub_init, s.ratio_update, s.baseline_a_init, s.measure, s.type2_anchor, s.type2_critic,
+            s.type1_anchor, s.type2_round(2)) == (8, 9, 10, 11, 12, 13, 14, 27)
+    assert s.for_round(0) == s
+    rounds = [s.for_round(k).root for k in range(1, 6)]
+    assert len(set(rounds)) == 5 and 7 not in rounds and rounds == [SeedStreams(7).for_round(k).root for k in range(1, 6)]
