@@ -5,9 +5,12 @@ recall of the exact counterexample set (distinct counterexamples found /
 all counterexamples, from evaluating every start), falsification rate
 (campaigns with at least one counterexample), mean and median evaluations to
 the first counterexample; then the time of one BO step (GP fit + acquisition)
-at 50, 100 and 200 observations.
+at 50, 100 and 200 observations. ``bo`` is the default acquisition (joint q-batch log-EI),
+``bo-fast`` is ``[falsify] acquisition = "fast"`` (warm-started per-conjunct GPs, per-candidate
+log-EI, greedy batch). torch runs on one thread, as the CLI does.
 
 Usage: python benchmarks/falsification.py [--seeds 10] [--budget 100] [--batch 8]
+       [--methods bo bo-fast random sobol]
 """
 
 import argparse
@@ -17,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config
@@ -35,7 +39,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--budget", type=int, default=100)
     ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--methods", nargs="+", default=["bo", "bo-fast", "random", "sobol"])
     args = ap.parse_args()
+    torch.set_num_threads(1)  # as the CLI: two threads per process on two busy cores ran BO 10x slower
     policy, _, _, _ = load_policy(args.policy)
     cfg = load_config(args.config)
     f = cfg.falsify
@@ -51,10 +57,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for spec in specs_from(cfg):
             exact = {tuple(p) for p in truth[spec.name].astype(int)}
-            for method in ("bo", "random", "sobol"):
+            for method in args.methods:
                 recalls, firsts, falsified, secs = [], [], 0, []
                 for seed in range(args.seeds):
-                    fa = make_falsifier(method, space, seed, **(f.bo_options() if method == "bo" else {}))
+                    fa = falsifier(method, space, seed, f)
                     store = EvaluationStore(Path(tmp) / f"{spec.name}-{method}-{seed}.jsonl", {"seed": seed})
                     t0 = time.perf_counter()
                     res = run_campaign(LocalEvaluator(env, policy, spec), fa, store, args.budget, args.batch, seed)
@@ -70,23 +76,39 @@ def main() -> None:
                 med_first = f"{statistics.median(firsts):.1f}" if firsts else "-"
                 print(f"| {spec.name} | {method} | {np.mean(recalls):.3f} ± {np.std(recalls):.3f} | "
                       f"{falsified}/{args.seeds} | {mean_first} | {med_first} | {np.mean(secs):.2f} |", flush=True)
-    print("\nBO step (GP fit + log-EI over the candidate set, q = 8), continuous 6-D toy space, 2 conjuncts:")
+    print("\nBO step (GP fit + acquisition over the candidate set, q = 8), continuous 6-D toy space, 2 conjuncts;")
+    print("as in a campaign, the step after n - 8 observations is timed (fast: warm-started from it):")
     space6 = ParamSpace([f"p{k}" for k in range(6)], [0] * 6, [1] * 6)
-    rng = np.random.default_rng(0)
-    for n_obs in (50, 100, 200):
-        fa = BOFalsifier(space6, seed=0, initial=10)
-        X = rng.uniform(size=(n_obs, 6))
-        Y = np.stack([np.sin(5 * X[:, 0]) + X[:, 1] - 0.3, np.cos(3 * X[:, 2]) * X[:, 3]], 1)
-        fa.tell(X, Y)
+
+    def toy(X):
+        return np.stack([np.sin(5 * X[:, 0]) + X[:, 1] - 0.3, np.cos(3 * X[:, 2]) * X[:, 3]], 1)
+
+    for acquisition in ("qlogei", "fast"):
+        for n_obs in (50, 100, 200):
+            rng = np.random.default_rng(0)
+            fa = BOFalsifier(space6, seed=0, initial=10, acquisition=acquisition)
+            X = rng.uniform(size=(n_obs - 8, 6))
+            fa.tell(X, toy(X))
+            first = fa.ask(8)
+            fa.tell(first, toy(first))
+            t0 = time.perf_counter()
+            fa.ask(8)
+            print(f"  {acquisition}, {n_obs} observations: {time.perf_counter() - t0:.2f} s")
+    for acquisition in ("qlogei", "fast"):
+        rng = np.random.default_rng(0)
+        fa = BOFalsifier(space, seed=0, acquisition=acquisition)
+        X = space.sample(92, rng)
+        fa.tell(X, rng.normal(size=(92, 2)))
+        fa.tell(fa.ask(8), rng.normal(size=(8, 2)))
         t0 = time.perf_counter()
         fa.ask(8)
-        print(f"  {n_obs} observations: {time.perf_counter() - t0:.2f} s")
-    fa = BOFalsifier(space, seed=0)
-    X = space.sample(100, rng)
-    fa.tell(X, rng.normal(size=(100, 2)))
-    t0 = time.perf_counter()
-    fa.ask(8)
-    print(f"  grid world (625 candidates), 100 observations: {time.perf_counter() - t0:.2f} s")
+        print(f"  {acquisition}, grid world (625 candidates), 100 observations: {time.perf_counter() - t0:.2f} s")
+
+
+def falsifier(method: str, space, seed: int, f):
+    if method == "bo-fast":
+        return make_falsifier("bo", space, seed, **{**f.bo_options(), "acquisition": "fast"})
+    return make_falsifier(method, space, seed, **(f.bo_options() if method == "bo" else {}))
 
 
 if __name__ == "__main__":

@@ -96,7 +96,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=500, help="episode horizon = SB3 n_steps")
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=5.0)
-    ap.add_argument("--init", default="policies/multiwalker", help="a trained policy for the steady-state column")
+    ap.add_argument("--init", default="policies/multiwalker_v0", help="a trained policy for the steady-state column")
     args = ap.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore")

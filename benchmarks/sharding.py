@@ -36,7 +36,7 @@ def rollout_rate(env_id: str, policy, critic, B: int, n_workers: int, episodes: 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--env", default="multiwalker")
-    ap.add_argument("--policy", default="policies/multiwalker")
+    ap.add_argument("--policy", default="policies/multiwalker_v0")
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--episodes", type=int, default=2, help="batches of B episodes per setting")

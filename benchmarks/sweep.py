@@ -72,12 +72,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--env", default="multiwalker")
     ap.add_argument("--spec", default="fall")
+    ap.add_argument("--config", default="", help="config (default configs/<env>.toml); BENCHMARKS.md's figures "
+                                                 "used configs/multiwalker_v0.toml")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--budget", type=int, default=50)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    cfg = load_config(f"configs/{args.env}.toml")
+    cfg = load_config(args.config or f"configs/{args.env}.toml")
     cfg = dataclasses.replace(cfg, falsify=dataclasses.replace(cfg.falsify, budget=args.budget))
     policy = cfg.run.policy
     with tempfile.TemporaryDirectory() as tmp:

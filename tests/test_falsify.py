@@ -93,6 +93,40 @@ def test_bo_finds_more_failures_than_random_on_a_smooth_toy_problem():
     assert found["bo"] > found["random"]
 
 
+@pytest.mark.parametrize("acquisition", ["qlogei", "fast"])
+def test_both_bo_acquisitions_beat_random_are_seeded_and_keep_their_batch_apart(acquisition):
+    space = ParamSpace(["a", "b"], [0, 0], [1, 1])
+    runs = []
+    for _ in range(2):
+        f = make_falsifier("bo", space, seed=1, initial=6, candidates=512, exclusion_radius=0.05,
+                           acquisition=acquisition)
+        for _ in range(8):
+            x = f.ask(4)
+            d = np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1))[np.triu_indices(4, 1)]
+            if acquisition == "fast":
+                assert (d > 0.05).all()  # each pick removes the candidates within the radius
+            f.tell(x, toy(x))
+        runs.append(f.X)
+    assert np.array_equal(runs[0], runs[1])
+    rnd = make_falsifier("random", space, seed=1)
+    for _ in range(8):
+        x = rnd.ask(4)
+        rnd.tell(x, toy(x))
+    assert f.violated.sum() > rnd.violated.sum()
+    if acquisition == "fast":
+        assert f._hypers is not None  # the next fit starts from these
+
+
+def test_bo_acquisition_is_validated_and_stays_out_of_old_store_identities(shipped):
+    _, cfg = shipped
+    assert "acquisition" not in cfg.falsify.bo_options()  # default: stores made before the option resume
+    assert with_falsify(cfg, acquisition="fast").falsify.bo_options()["acquisition"] == "fast"
+    with pytest.raises(ValueError, match="acquisition must be"):
+        BOFalsifier(ParamSpace(["a"], [0], [1]), acquisition="ucb")
+    with pytest.raises(ValueError, match="acquisition must be"):
+        with_falsify(cfg, acquisition="ucb")
+
+
 def test_same_command_twice_gives_byte_identical_stores(tmp_path, shipped):
     policy, cfg = shipped
     for method in ("bo", "random", "sobol"):

@@ -195,16 +195,18 @@ def test_the_direct_env_steps_exactly_as_pettingzoos_wrapped_parallel_env():
         assert np.array_equal(a.signals[k], b.signals[k]), k
 
 
-def test_the_walking_policy_carries_the_package_much_further_than_the_shipped_one():
+def test_the_shipped_policy_walks_much_further_than_the_first_one():
     from marlrefine.experiment import evaluate_policy, load_policy
 
     cfg = load_config("configs/multiwalker.toml")
-    carried = {}
-    for name in ("multiwalker", "multiwalker_walking"):
+    carried, fell = {}, {}
+    for name in ("multiwalker", "multiwalker_v0"):
         policy = load_policy(f"policies/{name}")[0]
         ev = evaluate_policy(cfg, policy, episodes=8, seed=0, batch=8)
         carried[name] = float(np.median(ev.task["package_distance_m"]))
-    assert carried["multiwalker_walking"] >= 5.0 and carried["multiwalker_walking"] > 4 * carried["multiwalker"], carried
+        fell[name] = float(np.mean(ev.task["fell"]))
+    assert carried["multiwalker"] >= 5.0 and carried["multiwalker"] > 4 * carried["multiwalker_v0"], carried
+    assert fell["multiwalker"] <= 0.25, fell  # 8 episodes: at most 2 falls (4.2 % over 528 in docs)
 
 
 def test_fall_penalties_are_env_options_that_reach_pettingzoo():

@@ -119,11 +119,13 @@ def test_aggregate_refinement_columns():
     runs = {f"refine/seed{k}": {"kind": "refine", "seed": k, "distance": 1.0 + k, "return_kept": 0.9,
                                 "corrected": {"A": 10.0 * k, "C": 100.0},
                                 "specs": {"collision": {"found": 4 + k, "after_type1": 1, "after_type2": 0,
-                                                        "irrecoverable": 0, "retest_found": 0}}}
+                                                        "irrecoverable": 0, "retest_found": 0}},
+                                "clean": k < 2, "refinement_rounds": k + 1}
             for k in range(3)}
     agg = aggregate(runs)["refine"]
     assert agg["seeds"] == 3 and agg["specs"]["collision"]["found"]["mean"] == 5.0
     assert agg["distance"]["median"] == 2.0 and agg["corrected"]["A"]["mean"] == 10.0
+    assert agg["clean"] == 2 and agg["rounds_to_clean"]["mean"] == 1.5  # seed 2 never came back clean
 
 
 def test_map_tasks_local_reports_failures_and_keeps_going():

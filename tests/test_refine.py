@@ -119,6 +119,7 @@ def small_config(tmp_path, **refine):
     data["run"]["policy"] = "policies/gridworld"
     data["falsify"].update(budget=64, batch=16)
     data["refine"].update(baselines=False, retest=False, distance_episodes=100, **refine)
+    data["loop"] = {"max_rounds": 1}
     return parse_config(data, str(tmp_path / "c.toml"))
 
 
@@ -175,6 +176,7 @@ def test_loop_with_no_counterexample_completes(tmp_path):
     data["specs"] = [{"name": "inside", "scope": "local", "formula": "always(row[i] >= 0)"}]
     data["falsify"].update(budget=16, batch=8)
     data["refine"].update(distance_episodes=50)
+    data["loop"] = {"max_rounds": 1}
     m = run_pipeline(parse_config(data, "c.toml"), tmp_path / "run", progress=False)
     assert m["specs"]["inside"]["found"] == 0 and m["specs"]["inside"]["retest_found"] == 0
     assert m["distance"] == {"mean": 0.0, "std": 0.0, "n": 50}  # π_safe is π_old

@@ -37,6 +37,7 @@ def grid_data(**sections):
                           type2_rounds=1, type2_check_every=2, anchor_episodes=32, baselines=False, retest=False,
                           distance_episodes=16)
     data["run"]["replay_every"] = 0
+    data["loop"] = {"max_rounds": 1}  # one pass (tests/test_loop.py runs rounds)
     for name, values in sections.items():
         if name == "specs":
             data["specs"] = values

@@ -210,6 +210,15 @@ def _print_summary(metrics: dict, run: Path) -> None:
     print(f"D_v = {d['mean']:.3f} ± {d['std']:.3f} (n = {d['n']}); return kept "
           f"{'n/a' if rk is None else f'{rk:.3f}'}; corrected A/B/C: "
           + " / ".join(f"{k} {b['corrected_pct']:.1f}%" for k, b in metrics["baselines"].items()))
+    loop = metrics.get("loop") or {}
+    if loop.get("rounds"):
+        per_round = "; ".join(f"π_{r['round']}: {r['recoverable']} recoverable"
+                              + (f" (confirmation {r['confirm']['recoverable']})" if r.get("confirm") else "")
+                              for r in loop["rounds"])
+        print(f"loop: {'clean' if loop['clean'] else 'not clean'} after {loop['refinement_rounds']} refinement "
+              f"round(s) of at most {loop['max_rounds']} ({per_round}); final policy {run}/{loop['final']} "
+              f"(π_{loop.get('final_round')})"
+              + (f"; {len(loop['unresolved'])} unresolved" if loop.get("unresolved") else ""))
     print(f"report: {run}/report.md  metrics: {run}/metrics.json  counterexamples: {run}/counterexamples.json")
 
 

@@ -73,18 +73,28 @@ class FalsifyConfig:
     candidates: int = 2048  # Sobol candidate set of bo's acquisition
     exclusion_radius: float = 0.05  # unit-cube ball removed around each counterexample; also the dedup distance
     mc_samples: int = 128
+    # bo's acquisition: "qlogei" (joint q-batch log-EI, BoTorch) or "fast" (per-candidate log-EI of
+    # the min from warm-started per-conjunct GPs, greedy batch; see marlrefine.falsify.bo)
+    acquisition: str = "qlogei"
     deterministic: bool = True  # policy actions during falsification
     plot_param: str = ""  # parameter on the x axis of the Fig. 4 plot (default: the first)
 
     def __post_init__(self):
         if self.method not in ("bo", "random", "sobol"):
             raise ValueError(f"method must be bo, random or sobol, got '{self.method}'")
+        if self.acquisition not in ("qlogei", "fast"):
+            raise ValueError(f"acquisition must be 'qlogei' or 'fast', got '{self.acquisition}'")
         if self.budget < 1 or self.batch < 1 or self.initial < 1 or self.candidates < 1 or self.exclusion_radius < 0:
             raise ValueError("budget, batch, initial and candidates must be >= 1 and exclusion_radius >= 0")
 
     def bo_options(self) -> dict:
-        return {"initial": self.initial, "candidates": self.candidates,
+        """The BO falsifier's options (part of a store's identity; the default acquisition is left
+        out so that stores made before the option existed still resume)."""
+        opts = {"initial": self.initial, "candidates": self.candidates,
                 "exclusion_radius": self.exclusion_radius, "mc_samples": self.mc_samples}
+        if self.acquisition != "qlogei":
+            opts["acquisition"] = self.acquisition
+        return opts
 
 
 def _refine_ppo() -> PPOConfig:
@@ -162,6 +172,22 @@ class RefineConfig:
 
 
 @dataclass(frozen=True)
+class LoopConfig:
+    """The counterexample-guided loop (``marlrefine run``): refine, falsify the refined policy
+    with a fresh campaign, and refine again on every counterexample so far, until a campaign
+    and a confirmation campaign with another method come back without a recoverable one."""
+
+    max_rounds: int = 4  # refinement rounds at most (1: one pass, then the retest)
+    confirm_method: str = "sobol"  # the confirmation campaign's method (same budget as [falsify])
+
+    def __post_init__(self):
+        if self.max_rounds < 1:
+            raise ValueError(f"max_rounds must be >= 1 (1 = one pass), got {self.max_rounds}")
+        if self.confirm_method not in ("bo", "random", "sobol"):
+            raise ValueError(f"confirm_method must be bo, random or sobol, got '{self.confirm_method}'")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     policy: str = ""  # load π_old from this checkpoint instead of training it
     replay_every: int = 4  # GIF replays (envs that render): a frame every k steps; 0 = no replays
@@ -192,6 +218,7 @@ class Config:
     refine: RefineConfig = field(default_factory=RefineConfig)
     run: RunConfig = field(default_factory=RunConfig)
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
     source: str = ""
 
     def to_dict(self) -> dict:
@@ -204,6 +231,7 @@ class Config:
             "refine": _plain(dataclasses.asdict(self.refine)),
             "run": _plain(dataclasses.asdict(self.run)),
             "parallel": _plain(dataclasses.asdict(self.parallel)),
+            "loop": _plain(dataclasses.asdict(self.loop)),
         }
 
     def to_toml(self) -> str:
@@ -261,7 +289,7 @@ def _build(cls, data: Any, where: str, base: Any = None):
 
 def parse_config(data: dict, source: str = "<dict>") -> Config:
     """Validate a config mapping (as read from TOML) and return a :class:`Config`."""
-    known = {"env", "specs", "policy", "train", "falsify", "refine", "run", "parallel"}
+    known = {"env", "specs", "policy", "train", "falsify", "refine", "run", "parallel", "loop"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{source}: unknown section [{unknown[0]}]; sections: {', '.join(sorted(known))}")
@@ -290,7 +318,8 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
                  _build(FalsifyConfig, data.get("falsify", {}), "falsify"),
                  _build(RefineConfig, data.get("refine", {}), "refine"),
                  _build(RunConfig, data.get("run", {}), "run"),
-                 _build(ParallelConfig, data.get("parallel", {}), "parallel"), source)
+                 _build(ParallelConfig, data.get("parallel", {}), "parallel"),
+                 _build(LoopConfig, data.get("loop", {}), "loop"), source)
     f = cfg.falsify
     env = env_from(cfg, 1)  # validates env options
     if f.plot_param and f.plot_param not in env.param_space.names:

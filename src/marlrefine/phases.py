@@ -359,7 +359,8 @@ def measure_phase(cfg: Config, old: Policy, safe: Policy, counterexamples: list[
 
 def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy,
                   counterexamples: list[Counterexample]) -> list[dict]:
-    """One GIF per spec: a counterexample under π_old (left) and π_safe (right), paper Fig. 3 e-h."""
+    """One GIF per spec: a counterexample under π_old (left) and the refined policy (right: π_final
+    of the loop), paper Fig. 3 e-h."""
     from marlrefine.envs import make_env
     from marlrefine.report.replays import can_render, episode_frames, pick_counterexample, side_by_side, write_gif
 

@@ -18,6 +18,7 @@ from marlrefine.builders import specs_from
 from marlrefine.config import Config, ConfigError
 from marlrefine.experiment import check_trained_on, require_specs, train_policy
 from marlrefine.falsify.store import read_records
+from marlrefine.loop import run_loop
 from marlrefine.metrics import corrected_pct
 from marlrefine.phases import (Baselines, RunContext, SeedStreams, baselines_phase, classify_phase, falsify_phase,
                                measure_phase, replays_phase, resumable, retest_phase, type1_phase, type2_phase)
@@ -58,9 +59,10 @@ def obtain_policy(run: Run, given=None):
     return policy, critic, target
 
 
-def refine_counterexamples(run: Run, old, old_critic) -> dict:
-    """Type-1, recheck, Type-2, recheck, classify and the baselines on ``run/counterexamples.json``."""
-    ctx = RunContext(run, read_counterexamples(run.path / "counterexamples.json"))
+def refine_counterexamples(run: Run, old, old_critic, seeds: SeedStreams | None = None) -> dict:
+    """Type-1, recheck, Type-2, recheck, classify and the baselines on ``run/counterexamples.json``
+    (one refinement round; ``seeds``: its seed streams, default round 0's)."""
+    ctx = RunContext(run, read_counterexamples(run.path / "counterexamples.json"), seeds)
     initial = resumable(run, "initial", Replay, lambda: ctx.recheck(old))
     rec = ~initial.irrecoverable & initial.violated
     type1 = resumable(run, "type1", Type1Result, lambda: type1_phase(ctx, old, old_critic, rec))
@@ -123,13 +125,22 @@ def _run_locked(run: Run, falsify: bool, force: bool) -> dict:
     measured = resumable(run, "measure", Measurement, lambda: measure_phase(cfg, old, safe, counterexamples,
                                                                           SeedStreams(cfg.refine.seed)))
     seconds["measure"] = measured.seconds
+    if (loop := run.done("loop")) is None:
+        t0 = time.perf_counter()
+        loop = run_loop(run, old, old_critic, lambda store, pol, crit, seeds: refine_counterexamples(
+            store, pol, crit, seeds))
+        loop["seconds"] = time.perf_counter() - t0
+        run.finish("loop", loop)
+    seconds["loop"] = loop["seconds"]
+    final, _, _ = load_checkpoint(run.path / loop["final"], expect=run.arch)
     if (rp := run.done("replays")) is None:
         t0 = time.perf_counter()
-        rp = run.finish("replays", {"replays": replays_phase(cfg, run.path, old, safe, counterexamples),
+        rp = run.finish("replays", {"replays": replays_phase(cfg, run.path, old, final, counterexamples),
                                     "seconds": time.perf_counter() - t0})
     seconds["replays"] = rp["seconds"]
     metrics = build_metrics(run, counterexamples, refined, measured, seconds, old_dir, t1, t2)
     metrics.replays = rp["replays"]
+    metrics.loop = {k: v for k, v in loop.items() if k != "seconds"}
     write_json(run.path / "metrics.json", metrics.to_json())
     from marlrefine.report.markdown import write_report
     write_report(run.path)

@@ -238,9 +238,13 @@ class RunMetrics:
     baselines: dict[str, dict]  # A, B, C -> corrected_pct, steps, seconds
     classes: dict[str, int]
     replays: list[dict] = field(default_factory=list)
+    loop: dict | None = None  # the rounds of the loop (marlrefine.loop), π_final, clean or not
 
     def to_json(self) -> dict:
-        return {"env": self.env, "policy": self.policy, "specs": {k: v.to_json() for k, v in self.specs.items()},
-                "distance": self.distance, "return_kept": self.return_kept, "return_old": self.return_old,
-                "return_new": self.return_new, "steps": self.steps, "seconds": self.seconds,
-                "baselines": self.baselines, "classes": self.classes, "replays": self.replays}
+        out = {"env": self.env, "policy": self.policy, "specs": {k: v.to_json() for k, v in self.specs.items()},
+               "distance": self.distance, "return_kept": self.return_kept, "return_old": self.return_old,
+               "return_new": self.return_new, "steps": self.steps, "seconds": self.seconds,
+               "baselines": self.baselines, "classes": self.classes, "replays": self.replays}
+        if self.loop is not None:
+            out["loop"] = self.loop
+        return out

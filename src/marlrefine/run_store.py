@@ -6,8 +6,9 @@ Layout (docs/run-directories.md, docs/ARCHITECTURE.md)::
     RUN/inputs.json            per phase, a digest of every input it reads (see :func:`phase_inputs`)
     RUN/config.toml            the resolved config of the last run that wrote here
     RUN/phases/<phase>.json    a finished phase's result
-    RUN/policies/<name>/       checkpoints (old, sub, updated, safe, A, B)
+    RUN/policies/<name>/       checkpoints (old, sub, updated, safe, A, B, final)
     RUN/falsify/, RUN/retest/  falsification stores; counterexamples.json; logs/; figures/
+    RUN/confirm/, RUN/rounds/  the loop's confirmation campaigns and rounds 1.. (marlrefine.loop)
 
 A re-run compares the inputs of every phase that has left anything on disk with the recorded
 ones. Phases whose inputs changed are stale: the run refuses, naming the phase and what changed,
@@ -33,7 +34,7 @@ from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
 from marlrefine.rundir import RunDirError, digest, write_json
 
 INPUTS_FORMAT = "marlrefine-run-inputs/1"
-PHASES = ("train", "falsify", "initial", "type1", "type2", "baselines", "retest", "measure", "replays")
+PHASES = ("train", "falsify", "initial", "type1", "type2", "baselines", "retest", "measure", "loop", "replays")
 REDONE_SILENTLY = ("replays",)  # presentation only: recomputed when stale, without --force
 _ARTIFACTS = {
     "train": ("policies/old", "phases/train.json"),
@@ -44,6 +45,7 @@ _ARTIFACTS = {
     "baselines": ("policies/A", "policies/B", "logs/baseline_a.csv", "phases/baselines.json"),
     "retest": ("retest", "phases/retest.json"),
     "measure": ("phases/measure.json",),
+    "loop": ("rounds", "confirm", "policies/final", "phases/loop.json"),
     "replays": ("figures/replay_*.gif", "phases/replays.json"),
 }
 # refinement options that only their own phase reads
@@ -65,6 +67,9 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
     The ``[parallel]`` section is in none of them: results do not depend on the backend.
     """
     asdict = dataclasses.asdict
+    falsify_options = asdict(cfg.falsify)
+    if falsify_options["acquisition"] == "qlogei":  # the default: runs made before the option still match
+        del falsify_options["acquisition"]
     env = {"[env]": digest({"id": cfg.env.id, **cfg.env.options})}
     specs = {f"spec '{s.name}'": digest([s.scope, s.formula]) for s in cfg.specs}
     specs["the list of specs"] = digest([s.name for s in cfg.specs])
@@ -72,7 +77,7 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
     if policy_identity is None:
         policy_identity = "trained from " + digest(train)
     falsify = {"π_old": policy_identity, **env, **specs,
-               **({"[falsify]": digest(asdict(cfg.falsify))} if given is None else {"counterexamples.json": given})}
+               **({"[falsify]": digest(falsify_options)} if given is None else {"counterexamples.json": given})}
     refine_all = asdict(cfg.refine)
     own = {k for keys in _REFINE_OWN.values() for k in keys}
     refine = {**falsify, "[policy]": digest(asdict(cfg.policy)),
@@ -85,7 +90,9 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
         if phase == "baselines":
             extra["train.iterations"] = cfg.train.iterations  # Policy A's default length
         out[phase] = {**refine, f"[refine] {', '.join(keys)}": digest(extra)}
-    out["retest"]["[falsify]"] = digest(asdict(cfg.falsify))
+    out["retest"]["[falsify]"] = digest(falsify_options)
+    out["loop"] = {**out["retest"], **out["measure"], "[loop]": digest(asdict(cfg.loop))}
+    out["replays"] = {**out["replays"], "[loop]": out["loop"]["[loop]"]}
     return {p: out[p] for p in PHASES}
 
 

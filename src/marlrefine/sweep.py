@@ -17,6 +17,7 @@ and ``--out`` must be on a filesystem that every node sees.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -26,7 +27,7 @@ from pathlib import Path
 from typing import Sequence
 
 from marlrefine.builders import spec_from
-from marlrefine.config import Config, ConfigError, ParallelConfig, parse_config
+from marlrefine.config import Config, ConfigError, LoopConfig, ParallelConfig, parse_config
 from marlrefine.rundir import DirectoryLock, RunDirError, digest, prepare_dir, write_json
 
 METHODS = ("bo", "random", "sobol")
@@ -77,9 +78,11 @@ def refine_task(config: dict, policy: str, seed: int, out: str, inputs: str = ""
     cfg = _task_config(config, seed=int(seed))
     cfg = replace(cfg, refine=replace(cfg.refine, seed=int(seed)), run=replace(cfg.run, policy=policy))
     m = run_pipeline(cfg, out_dir, progress=False, force=force)
+    loop = m.get("loop") or {}
     summary = {"kind": "refine", "seed": int(seed), "specs": m["specs"],
                "distance": m["distance"]["mean"], "return_kept": m["return_kept"],
-               "corrected": {k: v["corrected_pct"] for k, v in m.get("baselines", {}).items()}, "inputs": inputs}
+               "corrected": {k: v["corrected_pct"] for k, v in m.get("baselines", {}).items()},
+               "clean": loop.get("clean"), "refinement_rounds": loop.get("refinement_rounds"), "inputs": inputs}
     write_json(out_dir / "result.json", summary)
     return summary
 
@@ -93,6 +96,11 @@ def plan_tasks(cfg: Config, policy: str, seeds: int, methods: Sequence[str], spe
     """
     config = cfg.to_dict()
     stable = {k: v for k, v in config.items() if k != "parallel"}
+    # options added later, at their defaults, leave the inputs of sweeps made before them unchanged
+    if stable.get("loop") == dataclasses.asdict(LoopConfig()):
+        del stable["loop"]
+    if stable["falsify"].get("acquisition") == "qlogei":
+        stable["falsify"] = {k: v for k, v in stable["falsify"].items() if k != "acquisition"}
     todo, finished = [], {}
     if refine:
         planned = [(f"refine/seed{k}", refine_task, {"seed": k}) for k in range(seeds)]
@@ -154,6 +162,9 @@ def aggregate(results: dict[str, dict]) -> dict:
             "return_kept": _stats([r["return_kept"] for r in runs]),
             "corrected": {k: _stats([r["corrected"][k] for r in runs if k in r["corrected"]])
                           for k in sorted({k for r in runs for k in r["corrected"]})},
+            # the loop: refinement rounds of the runs that came back clean, and how many did
+            "rounds_to_clean": _stats([r["refinement_rounds"] for r in runs if r.get("clean")]),
+            "clean": sum(bool(r.get("clean")) for r in runs),
         }
     return out
 
@@ -183,6 +194,9 @@ def markdown_table(agg: dict, failures: dict[str, str]) -> str:
                                                     "retest_found")) + " |")
         lines += ["", f"D_v {_pm(r['distance'], 2)}; return kept {_pm(r['return_kept'], 3)}; corrected % " +
                   ", ".join(f"{k} {_pm(v)}" for k, v in r["corrected"].items())]
+        if "clean" in r:
+            lines += ["", f"The loop came back clean in {r['clean']} of {r['seeds']} seeds; refinement rounds "
+                          f"to clean {_pm(r['rounds_to_clean'])}."]
     if failures:
         lines += ["", "Failed tasks:", ""] + [f"- `{k}`: {v}" for k, v in sorted(failures.items())]
     return "\n".join(lines) + "\n"

@@ -8,6 +8,13 @@ After each counterexample a ball around it is removed from the candidates,
 so that new counterexamples come from new regions (paper: removal of
 explored failure regions). A numerically failing GP fit falls back to a
 space-filling proposal with a warning.
+
+``acquisition="fast"`` trades the joint q-batch posterior for speed (the loop runs many
+campaigns): each conjunct's GP is fitted on its own, warm-started from the previous step's
+hyper-parameters with a bounded number of L-BFGS iterations; log-EI of the min over conjuncts
+is estimated per candidate from the independent posterior marginals (seeded Monte Carlo in
+numpy); the q-batch is picked greedily, each pick removing the candidates within
+``exclusion_radius`` of it. ``benchmarks/falsification.py`` compares both on time and recall.
 """
 
 from __future__ import annotations
@@ -22,6 +29,10 @@ from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.sobol import sobol_points
 
 
+ACQUISITIONS = ("qlogei", "fast")
+FAST_FIT_ITERATIONS = 50  # L-BFGS iterations of a warm-started fit (acquisition="fast")
+
+
 class BOFitWarning(RuntimeWarning):
     """The GP could not be fitted; a space-filling proposal was used instead."""
 
@@ -30,10 +41,14 @@ class BOFalsifier(Falsifier):
     method = "bo"
 
     def __init__(self, space: ParamSpace, seed: int = 0, initial: int = 10, candidates: int = 2048,
-                 exclusion_radius: float = 0.05, mc_samples: int = 128):
+                 exclusion_radius: float = 0.05, mc_samples: int = 128, acquisition: str = "qlogei"):
         super().__init__(space, seed)
         if initial < 1 or candidates < 1 or exclusion_radius < 0:
             raise ValueError("bo: initial and candidates must be >= 1, exclusion_radius >= 0")
+        if acquisition not in ACQUISITIONS:
+            raise ValueError(f"bo: acquisition must be one of {', '.join(ACQUISITIONS)}, got '{acquisition}'")
+        self.acquisition = acquisition
+        self._hypers: list[dict] | None = None  # the last fit's GP hyper-parameters (fast: warm start)
         self.initial, self.n_candidates = int(initial), int(candidates)
         self.exclusion_radius, self.mc_samples = float(exclusion_radius), int(mc_samples)
         self.fallbacks = 0
@@ -99,7 +114,7 @@ class BOFalsifier(Falsifier):
             return self._space_filling(cand, n)
         try:
             with torch.random.fork_rng():  # the fit seeds torch's global generator: restore it after
-                return self._log_ei(cand, n)
+                return self._log_ei(cand, n) if self.acquisition == "qlogei" else self._fast(cand, n)
         except Exception as e:  # numerical trouble in fitting or acquisition: never crash a campaign
             self.fallbacks += 1
             warnings.warn(f"bo: GP fit/acquisition failed at {len(self.X)} observations ({type(e).__name__}: "
@@ -148,3 +163,71 @@ class BOFalsifier(Falsifier):
         u = picked.detach().numpy()
         idx = [int(np.argmin(((choices.numpy() - row) ** 2).sum(1))) for row in u]
         return cand[idx]
+
+    # -- acquisition="fast" --------------------------------------------------- #
+    def _fit_fast(self):
+        """One SingleTaskGP per conjunct, each fitted alone, warm-started from the last fit."""
+        from botorch.fit import fit_gpytorch_mll
+        from botorch.models import SingleTaskGP
+        from botorch.models.transforms.outcome import Standardize
+        from gpytorch.mlls import ExactMarginalLogLikelihood
+
+        torch.manual_seed(self.seed * 1_000_003 + len(self.X))
+        X = torch.as_tensor(self.space.to_unit(self.X), dtype=torch.float64)
+        Y = _finite(self.Y)
+        models = []
+        warm = self._hypers if self._hypers is not None and len(self._hypers) == Y.shape[1] else None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for k in range(Y.shape[1]):
+                gp = SingleTaskGP(X, torch.as_tensor(Y[:, k:k + 1], dtype=torch.float64),
+                                  outcome_transform=Standardize(m=1))
+                options = {}
+                if warm is not None:
+                    gp.load_state_dict(warm[k], strict=False)
+                    options = {"optimizer_kwargs": {"options": {"maxiter": FAST_FIT_ITERATIONS}}}
+                fit_gpytorch_mll(ExactMarginalLogLikelihood(gp.likelihood, gp), **options)
+                models.append(gp)
+        self._hypers = [{k: v.detach().clone() for k, v in gp.state_dict().items() if _is_hyper(k)} for gp in models]
+        return models, Y
+
+    def _fast(self, cand: np.ndarray, n: int) -> np.ndarray:
+        models, Y = self._fit_fast()
+        u = self.space.to_unit(cand)
+        choices = torch.as_tensor(u, dtype=torch.float64)
+        with torch.no_grad():
+            posts = [gp.posterior(choices) for gp in models]
+            mean = np.stack([p.mean.squeeze(-1).numpy() for p in posts], -1)  # (N, K)
+            std = np.sqrt(np.stack([p.variance.squeeze(-1).clamp_min(1e-12).numpy() for p in posts], -1))
+        z = np.random.default_rng(self.seed + len(self.X)).standard_normal((self.mc_samples, 1, mean.shape[1]))
+        lowest = (mean[None] + std[None] * z).min(-1)  # (S, N): min over conjuncts
+        best = float(Y.min(axis=1).min())
+        gain = np.maximum(best - lowest, 0.0).mean(0)  # EI of the min robustness below the best so far
+        # candidates with no gain at all are ranked by how far below the best their mean reaches
+        score = np.where(gain > 0, np.log(np.maximum(gain, 1e-300)), -1e6 - (mean.min(-1) - best))
+        picked, alive = [], np.ones(len(u), bool)
+        r2 = self.exclusion_radius ** 2
+        for _ in range(min(n, len(u))):
+            k = int(np.argmax(np.where(alive, score, -np.inf)))
+            if not alive[k]:
+                break
+            picked.append(k)
+            alive[k] = False
+            if r2 > 0:
+                alive &= ((u - u[k]) ** 2).sum(-1) > r2
+        if len(picked) < n:  # the balls covered everything: fill with the best of the rest
+            rest = [k for k in np.argsort(-score) if k not in set(picked)]
+            picked += rest[: n - len(picked)]
+        return cand[picked]
+
+
+def _finite(Y: np.ndarray) -> np.ndarray:
+    """Vacuous +inf robustness (never in window) as a large finite value, as the joint fit does."""
+    finite = np.isfinite(Y)
+    cap = np.abs(Y[finite]).max() if finite.any() else 1.0
+    return np.where(finite, Y, np.sign(Y) * 2 * cap)
+
+
+def _is_hyper(key: str) -> bool:
+    """GP hyper-parameters in a state_dict (not the data-dependent outcome-transform buffers)."""
+    return not key.startswith("outcome_transform")

@@ -114,6 +114,56 @@ def plot_grid_counterexamples(run: Path, path: Path) -> Path | None:
     return save_figure(fig, path)
 
 
+def plot_loop(loop: dict, path: Path) -> Path | None:
+    """Violating evaluations per spec in the campaign on each round's policy (π_1 = round 0's π_safe)."""
+    rounds = loop.get("rounds") or []
+    if not rounds:
+        return None
+    fig, ax = plt.subplots(figsize=(5.5, 3.2), dpi=120)
+    ks = [r["round"] for r in rounds]
+    for spec in rounds[0]["found"]:
+        ax.plot(ks, [r["found"][spec] for r in rounds], "-o", label=spec)
+    ax.plot(ks, [r["recoverable"] for r in rounds], "k--s", label="distinct recoverable")
+    ax.set_xticks(ks, [f"π_{k}" for k in ks])
+    ax.set_xlabel("policy falsified (π_1: after round 0)")
+    ax.set_ylabel("counterexamples found")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("the loop: fresh campaign on each refined policy")
+    return save_figure(fig, path)
+
+
+def loop_lines(loop: dict, fig: Path) -> list[str]:
+    """The per-round table of ``report.md``."""
+    lines = ["", "## The loop: refine until a fresh search comes back empty", "",
+             f"{'Clean' if loop['clean'] else 'Not clean'} after {loop['refinement_rounds']} refinement round(s) "
+             f"(max_rounds {loop['max_rounds']}); final policy `{loop['final']}` = π_{loop.get('final_round')}, "
+             f"the one whose campaigns found the fewest recoverable counterexamples.", "",
+             "π_k is falsified by a fresh campaign; if it finds recoverable counterexamples, π_k is refined on "
+             "every counterexample so far into π_k+1 (π_1 is round 0's π_safe).", "",
+             "| π_k | campaign: found per spec | distinct recoverable | confirmation | "
+             "refined on → π_k+1 | still failing under π_k+1 | D_v(π_old ‖ π_k+1) | return kept by π_k+1 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in loop["rounds"]:
+        found = ", ".join(f"{k} {v}" for k, v in r["found"].items())
+        c = r.get("confirm")
+        confirm = "–" if not c else f"{c['method']}: " + ", ".join(f"{k} {v}" for k, v in c["found"].items()) + \
+            f" ({c['recoverable']} recoverable)"
+        d = r.get("distance")
+        dv = "–" if not d else f"{d['mean']:.2f} ± {d['std']:.2f}"
+        kept = "–" if r.get("return_kept") is None else f"{r['return_kept']:.3f}"
+        lines.append(f"| π_{r['round']} | {found} | {r['recoverable']} | {confirm} | "
+                     f"{'–' if r.get('refined_on') is None else r['refined_on']} | "
+                     f"{'–' if r.get('still_failing') is None else r['still_failing']} | {dv} | {kept} |")
+    if loop.get("unresolved"):
+        lines += ["", f"Unresolved (trained on in two rounds or more, still failing under π_final): "
+                      f"{len(loop['unresolved'])}: " + "; ".join(
+                          f"{c['spec']} {c['params']} seed {c['seed']}" for c in loop["unresolved"][:10])]
+    if plot_loop(loop, fig / "loop_rounds.png"):
+        lines += ["", "![loop](figures/loop_rounds.png)"]
+    return lines
+
+
 def write_report(run: str | Path) -> Path:
     run = Path(run)
     metrics = json.loads((run / "metrics.json").read_text())
@@ -141,6 +191,8 @@ def write_report(run: str | Path) -> Path:
                   + " / ".join(str(p["corrected"][k]) for k in "ABC") + " %."]
     else:
         lines += ["", "(The paper reports no numbers for this environment.)"]
+    if (metrics.get("loop") or {}).get("rounds"):
+        lines += loop_lines(metrics["loop"], fig)
     if metrics.get("baselines"):
         lines += ["", "## Baselines (paper Fig. 5)", "", "| policy | corrected (%) | steps | seconds |", "|---|---|---|---|"]
         for k, b in metrics["baselines"].items():
@@ -161,7 +213,7 @@ def write_report(run: str | Path) -> Path:
     if env == "gridworld" and plot_grid_counterexamples(run, fig / "grid_counterexamples.png"):
         lines += ["", "## Counterexamples before and after", "", "![grid](figures/grid_counterexamples.png)"]
     if metrics.get("replays"):
-        lines += ["", "## Replays: π_old (left) and π_safe (right) from the same counterexample (paper Fig. 3 e-h)", ""]
+        lines += ["", "## Replays: π_old (left) and π_final (right) from the same counterexample (paper Fig. 3 e-h)", ""]
         for r in metrics["replays"]:
             p = ", ".join(f"{k} {v:.3g}" for k, v in r["params"].items())
             lines += [f"**{r['spec']}** ({r['class']}; {p}; seed {r['seed']})", "", f"![{r['spec']}]({r['path']})", ""]

@@ -1,0 +1,118 @@
+"""The counterexample-guided loop (marlrefine.loop): rounds, the stopping rule with its
+confirmation campaign, the union of counterexamples, resume mid-round."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from marlrefine.config import parse_config
+from marlrefine.loop import recoverable, union
+from marlrefine.pipeline import run_pipeline
+from marlrefine.records import Counterexample
+from marlrefine.rl.checkpoint import load_checkpoint
+from test_reliability import POLICY, grid_config, grid_data
+
+
+def cex(spec, row0, col0, row1, col1, seed=0):
+    return Counterexample(spec, {"row0": row0, "col0": col0, "row1": row1, "col1": col1}, seed, -1.0, [-1.0], 1,
+                          [0], "bo", 0, "type1", "type1", False, False)
+
+
+def test_union_keeps_the_known_then_the_new_and_clears_the_classes():
+    a, b = cex("flame", 5, 0, 5, 1), cex("flame", 4, 0, 5, 1)
+    out = union([a], [b, a, b])
+    assert [c.params for c in out] == [a.params, b.params]
+    assert all(c.cls is None and c.corrected_by is None and c.violated_after_type2 is None for c in out)
+    assert len(union([a], [cex("collision", 5, 0, 5, 1)])) == 2  # another spec is another counterexample
+    assert len(union([a], [cex("flame", 5, 0, 5, 1, seed=3)])) == 2  # and another seed
+
+
+def test_recoverable_uses_every_spec_like_the_counterexample_table():
+    """Two agents on the same cell violate collision at step 0 (irrecoverable); the flame spec
+    alone would call a later violation of the same start recoverable, the loop does not."""
+    cfg = grid_config()
+    policy = load_checkpoint(POLICY)[0]
+    same_cell = cex("flame", 5, 0, 5, 0)
+    assert recoverable(cfg, policy, [same_cell]) == []
+    found = recoverable(cfg, policy, [cex("flame", 2, 1, 5, 4), same_cell])
+    assert all(c.params != same_cell.params for c in found)
+
+
+def test_a_policy_without_counterexamples_is_clean_after_the_confirmation_campaign(tmp_path):
+    cfg = grid_config(specs=[{"name": "lenient", "scope": "local", "formula": "always(reward[i] + 100 >= 0)"}],
+                      loop={"max_rounds": 3, "confirm_method": "random"}, refine={"retest": True})
+    m = run_pipeline(cfg, tmp_path / "run", progress=False)
+    loop = m["loop"]
+    assert loop["clean"] and loop["refinement_rounds"] == 1 and len(loop["rounds"]) == 1
+    confirm = loop["rounds"][0]["confirm"]
+    assert confirm["method"] == "random" and confirm["recoverable"] == 0 and confirm["found"] == {"lenient": 0}
+    assert (tmp_path / "run" / "confirm" / "falsify" / "lenient.jsonl").exists()
+    assert (tmp_path / "run" / "policies" / "final" / "actor.pt").read_bytes() == \
+        (tmp_path / "run" / "policies" / "safe" / "actor.pt").read_bytes()
+    assert "## The loop" in (tmp_path / "run" / "report.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def two_rounds(tmp_path_factory):
+    """A grid loop of 2 refinement rounds (tiny budgets: it does not come back clean)."""
+    path = tmp_path_factory.mktemp("loop") / "run"
+    metrics = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), path, progress=False)
+    return path, metrics
+
+
+def _without_seconds(x):
+    if isinstance(x, dict):
+        return {k: _without_seconds(v) for k, v in x.items() if k != "seconds"}
+    if isinstance(x, list):
+        return [_without_seconds(v) for v in x]
+    return x
+
+
+def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
+    path, m = two_rounds
+    loop = m["loop"]
+    assert loop["max_rounds"] == 2 and len(loop["rounds"]) == 2
+    first, second = loop["rounds"]
+    assert first["campaign"] == "retest" and second["campaign"] == "rounds/1/retest"
+    round0 = json.loads((path / "counterexamples.json").read_text())
+    round1 = json.loads((path / "rounds" / "1" / "counterexamples.json").read_text())
+    assert round1[:len(round0)] == [{**c, "class": c2["class"], "corrected_by": c2["corrected_by"],
+                                     "violated_after_type1": c2["violated_after_type1"],
+                                     "violated_after_type2": c2["violated_after_type2"]}
+                                    for c, c2 in zip(round0, round1, strict=False)]  # the union starts with round 0's
+    assert first["refined_on"] == len(round1) == len(round0) + first["recoverable"]
+    assert first["distance"]["n"] == 16 + len(round1)  # nominal starts + the union, against π_old
+    assert second["refined_on"] is None  # max_rounds refinements done: the last campaign only looks
+    # π_final: the policy whose campaign found the fewest recoverable counterexamples (earlier on ties)
+    scores = [r["recoverable"] + (r["confirm"]["recoverable"] if r["confirm"] else 0) for r in loop["rounds"]]
+    assert loop["final_round"] == 1 + scores.index(min(scores))
+    chosen = path / ("policies" if loop["final_round"] == 1 else "rounds/1/policies") / "safe" / "actor.pt"
+    assert (path / "policies" / "final" / "actor.pt").read_bytes() == chosen.read_bytes()
+    # a rerun continues: nothing is recomputed, the record is the same
+    again = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), path, progress=False)
+    assert _without_seconds(again["loop"]) == _without_seconds(loop)
+
+
+def test_a_loop_killed_in_round_one_continues_there_to_the_same_end(two_rounds, tmp_path):
+    path, m = two_rounds
+    cut = tmp_path / "run"
+    shutil.copytree(path, cut)
+    # as if killed during round 1's Type-2: its result, π_safe and everything after are missing
+    for p in ("phases/loop.json", "metrics.json", "report.md", "phases/replays.json", "policies/final",
+              "rounds/1/phases/type2.json", "rounds/1/policies/safe", "rounds/1/retest", "rounds/1/phases/measure.json"):
+        target = cut / p
+        shutil.rmtree(target) if target.is_dir() else target.unlink()
+    resumed = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), cut, progress=False)
+    assert _without_seconds(resumed["loop"]) == _without_seconds(m["loop"])
+    for f in ("policies/final/actor.pt", "rounds/1/policies/safe/actor.pt", "rounds/1/retest/falsify/flame.jsonl"):
+        assert (cut / f).read_bytes() == (path / f).read_bytes(), f
+
+
+def test_max_rounds_is_validated():
+    with pytest.raises(ValueError, match="loop.max_rounds must be >= 1"):
+        parse_config(grid_data(loop={"max_rounds": 0}), "t.toml")
+    with pytest.raises(ValueError, match="loop.confirm_method must be"):
+        parse_config(grid_data(loop={"confirm_method": "grid"}), "t.toml")
+    assert np.isscalar(grid_config().loop.max_rounds)
