@@ -12,7 +12,7 @@ from marlrefine.loop import recoverable, union
 from marlrefine.pipeline import run_pipeline
 from marlrefine.records import Counterexample
 from marlrefine.rl.checkpoint import load_checkpoint
-from test_reliability import POLICY, grid_config, grid_data
+from test_reliability import POLICY, grid_config, grid_data, without_seconds
 
 
 def cex(spec, row0, col0, row1, col1, seed=0):
@@ -62,14 +62,6 @@ def two_rounds(tmp_path_factory):
     return path, metrics
 
 
-def _without_seconds(x):
-    if isinstance(x, dict):
-        return {k: _without_seconds(v) for k, v in x.items() if k != "seconds"}
-    if isinstance(x, list):
-        return [_without_seconds(v) for v in x]
-    return x
-
-
 def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
     path, m = two_rounds
     loop = m["loop"]
@@ -92,7 +84,7 @@ def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
     assert (path / "policies" / "final" / "actor.pt").read_bytes() == chosen.read_bytes()
     # a rerun continues: nothing is recomputed, the record is the same
     again = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), path, progress=False)
-    assert _without_seconds(again["loop"]) == _without_seconds(loop)
+    assert without_seconds(again["loop"]) == without_seconds(loop)
 
 
 def test_a_loop_killed_in_round_one_continues_there_to_the_same_end(two_rounds, tmp_path):
@@ -105,7 +97,7 @@ def test_a_loop_killed_in_round_one_continues_there_to_the_same_end(two_rounds, 
         target = cut / p
         shutil.rmtree(target) if target.is_dir() else target.unlink()
     resumed = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), cut, progress=False)
-    assert _without_seconds(resumed["loop"]) == _without_seconds(m["loop"])
+    assert without_seconds(resumed["loop"]) == without_seconds(m["loop"])
     for f in ("policies/final/actor.pt", "rounds/1/policies/safe/actor.pt", "rounds/1/retest/falsify/flame.jsonl"):
         assert (cut / f).read_bytes() == (path / f).read_bytes(), f
 
