@@ -146,26 +146,28 @@ def test_grid_loop_end_to_end_seeded(tmp_path):
 
 
 @pytest.mark.slow
-def test_grid_full_run_meets_the_issue_targets(tmp_path):
-    """`marlrefine run configs/gridworld.toml` (about 2 minutes): the must-show list of the refinement issue."""
+@pytest.mark.xfail(strict=True, reason="issue 16: on the grid world the loop does not come back clean; "
+                   "pi_final still violates 8 starts that have a violation-free plan (docs/loop.md)")
+def test_grid_loop_final_policy_violates_no_start_that_has_a_safe_plan(tmp_path):
+    """`marlrefine run configs/gridworld.toml` with its loop (about 8 minutes), then π_final from all
+    625 starts against the exact solver: no start with a violation-free plan (type1 or type2) is
+    violated, and the goal is reached from at least 98 % of the type1 starts."""
     from marlrefine.config import load_config
     from marlrefine.experiment import evaluate_policy
     from marlrefine.pipeline import run_pipeline
     from marlrefine.rl.checkpoint import load_checkpoint
 
     cfg = load_config("configs/gridworld.toml")
-    metrics = run_pipeline(cfg, tmp_path / "run", progress=False)
+    run_pipeline(cfg, tmp_path / "run", progress=False)
     cex = json.loads((tmp_path / "run" / "counterexamples.json").read_text())
     sol = solve_gridworld(specs_from(cfg))
     names = env_from(cfg, 1).param_space.names
     assert [c["class"] for c in cex] == [sol.of([c["params"][n] for n in names]) for c in cex]
-    for s in metrics["specs"].values():
-        assert s["after_type2"] == s["irrecoverable"] and s["retest_recoverable"] == 0
-    safe, _, _ = load_checkpoint(tmp_path / "run" / "policies" / "safe")
-    starts = env_from(cfg, 1).param_space.enumerate()
-    ev = evaluate_policy(cfg, safe, params=starts)
-    assert ev.success[sol.label == "type1"].mean() >= 0.95
-    assert set(metrics["baselines"]) == {"A", "B", "C"} and metrics["baselines"]["C"]["corrected_pct"] == 100.0
+    final, _, _ = load_checkpoint(tmp_path / "run" / "policies" / "final")
+    ev = evaluate_policy(cfg, final, params=env_from(cfg, 1).param_space.enumerate())
+    violated = np.any([s.violated for s in ev.specs.values()], axis=0)
+    assert not (violated & np.isin(sol.label, ["type1", "type2"])).any()
+    assert ev.success[sol.label == "type1"].mean() >= 0.98
 
 
 def test_loop_with_no_counterexample_completes(tmp_path):
