@@ -27,11 +27,12 @@ The final policy is ``RUN/policies/final``; ``RUN/phases/loop.json`` holds the p
 from __future__ import annotations
 
 import shutil
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import Config
+from marlrefine.falsify.store import read_records
 from marlrefine.phases import SeedStreams, falsify_phase, measure_phase, resumable
 from marlrefine.records import Counterexample, Measurement, params_array, read_counterexamples, write_counterexamples
 from marlrefine.refine.classify import replay
@@ -81,16 +82,13 @@ class Round:
     still_failing: int | None = None  # of those (recoverable), violated by π_{k+1}
     distance: dict | None = None  # D_v(π_old || π_{k+1}), Eq. 7
     return_kept: float | None = None  # of π_{k+1}, against π_old's nominal return
-    extra: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
-        out = {k: v for k, v in self.__dict__.items() if k != "extra"}
-        return {**out, **self.extra}
+        return dict(self.__dict__)
 
 
 def _found(campaign: Path, cfg: Config) -> dict[str, int]:
-    from marlrefine.falsify.store import read_records
-
+    """Per spec: the campaign's evaluations that violated it."""
     out = {}
     for spec in cfg.specs:
         store = campaign / "falsify" / f"{spec.name}.jsonl"
@@ -104,7 +102,7 @@ def _campaign(cfg: Config, policy: Policy, out: Path, method: str, seed: int, pr
     return read_counterexamples(out / "counterexamples.json")
 
 
-def run_loop(run: Run, old: Policy, old_critic, refine_round) -> dict:
+def run_loop(run: Run, old: Policy, refine_round) -> dict:
     """Rounds 1.. after the pass in ``run`` (round 0); returns the loop's record.
 
     ``refine_round(store, policy, critic, seeds)`` runs the refinement phases of one round in

@@ -127,8 +127,7 @@ def _run_locked(run: Run, falsify: bool, force: bool) -> dict:
     seconds["measure"] = measured.seconds
     if (loop := run.done("loop")) is None:
         t0 = time.perf_counter()
-        loop = run_loop(run, old, old_critic, lambda store, pol, crit, seeds: refine_counterexamples(
-            store, pol, crit, seeds))
+        loop = run_loop(run, old, refine_counterexamples)
         loop["seconds"] = time.perf_counter() - t0
         run.finish("loop", loop)
     seconds["loop"] = loop["seconds"]
