@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 from marlrefine.envs import make_env
 from marlrefine.envs.base import VecEnv
+from marlrefine.errors import ConfigError
 from marlrefine.specs import Spec
 
 if TYPE_CHECKING:
@@ -30,8 +31,6 @@ def specs_from(cfg: "Config") -> list[Spec]:
 
 
 def spec_from(cfg: "Config", name: str) -> Spec:
-    from marlrefine.config import ConfigError
-
     for s in specs_from(cfg):
         if s.name == name:
             return s

@@ -18,15 +18,12 @@ from pathlib import Path
 from typing import Any
 
 from marlrefine.builders import env_from, specs_from
+from marlrefine.errors import ConfigError
 from marlrefine.refine.shaping import ShapingConfig
 from marlrefine.rl.mappo import TrainConfig
 from marlrefine.rl.networks import ACTIVATIONS
 from marlrefine.rl.ppo import PPOConfig
 from marlrefine.rundir import RunDirError, check_name
-
-
-class ConfigError(ValueError):
-    """A config file that cannot be used as written."""
 
 
 @dataclass(frozen=True)
