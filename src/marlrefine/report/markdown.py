@@ -126,7 +126,7 @@ def plot_loop(loop: dict, path: Path) -> Path | None:
     ax.plot(ks, [r["recoverable"] for r in rounds], "k--s", label="distinct recoverable")
     ax.set_xticks(ks, [f"π_{k}" for k in ks])
     ax.set_xlabel("policy falsified (π_1: after round 0)")
-    ax.set_ylabel("counterexamples found")
+    ax.set_ylabel("violating evaluations (per spec)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title("the loop: fresh campaign on each refined policy")
