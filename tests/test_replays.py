@@ -37,3 +37,26 @@ def test_pick_counterexample_prefers_a_corrected_one():
     assert pick_counterexample(cex, "s")["class"] == "type2"
     assert pick_counterexample(cex[:2], "s")["class"] == "uncorrected"
     assert pick_counterexample(cex, "u") is None
+
+
+def test_replays_phase_adds_the_loops_unresolved_counterexamples(tmp_path):
+    import dataclasses
+
+    from marlrefine.phases import replays_phase
+    from marlrefine.records import Counterexample
+
+    cfg = load_config("configs/cacc.toml")
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, options={**cfg.env.options, "horizon": 12}))
+    env = make_env("cacc", 1, horizon=12)
+    policy, _ = new_networks(architecture_for(env, cfg), 0)
+    names = env.param_space.names
+    found = Counterexample("collision", dict(zip(names, [2.0, 1.0, 0.5, -0.5], strict=True)), 3, -1.0, [-1.0], 5,
+                           [[0, 1]], "bo", 0, "type1", "type1", False, False)
+    stuck = dataclasses.replace(found, params=dict(zip(names, [4.9, 2.0, 0.9, 0.0], strict=True)), seed=4,
+                                cls="uncorrected", corrected_by=None)
+    out = replays_phase(cfg, tmp_path, policy, policy, [found], unresolved=[stuck, stuck, stuck, stuck])
+    assert [r["path"] for r in out] == ["figures/replay_collision.gif", "figures/unresolved_0.gif",
+                                        "figures/unresolved_1.gif", "figures/unresolved_2.gif"]  # at most 3
+    assert [r.get("unresolved", False) for r in out] == [False, True, True, True]
+    assert out[1]["params"] == stuck.params and out[1]["seed"] == 4
+    assert all((tmp_path / r["path"]).stat().st_size > 0 for r in out)

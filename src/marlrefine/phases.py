@@ -357,10 +357,11 @@ def measure_phase(cfg: Config, old: Policy, safe: Policy, counterexamples: list[
     return Measurement({"mean": dist.mean, "std": dist.std, "n": dist.n}, r_old, r_new, time.perf_counter() - t0)
 
 
-def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy,
-                  counterexamples: list[Counterexample]) -> list[dict]:
+def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy, counterexamples: list[Counterexample],
+                  unresolved: list[Counterexample] = (), max_unresolved: int = 3) -> list[dict]:
     """One GIF per spec: a counterexample under π_old (left) and the refined policy (right: π_final
-    of the loop), paper Fig. 3 e-h."""
+    of the loop), paper Fig. 3 e-h; then up to ``max_unresolved`` of the loop's unresolved
+    counterexamples the same way (``figures/unresolved_<k>.gif``)."""
     from marlrefine.envs import make_env
     from marlrefine.report.replays import can_render, episode_frames, pick_counterexample, side_by_side, write_gif
 
@@ -369,16 +370,17 @@ def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy,
         return []
     env = make_env(cfg.env.id, 1, **{**cfg.env.options, "render_mode": "rgb_array"})
     as_json = [c.to_json() for c in counterexamples]
+    shown = [(pick_counterexample(as_json, spec.name), f"replay_{spec.name}", False) for spec in specs_from(cfg)]
+    shown += [(c.to_json(), f"unresolved_{k}", True) for k, c in enumerate(list(unresolved)[:max_unresolved])]
     replays = []
-    for spec in specs_from(cfg):
-        c = pick_counterexample(as_json, spec.name)
+    for c, name, is_unresolved in shown:
         if c is None:
             continue
         (params,), (seed,) = params_array([c], probe.param_space.names)
         frames = side_by_side(episode_frames(env, old, params, seed, cfg.run.replay_every),
                               episode_frames(env, safe, params, seed, cfg.run.replay_every))
-        rel = Path("figures") / f"replay_{spec.name}.gif"
+        rel = Path("figures") / f"{name}.gif"
         write_gif(out / rel, frames)
-        replays.append({"spec": spec.name, "path": rel.as_posix(), "class": c.get("class"), "params": c["params"],
-                        "seed": int(seed), "frames": len(frames)})
+        replays.append({"spec": c["spec"], "path": rel.as_posix(), "class": c.get("class"), "params": c["params"],
+                        "seed": int(seed), "frames": len(frames), **({"unresolved": True} if is_unresolved else {})})
     return replays

@@ -134,7 +134,8 @@ def _run_locked(run: Run, falsify: bool, force: bool) -> dict:
     final, _, _ = load_checkpoint(run.path / loop["final"], expect=run.arch)
     if (rp := run.done("replays")) is None:
         t0 = time.perf_counter()
-        rp = run.finish("replays", {"replays": replays_phase(cfg, run.path, old, final, counterexamples),
+        unresolved = [Counterexample.from_json(c) for c in loop.get("unresolved", [])]
+        rp = run.finish("replays", {"replays": replays_phase(cfg, run.path, old, final, counterexamples, unresolved),
                                     "seconds": time.perf_counter() - t0})
     seconds["replays"] = rp["seconds"]
     metrics = build_metrics(run, counterexamples, refined, measured, seconds, old_dir, t1, t2)

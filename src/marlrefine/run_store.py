@@ -46,7 +46,7 @@ _ARTIFACTS = {
     "retest": ("retest", "phases/retest.json"),
     "measure": ("phases/measure.json",),
     "loop": ("rounds", "confirm", "policies/final", "phases/loop.json"),
-    "replays": ("figures/replay_*.gif", "phases/replays.json"),
+    "replays": ("figures/replay_*.gif", "figures/unresolved_*.gif", "phases/replays.json"),
 }
 # refinement options that only their own phase reads
 _REFINE_OWN = {"baselines": ("baselines", "baseline_a_iterations"), "retest": ("retest",),

@@ -216,7 +216,8 @@ def write_report(run: str | Path) -> Path:
         lines += ["", "## Replays: π_old (left) and π_final (right) from the same counterexample (paper Fig. 3 e-h)", ""]
         for r in metrics["replays"]:
             p = ", ".join(f"{k} {v:.3g}" for k, v in r["params"].items())
-            lines += [f"**{r['spec']}** ({r['class']}; {p}; seed {r['seed']})", "", f"![{r['spec']}]({r['path']})", ""]
+            what = "unresolved after the loop" if r.get("unresolved") else r["class"]
+            lines += [f"**{r['spec']}** ({what}; {p}; seed {r['seed']})", "", f"![{r['spec']}]({r['path']})", ""]
     lines += ["", "## Time (s)", "", "| phase | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in metrics["seconds"].items()]
     (run / "report.md").write_text("\n".join(lines) + "\n")
