@@ -1,6 +1,7 @@
 """Hostile input: stale run directories, names that would escape --out, two writers at once,
 stores without identity or with damage, and bad input that must end in one line (exit 2)."""
 
+import dataclasses
 import json
 import logging
 import os
@@ -461,3 +462,19 @@ def test_run_killed_mid_refinement_then_rerun_equals_an_uninterrupted_run(tmp_pa
         assert (killed / rel).read_bytes() == (tmp_path / "ref" / rel).read_bytes(), rel
     a, b = (json.loads((d / "metrics.json").read_text()) for d in (tmp_path / "ref", killed))
     assert without_seconds(a) == without_seconds(b)
+
+
+def test_falsifying_twice_into_one_directory_in_one_process_with_forked_env_workers(tmp_path):
+    """The loop falsifies into a directory this process wrote before; forked env workers (n_workers
+    = 2) inherited the store lock's descriptor, and once kept it locked against this process."""
+    from marlrefine.builders import env_from
+    from marlrefine.config import load_config
+
+    cfg = load_config("configs/multiwalker.toml")
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, options={**cfg.env.options, "horizon": 20,
+                                                                             "n_workers": 2}),
+                              falsify=dataclasses.replace(cfg.falsify, method="random", budget=4, batch=4))
+    policy, _ = new_networks(architecture_for(env_from(cfg, 1), cfg), 0)
+    first = falsify_policy(cfg, policy, tmp_path / "run", ["fall"], progress=False, plots=False)
+    again = falsify_policy(cfg, policy, tmp_path / "run", ["fall"], progress=False, plots=False)
+    assert again["fall"].records == first["fall"].records

@@ -77,5 +77,9 @@ def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], p
                                    f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")
     finally:
         evaluator.close()
-    write_counterexamples(run, results, env.param_space, f.exclusion_radius)
+        space = env.param_space
+        # forked env workers inherit the store lock's descriptor: stop them while it is held
+        if hasattr(env, "close"):
+            env.close()
+    write_counterexamples(run, results, space, f.exclusion_radius)
     return results
