@@ -79,7 +79,6 @@ def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], p
         evaluator.close()
         space = env.param_space
         # forked env workers inherit the store lock's descriptor: stop them while it is held
-        if hasattr(env, "close"):
-            env.close()
+        env.close()
     write_counterexamples(run, results, space, f.exclusion_radius)
     return results

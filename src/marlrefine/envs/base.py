@@ -174,6 +174,9 @@ class VecEnv(ABC):
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Advance every live copy; finished copies stay frozen with zero reward."""
 
+    def close(self) -> None:
+        """Release what the copies hold (worker processes, simulators); nothing for numpy envs."""
+
     @abstractmethod
     def signals(self) -> dict[str, np.ndarray]:
         """Signals of the current state: (B,) global, (B,M) per agent, (B,M,M) per pair."""

@@ -131,10 +131,7 @@ class BOFalsifier(Falsifier):
 
         torch.manual_seed(self.seed * 1_000_003 + len(self.X))
         X = torch.as_tensor(self.space.to_unit(self.X), dtype=torch.float64)
-        Y = self.Y.copy()
-        finite = np.isfinite(Y)
-        cap = np.abs(Y[finite]).max() if finite.any() else 1.0
-        Y = np.where(finite, Y, np.sign(Y) * 2 * cap)  # vacuous +inf (never in window) -> a large finite value
+        Y = _finite(self.Y)
         with warnings.catch_warnings():  # constant outcomes (e.g. a spec never close to failing) are fine
             warnings.simplefilter("ignore")
             models = [SingleTaskGP(X, torch.as_tensor(Y[:, k:k + 1], dtype=torch.float64),
@@ -222,7 +219,7 @@ class BOFalsifier(Falsifier):
 
 
 def _finite(Y: np.ndarray) -> np.ndarray:
-    """Vacuous +inf robustness (never in window) as a large finite value, as the joint fit does."""
+    """Vacuous +inf robustness (never in window) as a large finite value (both fits)."""
     finite = np.isfinite(Y)
     cap = np.abs(Y[finite]).max() if finite.any() else 1.0
     return np.where(finite, Y, np.sign(Y) * 2 * cap)
