@@ -52,6 +52,14 @@ def test_a_policy_without_counterexamples_is_clean_after_the_confirmation_campai
     assert (tmp_path / "run" / "policies" / "final" / "actor.pt").read_bytes() == \
         (tmp_path / "run" / "policies" / "safe" / "actor.pt").read_bytes()
     assert "## The loop" in (tmp_path / "run" / "report.md").read_text()
+    # the certify phase: both policies enumerated exactly on the grid, never violating this spec
+    cert = m["certificate"]
+    assert set(cert) == {"old", "final"}
+    for policy in cert.values():
+        assert policy["lenient"] == {"p": 0.0, "low": 0.0, "high": 0.0, "rollouts": 625, "method": "exact",
+                                     "violations": 0, "estimated_from": 625}
+    assert (tmp_path / "run" / "certify" / "final" / "certificate.json").exists()
+    assert "## Certificate" in (tmp_path / "run" / "report.md").read_text()
 
 
 @pytest.fixture(scope="module")
@@ -108,3 +116,33 @@ def test_max_rounds_is_validated():
     with pytest.raises(ValueError, match="loop.confirm_method must be"):
         parse_config(grid_data(loop={"confirm_method": "grid"}), "t.toml")
     assert np.isscalar(grid_config().loop.max_rounds)
+
+
+def test_guard_starts_are_nominal_starts_the_policy_passes(tmp_path):
+    """Type-2's guard: nominal starts on which π_updated violates nothing and reaches the goal."""
+    from marlrefine.builders import env_from, specs_from
+    from marlrefine.phases import RunContext, guard_starts
+    from marlrefine.refine.classify import replay
+    from marlrefine.run_store import Run
+
+    policy = load_checkpoint(POLICY)[0]
+    cfg = grid_config(refine={"guard_episodes": 64})
+    params, seeds = guard_starts(RunContext(Run(tmp_path, cfg, False), []), policy)
+    assert 0 < len(params) < 64  # the shipped policy fails some nominal starts
+    r = replay(env_from(cfg, 8), policy, specs_from(cfg), params, seeds)
+    assert not r.violated.any() and r.success.all()
+    off = grid_config(refine={"guard_episodes": 0})
+    assert len(guard_starts(RunContext(Run(tmp_path, off, False), []), policy)[0]) == 0
+
+
+def test_region_starts_join_type1_and_leave_the_default_inputs_alone(tmp_path):
+    """[refine] region_starts: Type-1 also trains from GP-predicted violations, and the option is
+    part of Type-1's inputs (not of the campaign's)."""
+    from marlrefine.run_store import phase_inputs
+
+    m = run_pipeline(grid_config(refine={"region_starts": 4}), tmp_path / "run", progress=False)
+    type1 = json.loads((tmp_path / "run" / "phases" / "type1.json").read_text())
+    assert 0 < type1["region_starts"] <= 8  # up to 4 per spec
+    assert set(m["specs"]) == {"flame", "collision"}  # the pass completed
+    on, off = phase_inputs(grid_config(refine={"region_starts": 4})), phase_inputs(grid_config())
+    assert on["type1"] != off["type1"] and on["falsify"] == off["falsify"]

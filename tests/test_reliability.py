@@ -35,7 +35,7 @@ def grid_data(**sections):
     data["run"]["policy"] = POLICY
     data["falsify"].update(budget=16, batch=8)
     data["refine"].update(num_envs=16, sub_iterations=3, update_rounds=1, update_rollouts=1, type2_iterations=4,
-                          type2_rounds=1, type2_check_every=2, anchor_episodes=32, baselines=False, retest=False,
+                          type2_rounds=1, type2_check_every=2, anchor_episodes=32, guard_episodes=32, baselines=False, retest=False,
                           distance_episodes=16)
     data["run"]["replay_every"] = 0
     data["loop"] = {"max_rounds": 1}  # one pass (tests/test_loop.py runs rounds)

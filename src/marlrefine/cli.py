@@ -148,12 +148,19 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         rate = float(ev.success[reach].mean()) if reach.any() else None
         table.add_row("goal reached | a goal path exists",
                       f"{'n/a' if rate is None else f'{rate:.1%}'} ({int(ev.success[reach].sum())}/{int(reach.sum())})")
+        any_violation = np.any(list(ev.violated.values()), axis=0)
+        planned = np.isin(label, ["type1", "type2"])  # a violation-free plan exists
+        table.add_row("violated | a violation-free plan exists", f"{int((any_violation & planned).sum())} of "
+                      f"{int(planned.sum())} starts")
         for cls, cnt in sol.counts().items():
             m = label == cls
             if m.any():
-                table.add_row(f"  exact class {cls}", f"{cnt} starts, success {ev.success[m].mean():.1%}")
+                table.add_row(f"  exact class {cls}", f"{cnt} starts, success {ev.success[m].mean():.1%}, "
+                              f"violated {int(any_violation[m].sum())}")
         result["goal_rate_given_reachable"] = rate
         result["exact_classes"] = sol.counts()
+        result["violated_given_plan"] = int((any_violation & planned).sum())
+        result["success_by_class"] = {c: float(ev.success[label == c].mean()) for c in sol.counts() if (label == c).any()}
     console.print(table)
     if args.json:
         write_json(args.json, result)
@@ -191,6 +198,39 @@ def cmd_falsify(args: argparse.Namespace) -> int:
     Console().print(table)
     print(f"stores: {args.out}/falsify/*.jsonl; counterexamples: {args.out}/counterexamples.json; "
           f"figures: {args.out}/figures/")
+    return 0
+
+
+def cmd_certify(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from marlrefine.certify.campaign import certify_policy
+    from marlrefine.experiment import load_policy
+
+    policy, _, trained_cfg, _ = load_policy(args.policy)
+    _positive("--samples", args.samples)
+    cfg = _overridden(_config_for_policy(args, trained_cfg, policy), "certify", method=args.method,
+                      samples=args.samples, seed=args.seed)
+    hints = None
+    if args.hints:
+        from marlrefine.certify.campaign import falsification_hints
+
+        if not (Path(args.hints) / "falsify").is_dir():
+            from marlrefine.config import ConfigError
+            raise ConfigError(f"--hints '{args.hints}' has no falsify/ directory; pass the --out of a "
+                              f"'marlrefine falsify' or 'run' of this policy")
+        hints = falsification_hints(Path(args.hints), names=env_from(cfg, 1).param_space.names)
+    cert = certify_policy(cfg, policy, args.out, progress=not args.quiet, hints=hints)
+    table = Table(title=f"violation probability of {args.policy} over the parameter box (uniform), 95 % interval")
+    for col in ("spec", "p", "interval", "violations", "rollouts", "method"):
+        table.add_column(col, justify="right" if col != "spec" else "left")
+    for name, c in cert.items():
+        table.add_row(name, f"{c['p']:.4g}", f"[{c['low']:.4g}, {c['high']:.4g}]", str(c["violations"]),
+                      f"{c['rollouts']}" + (f" ({c['estimated_from']} in the estimate)"
+                                            if c["estimated_from"] != c["rollouts"] else ""), c["method"])
+    Console().print(table)
+    print(f"certificate: {args.out}/certificate.json; rollouts: {args.out}/certify/rollouts.jsonl")
     return 0
 
 
@@ -326,6 +366,20 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     _parallel_flags(f)
     f.set_defaults(func=cmd_falsify)
+
+    c = sub.add_parser("certify", help="violation probability over the whole parameter box, with 95 % intervals")
+    c.add_argument("--policy", required=True, help="checkpoint directory")
+    c.add_argument("--config", help="config with the specs and [certify] options (default: the policy's own)")
+    c.add_argument("--samples", type=int, help="rollouts (default: the config's certify.samples, 1000)")
+    c.add_argument("--method", choices=("auto", "exact", "mc", "is"),
+                   help="exact enumeration (finite spaces), plain Monte Carlo with Clopper-Pearson intervals, or "
+                        "cross-entropy importance sampling; auto (default): exact where finite, else is")
+    c.add_argument("--seed", type=int, help="override certify.seed (default 0)")
+    c.add_argument("--hints", help="a falsification run directory (falsify/<spec>.jsonl) of this policy: 'is' "
+                                   "starts its proposals at its lowest-robustness points")
+    c.add_argument("--out", required=True, help="output directory; re-running the same command resumes it")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_certify)
 
     r = sub.add_parser("run", help="the whole loop: train/load, falsify, refine (Type-1, Type-2), baselines, retest, report")
     r.add_argument("config", help="TOML config; [run] policy = DIR loads π_old instead of training it")

@@ -129,12 +129,21 @@ class RefineConfig:
     # the value bootstrapped there (0: the env's horizon). Counterexamples that fail early only
     # need the first seconds corrected; every check (replay, retest, D_v, return) uses the full horizon.
     refine_horizon: int = 0
+    # Beyond the paper: Type-1 (Alg. 1-2) also starts from up to this many points per spec where the
+    # campaign's GP model predicts a violation with probability >= region_probability
+    # (marlrefine.falsify.regions), so it corrects regions, not only points (0: off)
+    region_starts: int = 0
+    region_probability: float = 0.2
     update_rounds: int = 10  # Alg. 2: collect-with-π_sub + update-π_old rounds
     update_rollouts: int = 2  # batches of num_envs episodes per round
     type2_iterations: int = 300  # Alg. 3: PPO iterations of π_safe from saddle states
     type2_epsilon: float = 0.2  # Type-2 explores around π_updated with (1-ε)·π + ε·uniform
     type2_rounds: int = 5  # repeat Alg. 3 on what still fails (new saddle states, earlier ones kept)
     type2_check_every: int = 10  # replay the counterexamples every k iterations; keep the best iterate
+    # Beyond the paper: that check also replays this many nominal starts on which π_updated is safe
+    # and succeeds, and counts each one the iterate breaks (violates, or no longer succeeds from)
+    # as a failure, so Type-2 keeps no iterate that fixes its points by breaking others (0: off)
+    guard_episodes: int = 0
     # V_safe: "fresh" (default) learns the Type-2 (safety) objective from scratch; "copy" starts
     # from V_updated as Alg. 3 writes, whose values are of the task reward the Type-2 objective drops.
     type2_critic: str = "fresh"
@@ -151,6 +160,12 @@ class RefineConfig:
     def __post_init__(self):
         if not 0 <= self.neighbourhood <= 1:
             raise ValueError(f"neighbourhood is a fraction of each parameter's range in [0, 1], got {self.neighbourhood}")
+        if self.guard_episodes < 0:
+            raise ValueError(f"guard_episodes must be >= 0 (0 = off), got {self.guard_episodes}")
+        if self.region_starts < 0:
+            raise ValueError(f"region_starts must be >= 0 (0 = off), got {self.region_starts}")
+        if not 0 < self.region_probability <= 1:
+            raise ValueError(f"region_probability is a probability in (0, 1], got {self.region_probability}")
         if self.sub_check_every < 0:
             raise ValueError(f"sub_check_every must be >= 0 (0 = no early stop), got {self.sub_check_every}")
         if self.refine_horizon < 0:
@@ -185,6 +200,24 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
+class CertifyConfig:
+    """``marlrefine certify`` and the run's certify phase: the violation probability under the
+    uniform distribution on the parameter box, with 95 % intervals (:mod:`marlrefine.certify`)."""
+
+    enabled: bool = True  # the run's certify phase (π_old and π_final); the command ignores it
+    method: str = "auto"  # auto (exact on finite spaces, else is) | exact | mc | is
+    samples: int = 1000  # rollouts per policy (exact: every valid point instead)
+    seed: int = 0
+    batch: int = 64  # rollouts vectorised at a time (and the store's crash granularity)
+
+    def __post_init__(self):
+        if self.method not in ("auto", "exact", "mc", "is"):
+            raise ValueError(f"method must be auto, exact, mc or is, got '{self.method}'")
+        if self.samples < 1 or self.batch < 1:
+            raise ValueError(f"samples and batch must be >= 1, got {self.samples} and {self.batch}")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     policy: str = ""  # load π_old from this checkpoint instead of training it
     replay_every: int = 4  # GIF replays (envs that render): a frame every k steps; 0 = no replays
@@ -216,6 +249,7 @@ class Config:
     run: RunConfig = field(default_factory=RunConfig)
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
+    certify: CertifyConfig = field(default_factory=CertifyConfig)
     source: str = ""
 
     def to_dict(self) -> dict:
@@ -229,6 +263,7 @@ class Config:
             "run": _plain(dataclasses.asdict(self.run)),
             "parallel": _plain(dataclasses.asdict(self.parallel)),
             "loop": _plain(dataclasses.asdict(self.loop)),
+            "certify": _plain(dataclasses.asdict(self.certify)),
         }
 
     def to_toml(self) -> str:
@@ -286,7 +321,7 @@ def _build(cls, data: Any, where: str, base: Any = None):
 
 def parse_config(data: dict, source: str = "<dict>") -> Config:
     """Validate a config mapping (as read from TOML) and return a :class:`Config`."""
-    known = {"env", "specs", "policy", "train", "falsify", "refine", "run", "parallel", "loop"}
+    known = {"env", "specs", "policy", "train", "falsify", "refine", "run", "parallel", "loop", "certify"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{source}: unknown section [{unknown[0]}]; sections: {', '.join(sorted(known))}")
@@ -316,7 +351,8 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
                  _build(RefineConfig, data.get("refine", {}), "refine"),
                  _build(RunConfig, data.get("run", {}), "run"),
                  _build(ParallelConfig, data.get("parallel", {}), "parallel"),
-                 _build(LoopConfig, data.get("loop", {}), "loop"), source)
+                 _build(LoopConfig, data.get("loop", {}), "loop"),
+                 _build(CertifyConfig, data.get("certify", {}), "certify"), source)
     f = cfg.falsify
     env = env_from(cfg, 1)  # validates env options
     if f.plot_param and f.plot_param not in env.param_space.names:

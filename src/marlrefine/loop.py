@@ -105,8 +105,9 @@ def _campaign(cfg: Config, policy: Policy, out: Path, method: str, seed: int, pr
 def run_loop(run: Run, old: Policy, refine_round) -> dict:
     """Rounds 1.. after the pass in ``run`` (round 0); returns the loop's record.
 
-    ``refine_round(store, policy, critic, seeds)`` runs the refinement phases of one round in
-    ``store`` (:func:`marlrefine.pipeline.refine_counterexamples`).
+    ``refine_round(store, policy, critic, seeds, campaign)`` runs the refinement phases of one
+    round in ``store`` (:func:`marlrefine.pipeline.refine_counterexamples`); ``campaign`` is the
+    directory of the campaign on the policy being refined.
     """
     cfg, lc, progress = run.cfg, run.cfg.loop, run.progress
     nominal_return = Measurement.from_json(run.done("measure")).return_old
@@ -141,7 +142,7 @@ def run_loop(run: Run, old: Policy, refine_round) -> dict:
         if not (store.path / "counterexamples.json").exists():
             write_counterexamples(store.path / "counterexamples.json", union_so_far)
         seeds = SeedStreams(cfg.refine.seed).for_round(k)
-        refine_round(store, policy, critic, seeds)
+        refine_round(store, policy, critic, seeds, campaign)
         policy, critic = store.load_policy("safe")
         classified = read_counterexamples(store.path / "counterexamples.json")
         for c in union_so_far:

@@ -31,6 +31,8 @@ from marlrefine.builders import env_from, specs_from
 from marlrefine.config import Config
 from marlrefine.experiment import new_networks
 from marlrefine.falsification import falsify_policy
+from marlrefine.falsify.regions import predicted_violations
+from marlrefine.falsify.store import read_records
 from marlrefine.metrics import mean_return, policy_distance
 from marlrefine.records import (BaselineResult, Counterexample, Measurement, Replay, Type1Result, Type2Result,
                                 Type2Round, params_array, write_counterexamples)
@@ -91,16 +93,27 @@ class SeedStreams:
     def type1_anchor(self) -> int:
         return self.root + 7
 
+    @property
+    def guard(self) -> int:  # the nominal starts of Type-2's guard
+        return self.root + 9
+
+    @property
+    def region(self) -> int:  # the GP fit and episode seeds of the predicted-violation starts
+        return self.root + 8
+
     def type2_round(self, k: int) -> int:  # round k of Type-2 training
         return self.root + 10 * k
 
 
 class RunContext:
     """What the refinement phases read: the run store, its config and specs, the counterexamples
-    (params and seeds in the env's order), the two envs they roll out in and the named seeds."""
+    (params and seeds in the env's order), the two envs they roll out in, the named seeds and the
+    directory of the campaign on the policy being refined (``campaign/falsify/<spec>.jsonl``)."""
 
-    def __init__(self, store: Run, counterexamples: list[Counterexample], seeds: SeedStreams | None = None):
+    def __init__(self, store: Run, counterexamples: list[Counterexample], seeds: SeedStreams | None = None,
+                 campaign: Path | None = None):
         self.store, self.cfg = store, store.cfg
+        self.campaign = store.path if campaign is None else Path(campaign)
         self.progress = store.progress
         self.specs: list[Spec] = specs_from(self.cfg)
         self.counterexamples = counterexamples
@@ -117,6 +130,11 @@ class RunContext:
         return env_from(self.cfg, max(1, min(64, len(self.counterexamples))))
 
     @cached_property
+    def guard_env(self):
+        """Replays of Type-2's guard starts (up to 64 copies)."""
+        return env_from(self.cfg, max(1, min(64, self.cfg.refine.guard_episodes)))
+
+    @cached_property
     def train_env(self):
         """Refinement training (``[refine] num_envs`` copies, ``refine_horizon`` if set)."""
         rc = self.cfg.refine
@@ -127,6 +145,29 @@ class RunContext:
         if rows is None:
             return replay(self.eval_env, policy, self.specs, self.params, self.seeds_of_cex)
         return replay(self.eval_env, policy, self.specs, self.params[rows], self.seeds_of_cex[rows])
+
+    def type1_starts(self, rec: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Type-1's starts: the recoverable counterexamples ``rec`` and, with ``[refine]
+        region_starts``, up to that many points per spec that the campaign's GP model predicts to
+        violate (fresh episode seeds); (params, seeds, how many were predicted)."""
+        rc = self.cfg.refine
+        params, seeds = self.params[rec], self.seeds_of_cex[rec]
+        if not rc.region_starts:
+            return params, seeds, 0
+        space = env_from(self.cfg, 1).param_space
+        predicted = []
+        for spec in self.specs:
+            store = self.campaign / "falsify" / f"{spec.name}.jsonl"
+            if not store.exists():
+                continue
+            recs = read_records(store)
+            X = np.array([[r["params"][n] for n in self.param_names] for r in recs], dtype=np.float64)
+            Y = np.array([r["conjuncts"] for r in recs], dtype=np.float64)
+            predicted.append(predicted_violations(space, X, Y, rc.region_starts, threshold=rc.region_probability,
+                                                  seed=self.seeds.region))
+        region = np.concatenate(predicted) if predicted else np.empty((0, space.dim))
+        region_seeds = np.random.default_rng(self.seeds.region).integers(0, 2**31 - 1, size=len(region))
+        return np.concatenate([params, region]), np.concatenate([seeds, region_seeds]), len(region)
 
     def anchor_env(self):
         return env_from(self.cfg, min(256, self.cfg.refine.anchor_episodes))
@@ -170,9 +211,11 @@ def retest_phase(cfg: Config, safe: Policy, out: str | Path, progress: bool) -> 
 # --------------------------------------------------------------------------- #
 # Type-1: Alg. 1 (sub-policy) and Alg. 2 (ratio update)                        #
 # --------------------------------------------------------------------------- #
-def sub_policy_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray) -> MAPPOTrainer:
-    """Alg. 1: π_sub trained from the recoverable counterexamples ``rec`` (early stop once it
-    fixes them all, checked every ``sub_check_every`` iterations)."""
+def sub_policy_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray,
+                     starts: tuple[np.ndarray, np.ndarray]) -> MAPPOTrainer:
+    """Alg. 1: π_sub trained from ``starts`` (params, seeds: the recoverable counterexamples
+    ``rec``, and any predicted ones), stopped early once it fixes ``rec``, checked every
+    ``sub_check_every`` iterations."""
     rc = ctx.cfg.refine
     sub, sub_critic = ctx.start_networks(old, old_critic, ctx.seeds.sub_init)
     sub_cfg = rc.train_config(rc.sub_iterations, ctx.cfg.train)
@@ -182,8 +225,8 @@ def sub_policy_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.n
     def converged(policy) -> bool:
         return not ctx.recheck(policy, rec).violated.any()
 
-    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=ctx.specs, params=ctx.params[rec],
-                            seeds=ctx.seeds_of_cex[rec], train=sub_cfg, shaping=rc.shaping, progress=ctx.progress,
+    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=ctx.specs, params=starts[0],
+                            seeds=starts[1], train=sub_cfg, shaping=rc.shaping, progress=ctx.progress,
                             log_path=ctx.store.path / "logs" / "sub.csv",
                             converged=converged if rc.sub_check_every else None, jitter=rc.neighbourhood)
 
@@ -196,23 +239,25 @@ def ratio_update_settings(ctx: RunContext, advantage: str) -> PolicyUpdate:
 
 
 def ratio_update_phase(ctx: RunContext, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic,
-                       rec: np.ndarray, advantage: str = "sub", anchor=None):
-    """Alg. 2: π_old updated towards π_sub on the recoverable counterexamples (``advantage="one"``: Policy B)."""
-    return update_policy(ctx.train_env, old, old_critic, sub, sub_critic, specs=ctx.specs, params=ctx.params[rec],
-                         seeds=ctx.seeds_of_cex[rec], settings=ratio_update_settings(ctx, advantage), anchor=anchor)
+                       starts: tuple[np.ndarray, np.ndarray], advantage: str = "sub", anchor=None):
+    """Alg. 2: π_old updated towards π_sub from ``starts`` (params, seeds; ``advantage="one"``: Policy B)."""
+    return update_policy(ctx.train_env, old, old_critic, sub, sub_critic, specs=ctx.specs, params=starts[0],
+                         seeds=starts[1], settings=ratio_update_settings(ctx, advantage), anchor=anchor)
 
 
 def type1_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray) -> Type1Result:
     """Alg. 1 then Alg. 2 (skipped when nothing is recoverable), then the recheck; saves π_sub and π_updated."""
     rc = ctx.cfg.refine
+    predicted = 0
     if rec.any():
         anchor = None
         if rc.update_ppo.anchor_coef > 0:  # π_old's own safe nominal behaviour
             anchor = safe_behaviour(ctx.anchor_env(), old, ctx.specs, rc.anchor_episodes, ctx.seeds.type1_anchor)
-        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, old, old_critic, rec))
+        *starts, predicted = ctx.type1_starts(rec)
+        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, old, old_critic, rec, starts))
         sub, sub_critic = trainer.policy, trainer.critic
         (updated, updated_critic, stats), update_seconds = timed(lambda: ratio_update_phase(
-            ctx, old, old_critic, sub, sub_critic, rec, anchor=anchor))
+            ctx, old, old_critic, sub, sub_critic, starts, anchor=anchor))
         steps = (trainer.env_steps, stats.env_steps, stats.positive, len(trainer.history))
         seconds = {"type1_sub": sub_seconds, "type1_update": update_seconds}
     else:
@@ -220,7 +265,7 @@ def type1_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarra
         updated, updated_critic, steps, seconds = old, old_critic, (0, 0, 0, 0), {}
     ctx.store.save_policy("sub", sub, sub_critic, steps=steps[0])
     ctx.store.save_policy("updated", updated, updated_critic, steps=steps[1])
-    return Type1Result(*steps, seconds=seconds, after=ctx.recheck(updated))
+    return Type1Result(*steps, seconds=seconds, after=ctx.recheck(updated), region_starts=predicted)
 
 
 # --------------------------------------------------------------------------- #
@@ -237,10 +282,15 @@ def type2_phase(ctx: RunContext, updated: Policy, updated_critic: Critic, after1
     anchor = saddles = None
     steps, rounds, current = 0, [], after1
     completed = ~after1.violated[rec] & after1.success[rec]
+    guard = guard_starts(ctx, updated)
 
     def failures(policy) -> int:  # still violated, or no longer completing what π_updated completed
         r = ctx.recheck(policy, rec)
-        return int(r.violated.sum() + (completed & ~r.success).sum())
+        broken = 0
+        if len(guard[0]):  # nominal starts π_updated was safe on and succeeded from
+            g = replay(ctx.guard_env, policy, ctx.specs, *guard)
+            broken = int((g.violated | ~g.success).sum())
+        return int(r.violated.sum() + (completed & ~r.success).sum()) + broken
 
     t0 = time.perf_counter()
     for k in range(rc.type2_rounds):
@@ -267,6 +317,21 @@ def type2_phase(ctx: RunContext, updated: Policy, updated_critic: Critic, after1
     seconds = time.perf_counter() - t0
     ctx.store.save_policy("safe", safe, safe_critic, steps=steps)
     return Type2Result(steps, rounds, seconds, [] if saddles is None else saddles.times.tolist(), ctx.recheck(safe))
+
+
+def guard_starts(ctx: RunContext, updated: Policy) -> tuple[np.ndarray, np.ndarray]:
+    """``[refine] guard_episodes`` nominal starts (params, seeds) from which ``updated`` violates
+    no spec and succeeds: what a Type-2 iterate must not break (empty when off)."""
+    n = ctx.cfg.refine.guard_episodes
+    space = env_from(ctx.cfg, 1).param_space
+    if n == 0:
+        return np.empty((0, space.dim)), np.empty(0, np.int64)
+    rng = np.random.default_rng(ctx.seeds.guard)
+    params = space.sample(n, rng)
+    seeds = rng.integers(0, 2**31 - 1, size=n)
+    r = replay(ctx.guard_env, updated, ctx.specs, params, seeds)
+    keep = ~r.violated & r.success
+    return params[keep], seeds[keep]
 
 
 # --------------------------------------------------------------------------- #
@@ -307,7 +372,8 @@ def baseline_b(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray
     t0 = time.perf_counter()
     sub, sub_critic = ctx.store.load_policy("sub")
     if rec.any():
-        pol_b, crit_b, stats = ratio_update_phase(ctx, old, old_critic, sub, sub_critic, rec, advantage="one")
+        pol_b, crit_b, stats = ratio_update_phase(ctx, old, old_critic, sub, sub_critic,
+                                                  (ctx.params[rec], ctx.seeds_of_cex[rec]), advantage="one")
         steps = type1.steps_sub + stats.env_steps
     else:
         pol_b, crit_b, steps = old, old_critic, 0
@@ -355,6 +421,18 @@ def measure_phase(cfg: Config, old: Policy, safe: Policy, counterexamples: list[
     r_old = mean_return(env, old, nominal, nominal_seeds)
     r_new = mean_return(env, safe, nominal, nominal_seeds)
     return Measurement({"mean": dist.mean, "std": dist.std, "n": dist.n}, r_old, r_new, time.perf_counter() - t0)
+
+
+def certify_phase(cfg: Config, out: Path, old: Policy, final: Policy, final_campaign: Path, progress: bool) -> dict:
+    """The violation probability of π_old and π_final over the parameter box (``[certify]``), each
+    a resumable certification under ``out/certify/<old|final>/``. Importance sampling starts from
+    the lowest points of the campaigns on each policy (π_final's: ``final_campaign``) and π_old's."""
+    from marlrefine.certify.campaign import certify_policy, falsification_hints
+
+    names = env_from(cfg, 1).param_space.names
+    hints = {"old": falsification_hints(out, names=names), "final": falsification_hints(final_campaign, out, names=names)}
+    return {name: certify_policy(cfg, policy, out / "certify" / name, progress=progress, hints=hints[name])
+            for name, policy in (("old", old), ("final", final))}
 
 
 def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy, counterexamples: list[Counterexample],

@@ -21,7 +21,8 @@ from marlrefine.falsify.store import read_records
 from marlrefine.loop import run_loop
 from marlrefine.metrics import corrected_pct
 from marlrefine.phases import (Baselines, RunContext, SeedStreams, baselines_phase, classify_phase, falsify_phase,
-                               measure_phase, replays_phase, resumable, retest_phase, type1_phase, type2_phase)
+                               certify_phase, measure_phase, replays_phase, resumable, retest_phase, type1_phase,
+                               type2_phase)
 from marlrefine.records import (Counterexample, Measurement, Replay, RunMetrics, SpecCounts, Type1Result,
                                 Type2Result, read_counterexamples)
 from marlrefine.rl.checkpoint import load_checkpoint, policy_fingerprint
@@ -59,10 +60,11 @@ def obtain_policy(run: Run, given=None):
     return policy, critic, target
 
 
-def refine_counterexamples(run: Run, old, old_critic, seeds: SeedStreams | None = None) -> dict:
+def refine_counterexamples(run: Run, old, old_critic, seeds: SeedStreams | None = None, campaign=None) -> dict:
     """Type-1, recheck, Type-2, recheck, classify and the baselines on ``run/counterexamples.json``
-    (one refinement round; ``seeds``: its seed streams, default round 0's)."""
-    ctx = RunContext(run, read_counterexamples(run.path / "counterexamples.json"), seeds)
+    (one refinement round; ``seeds``: its seed streams, default round 0's; ``campaign``: the
+    directory of the campaign on ``old``, default ``run``'s own)."""
+    ctx = RunContext(run, read_counterexamples(run.path / "counterexamples.json"), seeds, campaign)
     initial = resumable(run, "initial", Replay, lambda: ctx.recheck(old))
     rec = ~initial.irrecoverable & initial.violated
     type1 = resumable(run, "type1", Type1Result, lambda: type1_phase(ctx, old, old_critic, rec))
@@ -138,9 +140,20 @@ def _run_locked(run: Run, falsify: bool, force: bool) -> dict:
         rp = run.finish("replays", {"replays": replays_phase(cfg, run.path, old, final, counterexamples, unresolved),
                                     "seconds": time.perf_counter() - t0})
     seconds["replays"] = rp["seconds"]
+    certificate = None
+    if cfg.certify.enabled:
+        if (cp := run.done("certify")) is None:
+            t0 = time.perf_counter()
+            rows = {r["round"]: r for r in loop.get("rounds", [])}
+            campaign = run.path / (rows[loop["final_round"]]["campaign"] if loop.get("final_round") in rows else "retest")
+            cp = run.finish("certify", {**certify_phase(cfg, run.path, old, final, campaign, progress),
+                                        "seconds": time.perf_counter() - t0})
+        seconds["certify"] = cp["seconds"]
+        certificate = {k: v for k, v in cp.items() if k != "seconds"}
     metrics = build_metrics(run, counterexamples, refined, measured, seconds, old_dir, t1, t2)
     metrics.replays = rp["replays"]
     metrics.loop = {k: v for k, v in loop.items() if k != "seconds"}
+    metrics.certificate = certificate
     write_json(run.path / "metrics.json", metrics.to_json())
     from marlrefine.report.markdown import write_report
     write_report(run.path)

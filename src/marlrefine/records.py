@@ -128,16 +128,20 @@ class Type1Result:
     sub_iterations: int
     seconds: dict[str, float]  # "type1_sub", "type1_update"
     after: Replay  # π_updated on every counterexample
+    region_starts: int = 0  # starts predicted to violate ([refine] region_starts) trained on beside them
 
     def to_json(self) -> dict:
-        return {"steps_sub": self.steps_sub, "steps_update": self.steps_update,
-                "positive_samples": self.positive_samples, "sub_iterations": self.sub_iterations,
-                "seconds": dict(self.seconds), "after": self.after.to_json()}
+        out = {"steps_sub": self.steps_sub, "steps_update": self.steps_update,
+               "positive_samples": self.positive_samples, "sub_iterations": self.sub_iterations,
+               "seconds": dict(self.seconds), "after": self.after.to_json()}
+        if self.region_starts:  # absent when off, so that earlier phase files read the same
+            out["region_starts"] = self.region_starts
+        return out
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> "Type1Result":
         return cls(d["steps_sub"], d["steps_update"], d["positive_samples"], d["sub_iterations"], dict(d["seconds"]),
-                   Replay.from_json(d["after"]))
+                   Replay.from_json(d["after"]), int(d.get("region_starts", 0)))
 
 
 @dataclass
@@ -239,6 +243,7 @@ class RunMetrics:
     classes: dict[str, int]
     replays: list[dict] = field(default_factory=list)
     loop: dict | None = None  # the rounds of the loop (marlrefine.loop), π_final, clean or not
+    certificate: dict | None = None  # {"old"|"final": {spec|"any": {p, low, high, rollouts, method}}}
 
     def to_json(self) -> dict:
         out = {"env": self.env, "policy": self.policy, "specs": {k: v.to_json() for k, v in self.specs.items()},
@@ -247,4 +252,6 @@ class RunMetrics:
                "baselines": self.baselines, "classes": self.classes, "replays": self.replays}
         if self.loop is not None:
             out["loop"] = self.loop
+        if self.certificate is not None:
+            out["certificate"] = self.certificate
         return out

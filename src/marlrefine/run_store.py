@@ -34,7 +34,8 @@ from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
 from marlrefine.rundir import RunDirError, digest, write_json
 
 INPUTS_FORMAT = "marlrefine-run-inputs/1"
-PHASES = ("train", "falsify", "initial", "type1", "type2", "baselines", "retest", "measure", "loop", "replays")
+PHASES = ("train", "falsify", "initial", "type1", "type2", "baselines", "retest", "measure", "loop", "replays",
+          "certify")
 REDONE_SILENTLY = ("replays",)  # presentation only: recomputed when stale, without --force
 _ARTIFACTS = {
     "train": ("policies/old", "phases/train.json"),
@@ -47,6 +48,7 @@ _ARTIFACTS = {
     "measure": ("phases/measure.json",),
     "loop": ("rounds", "confirm", "policies/final", "phases/loop.json"),
     "replays": ("figures/replay_*.gif", "figures/unresolved_*.gif", "phases/replays.json"),
+    "certify": ("certify", "phases/certify.json"),
 }
 # refinement options that only their own phase reads
 _REFINE_OWN = {"baselines": ("baselines", "baseline_a_iterations"), "retest": ("retest",),
@@ -79,6 +81,10 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
     falsify = {"π_old": policy_identity, **env, **specs,
                **({"[falsify]": digest(falsify_options)} if given is None else {"counterexamples.json": given})}
     refine_all = asdict(cfg.refine)
+    if refine_all["region_starts"] == 0:  # off, the default: runs made before the option still match
+        del refine_all["region_starts"], refine_all["region_probability"]
+    if refine_all["guard_episodes"] == 0:
+        del refine_all["guard_episodes"]
     own = {k for keys in _REFINE_OWN.values() for k in keys}
     refine = {**falsify, "[policy]": digest(asdict(cfg.policy)),
               "[train] gamma, lam": digest([cfg.train.gamma, cfg.train.lam]),
@@ -93,6 +99,7 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
     out["retest"]["[falsify]"] = digest(falsify_options)
     out["loop"] = {**out["retest"], **out["measure"], "[loop]": digest(asdict(cfg.loop))}
     out["replays"] = {**out["replays"], "[loop]": out["loop"]["[loop]"]}
+    out["certify"] = {**out["loop"], "[certify]": digest(asdict(cfg.certify))}
     return {p: out[p] for p in PHASES}
 
 

@@ -164,27 +164,10 @@ class BOFalsifier(Falsifier):
     # -- acquisition="fast" --------------------------------------------------- #
     def _fit_fast(self):
         """One SingleTaskGP per conjunct, each fitted alone, warm-started from the last fit."""
-        from botorch.fit import fit_gpytorch_mll
-        from botorch.models import SingleTaskGP
-        from botorch.models.transforms.outcome import Standardize
-        from gpytorch.mlls import ExactMarginalLogLikelihood
-
         torch.manual_seed(self.seed * 1_000_003 + len(self.X))
-        X = torch.as_tensor(self.space.to_unit(self.X), dtype=torch.float64)
         Y = _finite(self.Y)
-        models = []
         warm = self._hypers if self._hypers is not None and len(self._hypers) == Y.shape[1] else None
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            for k in range(Y.shape[1]):
-                gp = SingleTaskGP(X, torch.as_tensor(Y[:, k:k + 1], dtype=torch.float64),
-                                  outcome_transform=Standardize(m=1))
-                options = {}
-                if warm is not None:
-                    gp.load_state_dict(warm[k], strict=False)
-                    options = {"optimizer_kwargs": {"options": {"maxiter": FAST_FIT_ITERATIONS}}}
-                fit_gpytorch_mll(ExactMarginalLogLikelihood(gp.likelihood, gp), **options)
-                models.append(gp)
+        models = fit_conjunct_gps(self.space.to_unit(self.X), Y, warm=warm)
         self._hypers = [{k: v.detach().clone() for k, v in gp.state_dict().items() if _is_hyper(k)} for gp in models]
         return models, Y
 
@@ -216,6 +199,30 @@ class BOFalsifier(Falsifier):
             rest = [k for k in np.argsort(-score) if k not in set(picked)]
             picked += rest[: n - len(picked)]
         return cand[picked]
+
+
+def fit_conjunct_gps(unit_x: np.ndarray, Y: np.ndarray, warm: list[dict] | None = None) -> list:
+    """One standardised SingleTaskGP per column of ``Y`` (finite), each fitted alone on the unit-cube
+    inputs ``unit_x``; ``warm``: hyper-parameters to start from, then at most
+    ``FAST_FIT_ITERATIONS`` L-BFGS iterations (seeds torch's global generator: fork it around)."""
+    from botorch.fit import fit_gpytorch_mll
+    from botorch.models import SingleTaskGP
+    from botorch.models.transforms.outcome import Standardize
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    X = torch.as_tensor(unit_x, dtype=torch.float64)
+    models = []
+    with warnings.catch_warnings():  # constant outcomes (e.g. a spec never close to failing) are fine
+        warnings.simplefilter("ignore")
+        for k in range(Y.shape[1]):
+            gp = SingleTaskGP(X, torch.as_tensor(Y[:, k:k + 1], dtype=torch.float64), outcome_transform=Standardize(m=1))
+            options = {}
+            if warm is not None:
+                gp.load_state_dict(warm[k], strict=False)
+                options = {"optimizer_kwargs": {"options": {"maxiter": FAST_FIT_ITERATIONS}}}
+            fit_gpytorch_mll(ExactMarginalLogLikelihood(gp.likelihood, gp), **options)
+            models.append(gp)
+    return models
 
 
 def _finite(Y: np.ndarray) -> np.ndarray:

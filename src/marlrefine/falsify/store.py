@@ -19,7 +19,7 @@ import logging
 import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from marlrefine.rundir import write_text
 
@@ -62,9 +62,15 @@ def record_problem(rec: Any, position: int) -> str | None:
 
 
 class EvaluationStore:
-    def __init__(self, path: str | os.PathLike, identity: dict[str, Any]):
+    """The store at ``path`` of the campaign ``identity``. ``fmt`` and ``problem`` (why a record is
+    not one, or None) let another kind of run (``marlrefine certify``) keep its own records with
+    the same header, batching and crash rules."""
+
+    def __init__(self, path: str | os.PathLike, identity: dict[str, Any], fmt: str = FORMAT,
+                 problem: Callable[[Any, int], str | None] = record_problem):
         self.path = Path(path)
         self.identity = identity
+        self.format, self.problem = fmt, problem
 
     def _damaged(self, line_no: int, why: str) -> StoreError:
         return StoreError(f"'{self.path}' line {line_no} is {why}; the store is damaged: move it away to start "
@@ -83,7 +89,7 @@ class EvaluationStore:
                              f"rerun with {hint} to resume it, or use a new --out")
 
     def _write_header(self) -> None:
-        write_text(self.path, json.dumps({"store": FORMAT, "identity": self.identity}, sort_keys=True) + "\n")
+        write_text(self.path, json.dumps({"store": self.format, "identity": self.identity}, sort_keys=True) + "\n")
 
     def load(self) -> list[dict]:
         """The complete batches on disk (the file is truncated to them); creates the store if new."""
@@ -97,7 +103,7 @@ class EvaluationStore:
             header = json.loads(lines[0])
         except json.JSONDecodeError:
             header = None
-        if not isinstance(header, dict) or header.get("store") != FORMAT:
+        if not isinstance(header, dict) or header.get("store") != self.format:
             raise StoreError(f"'{self.path}' has no marlrefine store header on line 1 (an older store, or not a "
                              f"store); it is not resumed: move it away, or use a new --out")
         self._check_identity(header.get("identity"))
@@ -109,7 +115,7 @@ class EvaluationStore:
                 rec = json.loads(line)
             except json.JSONDecodeError:
                 raise self._damaged(k + 2, "not valid JSON") from None
-            problem = record_problem(rec, len(records))
+            problem = self.problem(rec, len(records))
             if problem:
                 raise self._damaged(k + 2, f"not an evaluation record ({problem})")
             records.append(rec)

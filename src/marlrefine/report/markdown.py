@@ -164,6 +164,55 @@ def loop_lines(loop: dict, fig: Path) -> list[str]:
     return lines
 
 
+def plot_certificate(certificate: dict, path: Path) -> Path | None:
+    """Per spec (and any): π_old's and π_final's violation probability with its 95 % interval."""
+    if not certificate:
+        return None
+    names = list(next(iter(certificate.values())))
+    fig, ax = plt.subplots(figsize=(5.5, 0.6 + 0.55 * len(names)), dpi=120)
+    for k, (policy, colour) in enumerate((("old", "tab:red"), ("final", "tab:green"))):
+        cert = certificate.get(policy)
+        if not cert:
+            continue
+        y = np.arange(len(names)) + (0.15 if k == 0 else -0.15)
+        p = np.array([cert[n]["p"] for n in names])
+        lo, hi = np.array([cert[n]["low"] for n in names]), np.array([cert[n]["high"] for n in names])
+        ax.errorbar(p, y, xerr=[p - lo, hi - p], fmt="o", color=colour, capsize=3,
+                    label=f"π_{policy} ({cert[names[0]]['method']}, {cert[names[0]]['rollouts']} rollouts)")
+    ax.set_yticks(np.arange(len(names)), names)
+    ax.set_xlabel("P(violation), initial conditions uniform on the box (95 % interval)")
+    top = max(c[n]["high"] for c in certificate.values() for n in names)
+    if 0 < top < 0.05:
+        ax.set_xscale("symlog", linthresh=max(top / 100, 1e-6))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return save_figure(fig, path)
+
+
+def certificate_lines(certificate: dict, fig: Path) -> list[str]:
+    """The certificate table of ``report.md``, and whether the two policies' intervals separate."""
+    lines = ["", "## Certificate: how often each policy fails over the whole box", "",
+             "| spec | π_old: p [95 % interval] | π_final: p [95 % interval] | intervals |", "|---|---|---|---|"]
+    old, final = certificate.get("old", {}), certificate.get("final", {})
+    for name in old:
+        a, b = old[name], final.get(name)
+        if b is None:
+            continue
+        sep = "separate" if (b["high"] < a["low"] or a["high"] < b["low"]) else "overlap"
+        if a["method"] == "exact":
+            sep = "equal (exact rates)" if a["p"] == b["p"] else "differ (exact rates)"
+        lines.append(f"| {name} | {a['p']:.4g} [{a['low']:.4g}, {a['high']:.4g}] | "
+                     f"{b['p']:.4g} [{b['low']:.4g}, {b['high']:.4g}] | {sep} |")
+    some = next(iter(old.values()), None)
+    if some:
+        lines += ["", f"Method `{some['method']}`, {some['rollouts']} rollouts per policy "
+                      f"({some['estimated_from']} in the estimate). Overlapping intervals mean these rollouts "
+                      "cannot tell the two policies apart on that spec: more samples would be needed."]
+    if plot_certificate(certificate, fig / "certificate.png"):
+        lines += ["", "![certificate](figures/certificate.png)"]
+    return lines
+
+
 def write_report(run: str | Path) -> Path:
     run = Path(run)
     metrics = json.loads((run / "metrics.json").read_text())
@@ -193,6 +242,8 @@ def write_report(run: str | Path) -> Path:
         lines += ["", "(The paper reports no numbers for this environment.)"]
     if (metrics.get("loop") or {}).get("rounds"):
         lines += loop_lines(metrics["loop"], fig)
+    if metrics.get("certificate"):
+        lines += certificate_lines(metrics["certificate"], fig)
     if metrics.get("baselines"):
         lines += ["", "## Baselines (paper Fig. 5)", "", "| policy | corrected (%) | steps | seconds |", "|---|---|---|---|"]
         for k, b in metrics["baselines"].items():

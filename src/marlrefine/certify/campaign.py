@@ -1,0 +1,311 @@
+"""A certification run: rollouts from the estimator's draws, a resumable store, the certificate.
+
+``certify_policy(cfg, policy, out)`` writes
+
+    out/rollouts.jsonl     every rollout (a header with the run's identity, then one record per
+                           rollout: stage, chain, params, episode seed, importance weight, and
+                           per spec violated / robustness), appended a batch at a time
+    out/certificate.json   {"<spec>" or "any": {"p", "low", "high", "rollouts", "method", "violations"}}
+    out/config.toml        the resolved config
+
+Every draw is a pure function of (seed, the records of earlier stages), so a killed run resumes
+from its store and ends byte-identical to an uninterrupted one (the store's crash rules are those
+of falsification: :class:`marlrefine.falsify.store.EvaluationStore`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marlrefine.builders import env_from, specs_from
+from marlrefine.certify.estimate import Proposal, clopper_pearson, cross_entropy_fit, weighted_interval
+from marlrefine.config import CertifyConfig, Config
+from marlrefine.envs.base import ParamSpace
+from marlrefine.experiment import check_policy_fits, require_specs
+from marlrefine.falsify.campaign import evaluation_seed
+from marlrefine.falsify.store import EvaluationStore
+from marlrefine.progress import progress_bar
+from marlrefine.rl.checkpoint import policy_fingerprint
+from marlrefine.rl.evaluate import rollout_outcomes
+from marlrefine.rl.networks import Policy
+from marlrefine.rundir import DirectoryLock, prepare_dir, write_json
+
+FORMAT = "marlrefine-certify/1"
+FINITE_LIMIT = 100_000  # a finite space up to this many valid points is enumerated by "exact"
+REFITS = 5  # cross-entropy stages per chain at most after the uniform stage (method "is")
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def rollout_problem(rec: Any, position: int) -> str | None:
+    """Why ``rec`` is not the certification record expected at ``position`` (None if it is)."""
+    if not isinstance(rec, dict):
+        return f"a JSON {type(rec).__name__}, not an object"
+    missing = [k for k in ("index", "batch", "batch_size", "stage", "chain", "params", "seed", "weight", "violated",
+                           "robustness") if k not in rec]
+    if missing:
+        return f"no '{missing[0]}' field"
+    if rec["index"] != position:
+        return f"index {rec['index']!r} where {position} belongs"
+    if not isinstance(rec["params"], dict) or not all(_is_number(v) for v in rec["params"].values()):
+        return "params must map names to finite numbers"
+    if not _is_number(rec["weight"]) or rec["weight"] < 0:
+        return "weight must be a finite number >= 0"
+    if not isinstance(rec["violated"], dict) or not all(isinstance(v, bool) for v in rec["violated"].values()):
+        return "violated must map spec names to booleans"
+    return None
+
+
+def finite_points(space: ParamSpace) -> np.ndarray | None:
+    """Every valid point of a small all-integer space, else None."""
+    if not space.integer.all():
+        return None
+    size = np.prod(space.high - space.low + 1)
+    return space.enumerate() if size <= FINITE_LIMIT else None
+
+
+def resolve_method(method: str, space: ParamSpace) -> str:
+    """``auto``: exact enumeration on a finite space, importance sampling otherwise."""
+    if method == "auto":
+        return "exact" if finite_points(space) is not None else "is"
+    if method == "exact" and finite_points(space) is None:
+        from marlrefine.config import ConfigError
+        raise ConfigError(f"certify method 'exact' needs a finite parameter space (all-integer, at most "
+                          f"{FINITE_LIMIT} points); this one is {space}: use --method is or mc")
+    if method == "is" and space.constraint is not None and finite_points(space) is None:
+        from marlrefine.config import ConfigError
+        raise ConfigError("certify method 'is' needs a plain box (this env's parameter space has a validity "
+                          "constraint, whose volume the weights would need): use --method mc")
+    return method
+
+
+@dataclass
+class Draws:
+    """One stage's starts: params (n, P), and the proposal density of each (against the prior)."""
+
+    params: np.ndarray
+    weight: np.ndarray  # p(x) / q(x)
+
+
+class Sampler:
+    """The proposals of one certification run on ``space`` (uniform prior; finite spaces: over
+    their valid points)."""
+
+    def __init__(self, space: ParamSpace, seed: int):
+        self.space, self.seed = space, int(seed)
+        self.points = finite_points(space)
+
+    def rng(self, stage: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, 7121, stage])
+
+    def uniform(self, n: int, stage: int) -> Draws:
+        if self.points is not None:
+            pick = self.rng(stage).integers(0, len(self.points), size=n)
+            return Draws(self.points[pick], np.ones(n))
+        return Draws(self.space.sample(n, self.rng(stage)), np.ones(n))
+
+    def mixture_density(self, proposals: list[Proposal], shares: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """sum_c share_c q_c(x) against the prior (normalised over the valid points when finite)."""
+        u = self.space.to_unit(params)
+        if self.points is None:
+            return sum(s * q.density(u) for q, s in zip(proposals, shares, strict=True))
+        pu = self.space.to_unit(self.points)
+        return sum(s * q.density(u) / q.density(pu).mean() for q, s in zip(proposals, shares, strict=True))
+
+    def draw(self, proposals: list[Proposal], counts: list[int], stage: int) -> Draws:
+        """counts[c] draws from proposal c; balance-heuristic weights over the whole mixture."""
+        rng = self.rng(stage)
+        parts = []
+        for q, n in zip(proposals, counts, strict=True):
+            if n == 0:
+                continue
+            if self.points is None:
+                parts.append(self.space.from_unit(q.sample(n, rng)))
+            else:
+                dens = q.density(self.space.to_unit(self.points))
+                parts.append(self.points[rng.choice(len(self.points), size=n, p=dens / dens.sum())])
+        params = np.concatenate(parts) if parts else np.empty((0, self.space.dim))
+        shares = np.asarray(counts, dtype=np.float64) / max(1, sum(counts))
+        return Draws(params, 1.0 / self.mixture_density(proposals, shares, params))
+
+
+class Rollouts:
+    """The store and the rollouts of one certification run, a batch of ``batch`` at a time."""
+
+    def __init__(self, store: EvaluationStore, env, policy: Policy, specs, seed: int, bar):
+        self.store, self.env, self.policy, self.specs, self.seed, self.bar = store, env, policy, specs, seed, bar
+        self.records = store.load()
+        self.bar.advance("resumed", n=len(self.records)) if self.records else None
+        self._next = 0  # records consumed so far by the stages replayed
+
+    def stage(self, draws: Draws, stage: int, chain: int) -> list[dict]:
+        """The records of ``draws``: read back where the store has them, else rolled out and stored."""
+        space = self.env.param_space
+        out = []
+        n = len(draws.params)
+        k = 0
+        while k < n:
+            start = self._next + k
+            if start < len(self.records):
+                rec = self.records[start]
+                if rec["stage"] != stage or rec["chain"] != chain:
+                    raise ValueError(f"'{self.store.path}' record {start} is of stage {rec['stage']}, expected "
+                                     f"{stage}: the store does not follow this run's draws")
+                out.append(rec)
+                k += 1
+                continue
+            m = min(self.env.num_envs, n - k)
+            params = draws.params[k:k + m]
+            seeds = np.array([evaluation_seed(self.seed, start + j) for j in range(m)])
+            res = rollout_outcomes(self.env, self.policy, self.specs, params, seeds)
+            batch = self.records[-1]["batch"] + 1 if self.records else 0
+            recs = [{"index": start + j, "batch": batch, "batch_size": m, "stage": stage, "chain": chain,
+                     "params": row, "seed": int(seeds[j]), "weight": float(draws.weight[k + j]),
+                     "violated": {s.name: bool(res.specs[s.name].violated[j]) for s in self.specs},
+                     "robustness": {s.name: _finite_or_none(res.specs[s.name].robustness[j]) for s in self.specs}}
+                    for j, row in enumerate(space.as_dict(params))]
+            self.store.append(recs)
+            self.records.extend(recs)
+            out.extend(recs)
+            k += m
+            self.bar.advance(f"stage {stage}", n=m)
+        self._next += n
+        return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _robustness(recs: list[dict], spec: str) -> np.ndarray:
+    return np.array([np.inf if r["robustness"][spec] is None else r["robustness"][spec] for r in recs])
+
+
+def _unit(space: ParamSpace, recs: list[dict]) -> np.ndarray:
+    return space.to_unit(np.array([[r["params"][n] for n in space.names] for r in recs], dtype=np.float64))
+
+
+def _estimate(recs: list[dict], target, method: str, rollouts: int) -> dict:
+    """p, its 95 % interval, and ``rollouts`` (all of the run's, adaptation stages included)."""
+    hits = np.array([target(r) for r in recs], dtype=bool)
+    n, k = len(recs), int(hits.sum())
+    if method == "exact":
+        p = k / n if n else 0.0
+        low = high = p
+    elif method == "mc":
+        p = k / n if n else 0.0
+        low, high = clopper_pearson(k, n)
+    else:
+        p, low, high = weighted_interval(np.array([r["weight"] for r in recs]), hits)
+    return {"p": p, "low": low, "high": high, "rollouts": rollouts, "method": method, "violations": k,
+            "estimated_from": n}
+
+
+def plan_is(samples: int, chains: int) -> tuple[int, int]:
+    """(stage size, most adaptation stages) for ``samples`` rollouts in all: at most half of them
+    adapt the proposals (a uniform stage, then up to ``REFITS`` per chain), the rest estimate."""
+    per = max(1, (samples // 2) // (1 + chains * REFITS))
+    return per, 1 + chains * REFITS
+
+
+def falsification_hints(*campaigns: Path, names: tuple[str, ...], lowest: int = 10) -> dict[str, np.ndarray]:
+    """Per spec, the ``lowest`` robustness evaluations of the falsification stores
+    ``<campaign>/falsify/<spec>.jsonl`` (params rows): where ``is`` starts its chains."""
+    from marlrefine.falsify.store import read_records
+
+    found: dict[str, list] = {}
+    for campaign in campaigns:
+        for store in sorted(Path(campaign, "falsify").glob("*.jsonl")):
+            for r in read_records(store):
+                found.setdefault(store.stem, []).append((r["robustness"], [r["params"][n] for n in names]))
+    return {spec: np.array([p for _, p in sorted(rows, key=lambda x: x[0])[:lowest]], dtype=np.float64)
+            for spec, rows in found.items()}
+
+
+def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: CertifyConfig | None = None,
+                   progress: bool = True, hints: dict[str, np.ndarray] | None = None) -> dict:
+    """The certificate of ``policy`` under ``settings`` (default ``cfg.certify``), resumable in
+    ``out``; ``hints`` (per spec, params rows where it is known to fail or nearly) start the
+    importance sampler's chains there (:func:`falsification_hints`)."""
+    require_specs(cfg)
+    s = settings or cfg.certify
+    out = prepare_dir(out)
+    specs = specs_from(cfg)
+    env = env_from(cfg, s.batch)
+    check_policy_fits(cfg, policy, env=env)
+    space = env.param_space
+    method = resolve_method(s.method, space)
+    sampler = Sampler(space, s.seed)
+    total = len(sampler.points) if method == "exact" else s.samples
+    least = 8 * (1 + len(specs) * REFITS)
+    if method == "is" and total < least:
+        from marlrefine.config import ConfigError
+        raise ConfigError(f"certify: {total} samples are too few for importance sampling over {len(specs)} specs; "
+                          f"give at least {least}")
+    hints = {k: v for k, v in (hints or {}).items() if k in {x.name for x in specs}} if method == "is" else {}
+    identity = {"method": method, "samples": total, "seed": s.seed, "policy": policy_fingerprint(policy),
+                "env": {"id": cfg.env.id, **cfg.env.options}, "specs": [[x.name, x.scope, x.formula] for x in specs],
+                **({"hints": {k: v.tolist() for k, v in sorted(hints.items())}} if hints else {})}
+    with DirectoryLock(out / "certify", "certification store"):
+        (out / "config.toml").write_text(cfg.to_toml())
+        store = EvaluationStore(out / "certify" / "rollouts.jsonl", identity, FORMAT, rollout_problem)
+        try:
+            with progress_bar(f"certify ({method})", total=total, enabled=progress) as bar:
+                final = _run_stages(Rollouts(store, env, policy, specs, s.seed, bar), sampler, specs, method, total,
+                                    hints)
+        finally:
+            env.close()
+    certificate = {x.name: _estimate(final, lambda r, n=x.name: r["violated"][n], method, total) for x in specs}
+    certificate["any"] = _estimate(final, lambda r: any(r["violated"].values()), method, total)
+    write_json(out / "certificate.json", certificate)
+    return certificate
+
+
+def _run_stages(rollouts: Rollouts, sampler: Sampler, specs, method: str, total: int,
+                hints: dict[str, np.ndarray] | None = None) -> list[dict]:
+    """Every stage of ``method``; the records the estimate is made from (the last stage's)."""
+    if method == "exact":
+        pts = sampler.points
+        return rollouts.stage(Draws(pts, np.ones(len(pts))), 0, 0)
+    if method == "mc":
+        return rollouts.stage(sampler.uniform(total, 0), 0, 0)
+    per, _ = plan_is(total, len(specs))
+    space = sampler.space
+    uniform = rollouts.stage(sampler.uniform(per, 0), 0, 0)
+    used, stage = per, 1
+    proposals, found = [], []
+    for c, spec in enumerate(specs):  # one cross-entropy chain per spec
+        chain = list(uniform)  # every draw so far of this chain, each weighted against its own proposal
+        seed_rows = (hints or {}).get(spec.name)
+        q = None
+        for _ in range(REFITS):
+            if q is None and seed_rows is not None and len(seed_rows):
+                # the first proposal from the falsifier's lowest-robustness points (not in the estimate)
+                q = cross_entropy_fit(space.to_unit(seed_rows), np.zeros(len(seed_rows)), np.ones(len(seed_rows)),
+                                      min_elite=len(seed_rows))
+            else:
+                q = cross_entropy_fit(_unit(space, chain), _robustness(chain, spec.name),
+                                      np.array([r["weight"] for r in chain]))
+            recs = rollouts.stage(sampler.draw([q], [per], stage), stage, c)
+            chain += recs
+            used += per
+            stage += 1
+            if sum(r["violated"][spec.name] for r in recs) >= per // 2:
+                break  # the proposal is on the violation set: no further refit needed
+        q = cross_entropy_fit(_unit(space, chain), _robustness(chain, spec.name), np.array([r["weight"] for r in chain]))
+        proposals.append(q)
+        found.append(any(r["violated"][spec.name] for r in chain))
+    # the final draws go to the chains that found violations (all of them if none did)
+    last = total - used
+    use = np.array(found) if any(found) else np.ones(len(specs), bool)
+    counts = [0] * len(specs)
+    for k, c in enumerate(np.flatnonzero(use)):
+        counts[c] = last // int(use.sum()) + (1 if k < last % int(use.sum()) else 0)
+    return rollouts.stage(sampler.draw(proposals, counts, stage), stage, -1)

@@ -1,0 +1,74 @@
+"""Where the falsifier's model predicts violations: starts to train on beside the points found.
+
+Beyond the paper (issue 16, item 4): a campaign's evaluations fit one GP per spec conjunct (as
+the BO falsifier's ``fast`` acquisition does); over a Sobol candidate set and a cloud around
+the lowest evaluations (or every point of a small integer space) the probability that the spec is violated is
+
+    P(min_k y_k < 0) = 1 - prod_k Phi(mu_k / sigma_k)
+
+from the independent posterior marginals. The candidates with that probability at least
+``threshold`` are the predicted violation region. Type-1 refinement may draw starts there
+(``[refine] region_starts``), so it corrects a region rather than isolated points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.special import ndtr
+
+from marlrefine.envs.base import ParamSpace
+from marlrefine.falsify.bo import _finite, fit_conjunct_gps
+from marlrefine.falsify.sobol import sobol_points
+
+
+def violation_probability(space: ParamSpace, params: np.ndarray, conjuncts: np.ndarray, at: np.ndarray,
+                          seed: int = 0) -> np.ndarray:
+    """P(spec violated) at the rows ``at`` under GPs fitted to the evaluations (``params`` (n, P),
+    ``conjuncts`` (n, K) robustness per conjunct); the fit is seeded by ``seed``."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        models = fit_conjunct_gps(space.to_unit(params), _finite(conjuncts))
+        x = torch.as_tensor(space.to_unit(at), dtype=torch.float64)
+        with torch.no_grad():
+            posts = [gp.posterior(x) for gp in models]
+            mean = np.stack([p.mean.squeeze(-1).numpy() for p in posts], -1)  # (N, K)
+            std = np.sqrt(np.stack([p.variance.squeeze(-1).clamp_min(1e-12).numpy() for p in posts], -1))
+    return 1.0 - ndtr(mean / std).prod(axis=-1)  # Phi(mu/sigma): each conjunct holds
+
+
+def predicted_violations(space: ParamSpace, params: np.ndarray, conjuncts: np.ndarray, n: int, *,
+                         threshold: float = 0.2, candidates: int = 4096, spacing: float = 0.05,
+                         seed: int = 0) -> np.ndarray:
+    """Up to ``n`` candidate starts with P(violated) >= ``threshold``, most probable first, no two
+    closer than ``spacing`` in the unit cube and none already evaluated; (m, P), m <= n."""
+    if n < 1 or len(params) < 2:
+        return np.empty((0, space.dim))
+    grid = None
+    if space.integer.all():
+        try:
+            grid = space.enumerate()
+        except ValueError:
+            grid = None
+    if grid is not None and len(grid) <= candidates:
+        cand = grid
+    else:  # Sobol points over the box, and a cloud around each of the n lowest evaluations (rare
+        # violations sit in small corners that a space-filling set alone hardly reaches)
+        low = space.to_unit(params[np.argsort(conjuncts.min(axis=1), kind="stable")[:n]])
+        rng = np.random.default_rng(seed)
+        cloud = np.clip(np.repeat(low, 16, axis=0) + rng.normal(0.0, 2 * spacing, (16 * len(low), space.dim)), 0, 1)
+        cand = space.from_unit(np.concatenate([sobol_points(space.dim, candidates, seed), cloud]))
+    cand = cand[space.valid(cand)]
+    seen = {np.asarray(p, dtype=np.float64).round(12).tobytes() for p in params}
+    cand = cand[[c.round(12).tobytes() not in seen for c in np.asarray(cand, dtype=np.float64)]]
+    if not len(cand):
+        return np.empty((0, space.dim))
+    p = violation_probability(space, params, conjuncts, cand, seed)
+    order = [k for k in np.argsort(-p, kind="stable") if p[k] >= threshold]
+    u, chosen = space.to_unit(cand), []
+    for k in order:
+        if len(chosen) == n:
+            break
+        if not chosen or (((u[chosen] - u[k]) ** 2).sum(-1) > spacing ** 2).all():
+            chosen.append(k)
+    return cand[chosen]
