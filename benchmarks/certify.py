@@ -1,6 +1,12 @@
 """Certification on CACC: importance sampling against a large plain Monte Carlo reference.
 
-1. The reference: ``--reference`` (10,000) i.i.d. uniform rollouts of the policy, Clopper–Pearson.
+1. The reference: ``--reference`` (10,000) i.i.d. uniform rollouts of the policy, Clopper–Pearson;
+   then, since that many rollouts still see only a handful of violations, a stratified plain
+   Monte Carlo reference: ``--box-rollouts`` (8,000) uniform rollouts inside the corner where
+   every violation found lies (``--box``: unit-cube lower bounds of mid_offset and mid_speed),
+   and the reference rollouts that fall outside it for the rest of the box:
+   p = V_box p_box + (1 - V_box) p_out, each part binomial (its interval from the two
+   Clopper–Pearson intervals, a conservative union).
 2. ``--seeds`` (10) importance-sampling certificates of ``--samples`` (2,000) rollouts in all:
    a BO campaign of ``--budget`` (200) evaluations on the spec (seeded like the certificate),
    whose lowest points start the sampler, then ``samples - budget`` certification rollouts. Per
@@ -21,15 +27,45 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from dataclasses import replace
 
-from marlrefine.builders import env_from
+from marlrefine.builders import env_from, specs_from
 from marlrefine.certify.campaign import certify_policy, falsification_hints
+from marlrefine.certify.estimate import clopper_pearson
 from marlrefine.config import CertifyConfig, load_config
 from marlrefine.experiment import load_policy
 from marlrefine.falsification import falsify_policy
+from marlrefine.falsify.campaign import evaluation_seed
+from marlrefine.falsify.store import read_records
+from marlrefine.rl.evaluate import rollout_outcomes
+
+
+def stratified_reference(cfg, policy, args, plain_store: Path) -> dict:
+    """p = V p_box + (1 - V) p_out from uniform rollouts inside the box and the plain reference's
+    rollouts outside it."""
+    env = env_from(cfg, 64)
+    space = env.param_space
+    rng = np.random.default_rng(4242)
+    u = rng.random((args.box_rollouts, space.dim))
+    lo0, lo2 = args.box
+    u[:, 0] = lo0 + (1 - lo0) * u[:, 0]
+    u[:, 2] = lo2 + (1 - lo2) * u[:, 2]
+    seeds = np.array([evaluation_seed(4242, k) for k in range(len(u))])
+    inside = rollout_outcomes(env, policy, [s for s in specs_from(cfg) if s.name == args.spec],
+                              space.from_unit(u), seeds).specs[args.spec].violated
+    recs = read_records(plain_store)
+    pu = space.to_unit(np.array([[r["params"][n] for n in space.names] for r in recs]))
+    out_mask = ~((pu[:, 0] >= lo0) & (pu[:, 2] >= lo2))
+    out_v = np.array([r["violated"][args.spec] for r in recs])[out_mask]
+    vol = (1 - lo0) * (1 - lo2)
+    kb, nb, ko, no = int(inside.sum()), len(inside), int(out_v.sum()), int(out_mask.sum())
+    (bl, bh), (ol, oh) = clopper_pearson(kb, nb), clopper_pearson(ko, no)
+    return {"p": vol * kb / nb + (1 - vol) * ko / no, "low": vol * bl + (1 - vol) * ol,
+            "high": vol * bh + (1 - vol) * oh, "volume": vol, "box_violations": kb, "box_rollouts": nb,
+            "out_violations": ko, "out_rollouts": no}
 
 
 def main() -> None:
@@ -42,6 +78,9 @@ def main() -> None:
     ap.add_argument("--spec", default="collision")
     ap.add_argument("--budget", type=int, default=200, help="BO evaluations whose lowest points start 'is'")
     ap.add_argument("--out", default="runs/bench_certify")
+    ap.add_argument("--box", nargs=2, type=float, default=[0.97, 0.90],
+                    help="unit-cube lower bounds of (mid_offset, mid_speed) of the stratum that holds the violations")
+    ap.add_argument("--box-rollouts", type=int, default=8000)
     args = ap.parse_args()
     torch.set_num_threads(1)
     policy = load_policy(args.policy)[0]
@@ -50,13 +89,17 @@ def main() -> None:
     t0 = time.perf_counter()
     ref = certify_policy(cfg, policy, out / "reference", CertifyConfig(method="mc", samples=args.reference,
                                                                       seed=10_000), progress=False)
-    r = ref[args.spec]
+    plain = ref[args.spec]
     print(f"policy {args.policy}, spec '{args.spec}'")
-    print(f"reference: plain MC, {r['rollouts']} rollouts, {r['violations']} violations: p = {r['p']:.3g} "
-          f"[{r['low']:.3g}, {r['high']:.3g}] ({time.perf_counter() - t0:.0f} s)\n")
+    print(f"plain MC: {plain['rollouts']} rollouts, {plain['violations']} violations: p = {plain['p']:.3g} "
+          f"[{plain['low']:.3g}, {plain['high']:.3g}] ({time.perf_counter() - t0:.0f} s)")
+    r = stratified_reference(cfg, policy, args, out / "reference" / "certify" / "rollouts.jsonl")
+    print(f"stratified reference: box u0 >= {args.box[0]}, u2 >= {args.box[1]} (volume {r['volume']:.4g}): "
+          f"{r['box_violations']} of {r['box_rollouts']} violate inside, {r['out_violations']} of "
+          f"{r['out_rollouts']} outside; p = {r['p']:.3g} [{r['low']:.3g}, {r['high']:.3g}]\n")
     print("| method | seed | rollouts | violations | p | 95 % interval | width / p | covers the reference |")
     print("|---|---|---|---|---|---|---|---|")
-    summary = {"reference": r, "runs": []}
+    summary = {"plain_reference": plain, "reference": r, "runs": []}
     names = env_from(cfg, 1).param_space.names
     for method in ("is", "is-cold", "mc"):
         covered, widths = 0, []
@@ -76,7 +119,7 @@ def main() -> None:
             cov = c["low"] <= r["p"] <= c["high"]
             covered += cov
             widths.append(width)
-            summary["runs"].append({"method": method, "seed": seed, **c, "relative_width": width, "covers": cov})
+            summary["runs"].append({**c, "method": method, "seed": seed, "relative_width": width, "covers": cov})
             print(f"| {method} | {seed} | {c['rollouts']} | {c['violations']} | {c['p']:.3g} | "
                   f"[{c['low']:.3g}, {c['high']:.3g}] | {width:.2f} | {'yes' if cov else 'no'} |")
         finite = sorted(w for w in widths if w != float("inf"))

@@ -86,7 +86,9 @@ def test_a_killed_certification_resumes_to_the_same_bytes(grid, tmp_path):
     assert (cut / "certify" / "rollouts.jsonl").read_bytes() == store.read_bytes()
     assert (cut / "certificate.json").read_bytes() == (tmp_path / "whole" / "certificate.json").read_bytes()
     records = [json.loads(x) for x in lines[1:]]
-    assert all(r["weight"] > 0 for r in records) and {r["stage"] for r in records} == set(range(6))
+    stages = sorted({r["stage"] for r in records})
+    assert all(r["weight"] > 0 for r in records) and stages == list(range(len(stages))) and len(stages) > 2
+    assert {r["chain"] for r in records if r["stage"] == stages[-1]} == {-1}  # the final stage
 
 
 def test_certify_cli_table_and_errors(tmp_path, capsys):
@@ -96,7 +98,7 @@ def test_certify_cli_table_and_errors(tmp_path, capsys):
     assert "collision" in out and "any" in out and "64" in out
     cert = json.loads((tmp_path / "c" / "certificate.json").read_text())
     assert set(cert) == {"flame", "collision", "any"} and cert["any"]["method"] == "mc"
-    one_line_error(capsys, ["certify", "--policy", POLICY, "--method", "is", "--samples", "64",
+    one_line_error(capsys, ["certify", "--policy", POLICY, "--method", "is", "--samples", "100",
                             "--out", str(tmp_path / "c")], "made with method = 'mc'")
     one_line_error(capsys, ["certify", "--policy", POLICY, "--method", "is", "--samples", "5",
                             "--out", str(tmp_path / "d")], "too few for importance sampling")

@@ -110,6 +110,22 @@ def test_a_loop_killed_in_round_one_continues_there_to_the_same_end(two_rounds, 
         assert (cut / f).read_bytes() == (path / f).read_bytes(), f
 
 
+def test_raising_max_rounds_continues_the_loop_from_its_last_round(two_rounds, tmp_path):
+    """max_rounds 2 -> 3 on a finished run: no --force needed, the rounds done are kept as they
+    are, and the loop goes on from there to the same end as a run made with 3 from the start."""
+    path, m = two_rounds
+    more = tmp_path / "run"
+    shutil.copytree(path, more)
+    kept = (more / "rounds" / "1" / "policies" / "safe" / "actor.pt").stat().st_mtime_ns
+    again = run_pipeline(grid_config(loop={"max_rounds": 3}, falsify={"budget": 24}), more, progress=False)
+    assert (more / "rounds" / "1" / "policies" / "safe" / "actor.pt").stat().st_mtime_ns == kept
+    assert len(again["loop"]["rounds"]) == 3 and again["loop"]["max_rounds"] == 3
+    assert without_seconds(again["loop"]["rounds"][0]) == without_seconds(m["loop"]["rounds"][0])
+    fresh = run_pipeline(grid_config(loop={"max_rounds": 3}, falsify={"budget": 24}), tmp_path / "fresh",
+                         progress=False)
+    assert without_seconds(fresh["loop"]) == without_seconds(again["loop"])
+
+
 def test_max_rounds_is_validated():
     with pytest.raises(ValueError, match="loop.max_rounds must be >= 1"):
         parse_config(grid_data(loop={"max_rounds": 0}), "t.toml")

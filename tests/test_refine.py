@@ -8,7 +8,7 @@ import tomllib
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config, parse_config
-from marlrefine.envs.gridworld import GridWorld, solve_gridworld
+from marlrefine.envs.gridworld import DEFAULT_LAYOUT, GridWorld, solve_gridworld
 from marlrefine.refine.classify import Replay, classify, corrected_by
 from marlrefine.refine.shaping import ShapingConfig, importance_factor, type1_reward, type2_reward
 from marlrefine.refine.type2 import find_saddle_states
@@ -146,23 +146,20 @@ def test_grid_loop_end_to_end_seeded(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 16: on the grid world the loop does not come back clean; "
-                   "pi_final still violates 8 starts that have a violation-free plan (docs/loop.md)")
-def test_grid_loop_final_policy_violates_no_start_that_has_a_safe_plan(tmp_path):
-    """`marlrefine run configs/gridworld.toml` with its loop (about 8 minutes), then π_final from all
-    625 starts against the exact solver: no start with a violation-free plan (type1 or type2) is
-    violated, and the goal is reached from at least 98 % of the type1 starts."""
+@pytest.mark.parametrize("config", ["configs/gridworld.toml", "configs/gridworld_b.toml"])
+def test_grid_loop_final_policy_violates_no_start_that_has_a_safe_plan(tmp_path, config):
+    """`marlrefine run CONFIG` with its loop (13 and 23 minutes here with the other core busy), then π_final from all
+    valid starts against the exact solver: no start with a violation-free plan (type1 or type2)
+    is violated, and the goal is reached from at least 98 % of the type1 starts."""
     from marlrefine.config import load_config
     from marlrefine.experiment import evaluate_policy
     from marlrefine.pipeline import run_pipeline
     from marlrefine.rl.checkpoint import load_checkpoint
 
-    cfg = load_config("configs/gridworld.toml")
-    run_pipeline(cfg, tmp_path / "run", progress=False)
-    cex = json.loads((tmp_path / "run" / "counterexamples.json").read_text())
-    sol = solve_gridworld(specs_from(cfg))
-    names = env_from(cfg, 1).param_space.names
-    assert [c["class"] for c in cex] == [sol.of([c["params"][n] for n in names]) for c in cex]
+    cfg = load_config(config)
+    metrics = run_pipeline(cfg, tmp_path / "run", progress=False)
+    assert metrics["loop"]["clean"]
+    sol = solve_gridworld(specs_from(cfg), cfg.env.options.get("layout", DEFAULT_LAYOUT))
     final, _, _ = load_checkpoint(tmp_path / "run" / "policies" / "final")
     ev = evaluate_policy(cfg, final, params=env_from(cfg, 1).param_space.enumerate())
     violated = np.any([s.violated for s in ev.specs.values()], axis=0)

@@ -37,6 +37,10 @@ INPUTS_FORMAT = "marlrefine-run-inputs/1"
 PHASES = ("train", "falsify", "initial", "type1", "type2", "baselines", "retest", "measure", "loop", "replays",
           "certify")
 REDONE_SILENTLY = ("replays",)  # presentation only: recomputed when stale, without --force
+# a loop whose only changed input is max_rounds keeps its rounds (each depends on the rounds before
+# it, not on how many may follow): only its record and π_final are redone, without --force
+MORE_ROUNDS = ["[loop] max_rounds"]
+_LOOP_RECORD = ("policies/final", "phases/loop.json")
 _ARTIFACTS = {
     "train": ("policies/old", "phases/train.json"),
     "falsify": ("falsify", "counterexamples.json", "figures/falsify_*.png", "phases/falsify.json"),
@@ -97,8 +101,10 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
             extra["train.iterations"] = cfg.train.iterations  # Policy A's default length
         out[phase] = {**refine, f"[refine] {', '.join(keys)}": digest(extra)}
     out["retest"]["[falsify]"] = digest(falsify_options)
-    out["loop"] = {**out["retest"], **out["measure"], "[loop]": digest(asdict(cfg.loop))}
-    out["replays"] = {**out["replays"], "[loop]": out["loop"]["[loop]"]}
+    loop_options = {k: v for k, v in asdict(cfg.loop).items() if k != "max_rounds"}
+    loop = {"[loop]": digest(loop_options), "[loop] max_rounds": digest(cfg.loop.max_rounds)}
+    out["loop"] = {**out["retest"], **out["measure"], **loop}
+    out["replays"] = {**out["replays"], **loop}
     out["certify"] = {**out["loop"], "[certify]": digest(asdict(cfg.certify))}
     return {p: out[p] for p in PHASES}
 
@@ -132,9 +138,12 @@ class Run:
         return policy, critic
 
     # -- inputs and staleness ---------------------------------------------------- #
-    def artifacts(self, phase: str, given: bool = False) -> list[Path]:
-        """What ``phase`` has left on disk (a given counterexamples.json is input, not output)."""
+    def artifacts(self, phase: str, given: bool = False, changed: list[str] | None = None) -> list[Path]:
+        """What ``phase`` has left on disk (a given counterexamples.json is input, not output); with
+        ``changed`` = only max_rounds, of the loop only its record and π_final."""
         patterns = ("phases/falsify.json",) if phase == "falsify" and given else _ARTIFACTS[phase]
+        if phase == "loop" and changed == MORE_ROUNDS:
+            patterns = _LOOP_RECORD
         return [p for pattern in patterns for p in sorted(self.path.glob(pattern))]
 
     def stale_phases(self, current: dict[str, dict[str, str]], given: bool = False) -> dict[str, list[str]]:
@@ -158,14 +167,15 @@ class Run:
         """Refuse, or (``force``, or only replays stale) delete the stale phases; record ``current``."""
         stale = self.stale_phases(current, given)
         first = next((p for p in PHASES if p in stale), None)
-        if first is not None and not force and any(p not in REDONE_SILENTLY for p in stale):
+        silent = [*REDONE_SILENTLY, "certify"] + (["loop"] if stale.get("loop") == MORE_ROUNDS else [])
+        if first is not None and not force and any(p not in silent for p in stale):
             changed = stale[first]
             more = f" (and {len(changed) - 1} more)" if len(changed) > 1 else ""
             raise RunDirError(f"run directory '{self.path}' holds results computed from other inputs: "
                               f"{changed[0]}{more} changed since phase '{first}' ran; rerun with --force to "
                               f"recompute '{first}' and what depends on it, or use another --out")
         for phase in stale:
-            for p in self.artifacts(phase, given):
+            for p in self.artifacts(phase, given, stale[phase]):
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
         if stale:
             for name in ("metrics.json", "report.md"):

@@ -28,7 +28,7 @@ from marlrefine.config import CertifyConfig, Config
 from marlrefine.envs.base import ParamSpace
 from marlrefine.experiment import check_policy_fits, require_specs
 from marlrefine.falsify.campaign import evaluation_seed
-from marlrefine.falsify.store import EvaluationStore
+from marlrefine.falsify.store import EvaluationStore, StoreError
 from marlrefine.progress import progress_bar
 from marlrefine.rl.checkpoint import policy_fingerprint
 from marlrefine.rl.evaluate import rollout_outcomes
@@ -142,7 +142,8 @@ class Rollouts:
     def __init__(self, store: EvaluationStore, env, policy: Policy, specs, seed: int, bar):
         self.store, self.env, self.policy, self.specs, self.seed, self.bar = store, env, policy, specs, seed, bar
         self.records = store.load()
-        self.bar.advance("resumed", n=len(self.records)) if self.records else None
+        if self.records:
+            self.bar.advance("resumed", n=len(self.records))
         self._next = 0  # records consumed so far by the stages replayed
 
     def stage(self, draws: Draws, stage: int, chain: int) -> list[dict]:
@@ -150,14 +151,16 @@ class Rollouts:
         space = self.env.param_space
         out = []
         n = len(draws.params)
+        drawn = space.as_dict(draws.params)
         k = 0
         while k < n:
             start = self._next + k
             if start < len(self.records):
                 rec = self.records[start]
-                if rec["stage"] != stage or rec["chain"] != chain:
-                    raise ValueError(f"'{self.store.path}' record {start} is of stage {rec['stage']}, expected "
-                                     f"{stage}: the store does not follow this run's draws")
+                if rec["stage"] != stage or rec["chain"] != chain or rec["params"] != drawn[k]:
+                    raise StoreError(f"'{self.store.path}' record {start} is not this run's draw {start} (stage "
+                                     f"{rec['stage']}, expected {stage}); the store is damaged or from another "
+                                     f"version: move it away, or use a new --out")
                 out.append(rec)
                 k += 1
                 continue
@@ -170,7 +173,7 @@ class Rollouts:
                      "params": row, "seed": int(seeds[j]), "weight": float(draws.weight[k + j]),
                      "violated": {s.name: bool(res.specs[s.name].violated[j]) for s in self.specs},
                      "robustness": {s.name: _finite_or_none(res.specs[s.name].robustness[j]) for s in self.specs}}
-                    for j, row in enumerate(space.as_dict(params))]
+                    for j, row in enumerate(drawn[k:k + m])]
             self.store.append(recs)
             self.records.extend(recs)
             out.extend(recs)
@@ -215,6 +218,14 @@ def plan_is(samples: int, chains: int) -> tuple[int, int]:
     return per, 1 + chains * REFITS
 
 
+def sampler_settings() -> dict:
+    """The importance sampler's constants (part of a store's identity: other constants, other draws)."""
+    from marlrefine.certify import estimate
+
+    return {"defensive": estimate.DEFENSIVE, "sigma_floor": estimate.SIGMA_FLOOR, "widen": estimate.WIDEN,
+            "refits": REFITS}
+
+
 def falsification_hints(*campaigns: Path, names: tuple[str, ...], lowest: int = 10) -> dict[str, np.ndarray]:
     """Per spec, the ``lowest`` robustness evaluations of the falsification stores
     ``<campaign>/falsify/<spec>.jsonl`` (params rows): where ``is`` starts its chains."""
@@ -252,6 +263,7 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
     hints = {k: v for k, v in (hints or {}).items() if k in {x.name for x in specs}} if method == "is" else {}
     identity = {"method": method, "samples": total, "seed": s.seed, "policy": policy_fingerprint(policy),
                 "env": {"id": cfg.env.id, **cfg.env.options}, "specs": [[x.name, x.scope, x.formula] for x in specs],
+                **({"sampler": sampler_settings()} if method == "is" else {}),
                 **({"hints": {k: v.tolist() for k, v in sorted(hints.items())}} if hints else {})}
     with DirectoryLock(out / "certify", "certification store"):
         (out / "config.toml").write_text(cfg.to_toml())
