@@ -206,7 +206,12 @@ def _estimate(recs: list[dict], target, method: str, rollouts: int) -> dict:
         p = k / n if n else 0.0
         low, high = clopper_pearson(k, n)
     else:
-        p, low, high = weighted_interval(np.array([r["weight"] for r in recs]), hits)
+        weights = np.array([r["weight"] for r in recs])
+        if (weights == 1.0).all():  # a uniform final stage (no chain found a violation): plain Monte Carlo
+            p = k / n if n else 0.0
+            low, high = clopper_pearson(k, n)
+        else:
+            p, low, high = weighted_interval(weights, hits)
     return {"p": p, "low": low, "high": high, "rollouts": rollouts, "method": method, "violations": k,
             "estimated_from": n}
 
@@ -314,9 +319,11 @@ def _run_stages(rollouts: Rollouts, sampler: Sampler, specs, method: str, total:
         q = cross_entropy_fit(_unit(space, chain), _robustness(chain, spec.name), np.array([r["weight"] for r in chain]))
         proposals.append(q)
         found.append(any(r["violated"][spec.name] for r in chain))
-    # the final draws go to the chains that found violations (all of them if none did)
     last = total - used
-    use = np.array(found) if any(found) else np.ones(len(specs), bool)
+    if not any(found):  # nowhere to focus: uniform draws bound p far tighter than a defensive mixture
+        return rollouts.stage(sampler.uniform(last, stage), stage, -1)
+    # the final draws go to the chains that found violations
+    use = np.array(found)
     counts = [0] * len(specs)
     for k, c in enumerate(np.flatnonzero(use)):
         counts[c] = last // int(use.sum()) + (1 if k < last % int(use.sum()) else 0)
