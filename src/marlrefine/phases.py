@@ -94,12 +94,12 @@ class SeedStreams:
         return self.root + 7
 
     @property
-    def guard(self) -> int:  # the nominal starts of Type-2's guard
-        return self.root + 9
-
-    @property
     def region(self) -> int:  # the GP fit and episode seeds of the predicted-violation starts
         return self.root + 8
+
+    @property
+    def guard(self) -> int:  # the nominal starts of Type-2's guard
+        return self.root + 9
 
     def type2_round(self, k: int) -> int:  # round k of Type-2 training
         return self.root + 10 * k
@@ -253,7 +253,8 @@ def type1_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarra
         anchor = None
         if rc.update_ppo.anchor_coef > 0:  # π_old's own safe nominal behaviour
             anchor = safe_behaviour(ctx.anchor_env(), old, ctx.specs, rc.anchor_episodes, ctx.seeds.type1_anchor)
-        *starts, predicted = ctx.type1_starts(rec)
+        params, seeds, predicted = ctx.type1_starts(rec)
+        starts = (params, seeds)
         trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, old, old_critic, rec, starts))
         sub, sub_critic = trainer.policy, trainer.critic
         (updated, updated_critic, stats), update_seconds = timed(lambda: ratio_update_phase(
