@@ -32,7 +32,7 @@ import torch
 
 from dataclasses import replace
 
-from marlrefine.builders import env_from, specs_from
+from marlrefine.builders import env_from, spec_from
 from marlrefine.certify.campaign import certify_policy, falsification_hints
 from marlrefine.certify.estimate import clopper_pearson
 from marlrefine.config import CertifyConfig, load_config
@@ -40,6 +40,7 @@ from marlrefine.experiment import load_policy
 from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.campaign import evaluation_seed
 from marlrefine.falsify.store import read_records
+from marlrefine.records import params_array
 from marlrefine.rl.evaluate import rollout_outcomes
 
 
@@ -54,10 +55,10 @@ def stratified_reference(cfg, policy, args, plain_store: Path) -> dict:
     u[:, 0] = lo0 + (1 - lo0) * u[:, 0]
     u[:, 2] = lo2 + (1 - lo2) * u[:, 2]
     seeds = np.array([evaluation_seed(4242, k) for k in range(len(u))])
-    inside = rollout_outcomes(env, policy, [s for s in specs_from(cfg) if s.name == args.spec],
-                              space.from_unit(u), seeds).specs[args.spec].violated
+    inside = rollout_outcomes(env, policy, [spec_from(cfg, args.spec)], space.from_unit(u),
+                              seeds).specs[args.spec].violated
     recs = read_records(plain_store)
-    pu = space.to_unit(np.array([[r["params"][n] for n in space.names] for r in recs]))
+    pu = space.to_unit(params_array(recs, space.names)[0])
     out_mask = ~((pu[:, 0] >= lo0) & (pu[:, 2] >= lo2))
     out_v = np.array([r["violated"][args.spec] for r in recs])[out_mask]
     vol = (1 - lo0) * (1 - lo2)

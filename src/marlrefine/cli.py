@@ -217,7 +217,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
         from marlrefine.certify.campaign import falsification_hints
 
         if not (Path(args.hints) / "falsify").is_dir():
-            from marlrefine.config import ConfigError
+            from marlrefine.errors import ConfigError
             raise ConfigError(f"--hints '{args.hints}' has no falsify/ directory; pass the --out of a "
                               f"'marlrefine falsify' or 'run' of this policy")
         hints = falsification_hints(Path(args.hints), names=env_from(cfg, 1).param_space.names)

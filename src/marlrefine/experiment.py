@@ -22,7 +22,7 @@ from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
 from marlrefine.rl.mappo import MAPPOTrainer, read_log, write_log
 from marlrefine.rl.networks import ActionSpec, Architecture, Critic, Policy
 from marlrefine.rl.evaluate import Outcomes, rollout_outcomes
-from marlrefine.rl.rollout import NominalStarts
+from marlrefine.rl.rollout import NominalStarts, nominal_draws
 from marlrefine.specs import Spec
 
 
@@ -151,8 +151,7 @@ def evaluate_policy(cfg: Config, policy: Policy, params: np.ndarray | None = Non
     probe = env_from(cfg, 1)
     rng = np.random.default_rng(seed)
     if params is None:
-        params = probe.param_space.sample(episodes, rng)
-        seeds = rng.integers(0, 2**31 - 1, size=len(params))
+        params, seeds = nominal_draws(probe.param_space, episodes, rng)
     else:
         params = probe.param_space.check_shape(params)
         seeds = np.arange(len(params), dtype=np.int64) + seed

@@ -42,7 +42,7 @@ from marlrefine.refine.type1 import PolicyUpdate, train_sub_policy, update_polic
 from marlrefine.refine.type2 import find_saddle_states, safe_behaviour, train_type2
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.networks import Critic, Policy
-from marlrefine.rl.rollout import MixedStarts
+from marlrefine.rl.rollout import MixedStarts, nominal_draws
 from marlrefine.run_store import Run
 from marlrefine.specs import Spec
 
@@ -121,8 +121,12 @@ class RunContext:
         self.seeds = seeds or SeedStreams(self.cfg.refine.seed)
 
     @cached_property
+    def param_space(self):
+        return env_from(self.cfg, 1).param_space
+
+    @property
     def param_names(self) -> tuple[str, ...]:
-        return env_from(self.cfg, 1).param_space.names
+        return self.param_space.names
 
     @cached_property
     def eval_env(self):
@@ -154,17 +158,16 @@ class RunContext:
         params, seeds = self.params[rec], self.seeds_of_cex[rec]
         if not rc.region_starts:
             return params, seeds, 0
-        space = env_from(self.cfg, 1).param_space
+        space = self.param_space
         predicted = []
         for spec in self.specs:
             store = self.campaign / "falsify" / f"{spec.name}.jsonl"
             if not store.exists():
                 continue
             recs = read_records(store)
-            X = np.array([[r["params"][n] for n in self.param_names] for r in recs], dtype=np.float64)
             Y = np.array([r["conjuncts"] for r in recs], dtype=np.float64)
-            predicted.append(predicted_violations(space, X, Y, rc.region_starts, threshold=rc.region_probability,
-                                                  seed=self.seeds.region))
+            predicted.append(predicted_violations(space, params_array(recs, space.names)[0], Y, rc.region_starts,
+                                                  threshold=rc.region_probability, seed=self.seeds.region))
         region = np.concatenate(predicted) if predicted else np.empty((0, space.dim))
         region_seeds = np.random.default_rng(self.seeds.region).integers(0, 2**31 - 1, size=len(region))
         return np.concatenate([params, region]), np.concatenate([seeds, region_seeds]), len(region)
@@ -283,7 +286,7 @@ def type2_phase(ctx: RunContext, updated: Policy, updated_critic: Critic, after1
     anchor = saddles = None
     steps, rounds, current = 0, [], after1
     completed = ~after1.violated[rec] & after1.success[rec]
-    guard = guard_starts(ctx, updated)
+    guard = None  # the nominal starts a Type-2 iterate must not break: drawn with the first saddles
 
     def failures(policy) -> int:  # still violated, or no longer completing what π_updated completed
         r = ctx.recheck(policy, rec)
@@ -303,6 +306,8 @@ def type2_phase(ctx: RunContext, updated: Policy, updated_critic: Critic, after1
             break
         # later rounds: the saddles that still fail make up about half of the starts
         saddles = found if saddles is None else saddles.merged(found.repeated(-(-len(saddles) // len(found))))
+        if guard is None:
+            guard = guard_starts(ctx, updated)
         if anchor is None and rc.type2_ppo.anchor_coef > 0:
             anchor = safe_behaviour(ctx.anchor_env(), updated, ctx.specs, rc.anchor_episodes, ctx.seeds.type2_anchor,
                                     ctx.params[rec], ctx.seeds_of_cex[rec])
@@ -324,12 +329,9 @@ def guard_starts(ctx: RunContext, updated: Policy) -> tuple[np.ndarray, np.ndarr
     """``[refine] guard_episodes`` nominal starts (params, seeds) from which ``updated`` violates
     no spec and succeeds: what a Type-2 iterate must not break (empty when off)."""
     n = ctx.cfg.refine.guard_episodes
-    space = env_from(ctx.cfg, 1).param_space
     if n == 0:
-        return np.empty((0, space.dim)), np.empty(0, np.int64)
-    rng = np.random.default_rng(ctx.seeds.guard)
-    params = space.sample(n, rng)
-    seeds = rng.integers(0, 2**31 - 1, size=n)
+        return np.empty((0, ctx.param_space.dim)), np.empty(0, np.int64)
+    params, seeds = nominal_draws(ctx.param_space, n, np.random.default_rng(ctx.seeds.guard))
     r = replay(ctx.guard_env, updated, ctx.specs, params, seeds)
     keep = ~r.violated & r.success
     return params[keep], seeds[keep]
@@ -415,8 +417,7 @@ def measure_phase(cfg: Config, old: Policy, safe: Policy, counterexamples: list[
     t0 = time.perf_counter()
     env = env_from(cfg, min(cfg.refine.num_envs * 4, 256))
     rng = np.random.default_rng(seeds.measure)
-    nominal = env.param_space.sample(cfg.refine.distance_episodes, rng)
-    nominal_seeds = rng.integers(0, 2**31 - 1, size=len(nominal))
+    nominal, nominal_seeds = nominal_draws(env.param_space, cfg.refine.distance_episodes, rng)
     cp, cs = params_array(counterexamples, env.param_space.names)
     dist = policy_distance(env, old, safe, np.concatenate([nominal, cp]), np.concatenate([nominal_seeds, cs]))
     r_old = mean_return(env, old, nominal, nominal_seeds)

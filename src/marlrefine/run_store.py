@@ -36,11 +36,16 @@ from marlrefine.rundir import RunDirError, digest, write_json
 INPUTS_FORMAT = "marlrefine-run-inputs/1"
 PHASES = ("train", "falsify", "initial", "type1", "type2", "baselines", "retest", "measure", "loop", "replays",
           "certify")
-REDONE_SILENTLY = ("replays",)  # presentation only: recomputed when stale, without --force
+# phases recomputed when stale without --force: the replays (presentation) and the certificate,
+# whose only own input is [certify] (any change before them makes an earlier phase stale first)
+REDONE_SILENTLY = ("replays", "certify")
 # a loop whose only changed input is max_rounds keeps its rounds (each depends on the rounds before
 # it, not on how many may follow): only its record and π_final are redone, without --force
-MORE_ROUNDS = ["[loop] max_rounds"]
 _LOOP_RECORD = ("policies/final", "phases/loop.json")
+# options added after runs were first recorded: left out of the digests while off, so that runs
+# made before them still match ({section: {option: (its off value, the options that come with it)}})
+_ADDED_OFF = {"falsify": {"acquisition": ("qlogei", ())},
+              "refine": {"region_starts": (0, ("region_probability",)), "guard_episodes": (0, ())}}
 _ARTIFACTS = {
     "train": ("policies/old", "phases/train.json"),
     "falsify": ("falsify", "counterexamples.json", "figures/falsify_*.png", "phases/falsify.json"),
@@ -64,6 +69,21 @@ def counterexample_digest(cex: list[dict]) -> str:
     return digest([[c["spec"], c["params"], c["seed"]] for c in cex])
 
 
+def _recorded(options: dict, section: str) -> dict:
+    """``options`` without the added ones that are off (``_ADDED_OFF``)."""
+    out = dict(options)
+    for key, (off, with_it) in _ADDED_OFF.get(section, {}).items():
+        if out[key] == off:
+            for k in (key, *with_it):
+                del out[k]
+    return out
+
+
+def _loop_record_only(phase: str, changed: list[str]) -> bool:
+    """A loop stale only through max_rounds: its rounds stay, its record and π_final are redone."""
+    return phase == "loop" and changed == ["[loop] max_rounds"]
+
+
 def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | None = None) -> dict[str, dict[str, str]]:
     """Per phase, ``{what it reads: digest}``; a phase's inputs include those of the phases it reads.
 
@@ -73,9 +93,7 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
     The ``[parallel]`` section is in none of them: results do not depend on the backend.
     """
     asdict = dataclasses.asdict
-    falsify_options = asdict(cfg.falsify)
-    if falsify_options["acquisition"] == "qlogei":  # the default: runs made before the option still match
-        del falsify_options["acquisition"]
+    falsify_options = _recorded(asdict(cfg.falsify), "falsify")
     env = {"[env]": digest({"id": cfg.env.id, **cfg.env.options})}
     specs = {f"spec '{s.name}'": digest([s.scope, s.formula]) for s in cfg.specs}
     specs["the list of specs"] = digest([s.name for s in cfg.specs])
@@ -84,11 +102,7 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
         policy_identity = "trained from " + digest(train)
     falsify = {"π_old": policy_identity, **env, **specs,
                **({"[falsify]": digest(falsify_options)} if given is None else {"counterexamples.json": given})}
-    refine_all = asdict(cfg.refine)
-    if refine_all["region_starts"] == 0:  # off, the default: runs made before the option still match
-        del refine_all["region_starts"], refine_all["region_probability"]
-    if refine_all["guard_episodes"] == 0:
-        del refine_all["guard_episodes"]
+    refine_all = _recorded(asdict(cfg.refine), "refine")
     own = {k for keys in _REFINE_OWN.values() for k in keys}
     refine = {**falsify, "[policy]": digest(asdict(cfg.policy)),
               "[train] gamma, lam": digest([cfg.train.gamma, cfg.train.lam]),
@@ -142,7 +156,7 @@ class Run:
         """What ``phase`` has left on disk (a given counterexamples.json is input, not output); with
         ``changed`` = only max_rounds, of the loop only its record and π_final."""
         patterns = ("phases/falsify.json",) if phase == "falsify" and given else _ARTIFACTS[phase]
-        if phase == "loop" and changed == MORE_ROUNDS:
+        if _loop_record_only(phase, changed or []):
             patterns = _LOOP_RECORD
         return [p for pattern in patterns for p in sorted(self.path.glob(pattern))]
 
@@ -164,10 +178,10 @@ class Run:
         return stale
 
     def reconcile(self, current: dict[str, dict[str, str]], force: bool, given: bool = False) -> None:
-        """Refuse, or (``force``, or only replays stale) delete the stale phases; record ``current``."""
+        """Refuse, or (``force``, or only phases redone silently stale) delete the stale phases; record ``current``."""
         stale = self.stale_phases(current, given)
         first = next((p for p in PHASES if p in stale), None)
-        silent = [*REDONE_SILENTLY, "certify"] + (["loop"] if stale.get("loop") == MORE_ROUNDS else [])
+        silent = [p for p, changed in stale.items() if p in REDONE_SILENTLY or _loop_record_only(p, changed)]
         if first is not None and not force and any(p not in silent for p in stale):
             changed = stale[first]
             more = f" (and {len(changed) - 1} more)" if len(changed) > 1 else ""

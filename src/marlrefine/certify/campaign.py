@@ -23,13 +23,16 @@ from typing import Any
 import numpy as np
 
 from marlrefine.builders import env_from, specs_from
-from marlrefine.certify.estimate import Proposal, clopper_pearson, cross_entropy_fit, weighted_interval
+from marlrefine.certify.estimate import (DEFENSIVE, SIGMA_FLOOR, WIDEN, Proposal, clopper_pearson, cross_entropy_fit,
+                                         weighted_interval)
 from marlrefine.config import CertifyConfig, Config
 from marlrefine.envs.base import ParamSpace
+from marlrefine.errors import ConfigError
 from marlrefine.experiment import check_policy_fits, require_specs
 from marlrefine.falsify.campaign import evaluation_seed
-from marlrefine.falsify.store import EvaluationStore, StoreError
+from marlrefine.falsify.store import EvaluationStore, StoreError, is_finite_number, read_records
 from marlrefine.progress import progress_bar
+from marlrefine.records import params_array
 from marlrefine.rl.checkpoint import policy_fingerprint
 from marlrefine.rl.evaluate import rollout_outcomes
 from marlrefine.rl.networks import Policy
@@ -38,10 +41,6 @@ from marlrefine.rundir import DirectoryLock, prepare_dir, write_json
 FORMAT = "marlrefine-certify/1"
 FINITE_LIMIT = 100_000  # a finite space up to this many valid points is enumerated by "exact"
 REFITS = 5  # cross-entropy stages per chain at most after the uniform stage (method "is")
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def rollout_problem(rec: Any, position: int) -> str | None:
@@ -54,33 +53,24 @@ def rollout_problem(rec: Any, position: int) -> str | None:
         return f"no '{missing[0]}' field"
     if rec["index"] != position:
         return f"index {rec['index']!r} where {position} belongs"
-    if not isinstance(rec["params"], dict) or not all(_is_number(v) for v in rec["params"].values()):
+    if not isinstance(rec["params"], dict) or not all(is_finite_number(v) for v in rec["params"].values()):
         return "params must map names to finite numbers"
-    if not _is_number(rec["weight"]) or rec["weight"] < 0:
+    if not is_finite_number(rec["weight"]) or rec["weight"] < 0:
         return "weight must be a finite number >= 0"
     if not isinstance(rec["violated"], dict) or not all(isinstance(v, bool) for v in rec["violated"].values()):
         return "violated must map spec names to booleans"
     return None
 
 
-def finite_points(space: ParamSpace) -> np.ndarray | None:
-    """Every valid point of a small all-integer space, else None."""
-    if not space.integer.all():
-        return None
-    size = np.prod(space.high - space.low + 1)
-    return space.enumerate() if size <= FINITE_LIMIT else None
-
-
-def resolve_method(method: str, space: ParamSpace) -> str:
-    """``auto``: exact enumeration on a finite space, importance sampling otherwise."""
+def resolve_method(method: str, space: ParamSpace, points: np.ndarray | None) -> str:
+    """``auto``: exact enumeration on a finite space (``points``: its valid points, else None),
+    importance sampling otherwise."""
     if method == "auto":
-        return "exact" if finite_points(space) is not None else "is"
-    if method == "exact" and finite_points(space) is None:
-        from marlrefine.config import ConfigError
+        return "exact" if points is not None else "is"
+    if method == "exact" and points is None:
         raise ConfigError(f"certify method 'exact' needs a finite parameter space (all-integer, at most "
                           f"{FINITE_LIMIT} points); this one is {space}: use --method is or mc")
-    if method == "is" and space.constraint is not None and finite_points(space) is None:
-        from marlrefine.config import ConfigError
+    if method == "is" and space.constraint is not None and points is None:
         raise ConfigError("certify method 'is' needs a plain box (this env's parameter space has a validity "
                           "constraint, whose volume the weights would need): use --method mc")
     return method
@@ -88,7 +78,7 @@ def resolve_method(method: str, space: ParamSpace) -> str:
 
 @dataclass
 class Draws:
-    """One stage's starts: params (n, P), and the proposal density of each (against the prior)."""
+    """One stage's starts: params (n, P), and the importance weight of each (prior over proposal)."""
 
     params: np.ndarray
     weight: np.ndarray  # p(x) / q(x)
@@ -98,9 +88,8 @@ class Sampler:
     """The proposals of one certification run on ``space`` (uniform prior; finite spaces: over
     their valid points)."""
 
-    def __init__(self, space: ParamSpace, seed: int):
-        self.space, self.seed = space, int(seed)
-        self.points = finite_points(space)
+    def __init__(self, space: ParamSpace, seed: int, points: np.ndarray | None):
+        self.space, self.seed, self.points = space, int(seed), points
 
     def rng(self, stage: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, 7121, stage])
@@ -191,58 +180,46 @@ def _robustness(recs: list[dict], spec: str) -> np.ndarray:
     return np.array([np.inf if r["robustness"][spec] is None else r["robustness"][spec] for r in recs])
 
 
-def _unit(space: ParamSpace, recs: list[dict]) -> np.ndarray:
-    return space.to_unit(np.array([[r["params"][n] for n in space.names] for r in recs], dtype=np.float64))
+def _fit(space: ParamSpace, chain: list[dict], spec: str) -> Proposal:
+    """The cross-entropy proposal from a chain's weighted draws."""
+    return cross_entropy_fit(space.to_unit(params_array(chain, space.names)[0]), _robustness(chain, spec),
+                             np.array([r["weight"] for r in chain]))
 
 
 def _estimate(recs: list[dict], target, method: str, rollouts: int) -> dict:
     """p, its 95 % interval, and ``rollouts`` (all of the run's, adaptation stages included)."""
     hits = np.array([target(r) for r in recs], dtype=bool)
     n, k = len(recs), int(hits.sum())
-    if method == "exact":
-        p = k / n if n else 0.0
-        low = high = p
-    elif method == "mc":
-        p = k / n if n else 0.0
-        low, high = clopper_pearson(k, n)
+    weights = np.array([r["weight"] for r in recs])
+    # "is" whose final stage was uniform (no chain found a violation) is plain Monte Carlo
+    if method == "is" and not (weights == 1.0).all():
+        p, low, high = weighted_interval(weights, hits)
     else:
-        weights = np.array([r["weight"] for r in recs])
-        if (weights == 1.0).all():  # a uniform final stage (no chain found a violation): plain Monte Carlo
-            p = k / n if n else 0.0
-            low, high = clopper_pearson(k, n)
-        else:
-            p, low, high = weighted_interval(weights, hits)
+        p = k / n if n else 0.0
+        low, high = (p, p) if method == "exact" else clopper_pearson(k, n)
     return {"p": p, "low": low, "high": high, "rollouts": rollouts, "method": method, "violations": k,
             "estimated_from": n}
 
 
-def plan_is(samples: int, chains: int) -> tuple[int, int]:
-    """(stage size, most adaptation stages) for ``samples`` rollouts in all: at most half of them
-    adapt the proposals (a uniform stage, then up to ``REFITS`` per chain), the rest estimate."""
-    per = max(1, (samples // 2) // (1 + chains * REFITS))
-    return per, 1 + chains * REFITS
+def stage_size(samples: int, chains: int) -> int:
+    """Rollouts per adaptation stage for ``samples`` in all: at most half of them adapt the
+    proposals (a uniform stage, then up to ``REFITS`` per chain), the rest estimate."""
+    return max(1, (samples // 2) // (1 + chains * REFITS))
 
 
-def sampler_settings() -> dict:
-    """The importance sampler's constants (part of a store's identity: other constants, other draws)."""
-    from marlrefine.certify import estimate
-
-    return {"defensive": estimate.DEFENSIVE, "sigma_floor": estimate.SIGMA_FLOOR, "widen": estimate.WIDEN,
-            "refits": REFITS}
+# the importance sampler's constants (part of a store's identity: other constants, other draws)
+SAMPLER_SETTINGS = {"defensive": DEFENSIVE, "sigma_floor": SIGMA_FLOOR, "widen": WIDEN, "refits": REFITS}
 
 
 def falsification_hints(*campaigns: Path, names: tuple[str, ...], lowest: int = 10) -> dict[str, np.ndarray]:
     """Per spec, the ``lowest`` robustness evaluations of the falsification stores
     ``<campaign>/falsify/<spec>.jsonl`` (params rows): where ``is`` starts its chains."""
-    from marlrefine.falsify.store import read_records
-
     found: dict[str, list] = {}
     for campaign in campaigns:
         for store in sorted(Path(campaign, "falsify").glob("*.jsonl")):
-            for r in read_records(store):
-                found.setdefault(store.stem, []).append((r["robustness"], [r["params"][n] for n in names]))
-    return {spec: np.array([p for _, p in sorted(rows, key=lambda x: x[0])[:lowest]], dtype=np.float64)
-            for spec, rows in found.items()}
+            found.setdefault(store.stem, []).extend(read_records(store))
+    return {spec: params_array(sorted(recs, key=lambda r: r["robustness"])[:lowest], names)[0]
+            for spec, recs in found.items()}
 
 
 def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: CertifyConfig | None = None,
@@ -257,18 +234,18 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
     env = env_from(cfg, s.batch)
     check_policy_fits(cfg, policy, env=env)
     space = env.param_space
-    method = resolve_method(s.method, space)
-    sampler = Sampler(space, s.seed)
-    total = len(sampler.points) if method == "exact" else s.samples
+    points = space.grid(FINITE_LIMIT)
+    method = resolve_method(s.method, space, points)
+    sampler = Sampler(space, s.seed, points)
+    total = len(points) if method == "exact" else s.samples
     least = 8 * (1 + len(specs) * REFITS)
     if method == "is" and total < least:
-        from marlrefine.config import ConfigError
         raise ConfigError(f"certify: {total} samples are too few for importance sampling over {len(specs)} specs; "
                           f"give at least {least}")
     hints = {k: v for k, v in (hints or {}).items() if k in {x.name for x in specs}} if method == "is" else {}
     identity = {"method": method, "samples": total, "seed": s.seed, "policy": policy_fingerprint(policy),
                 "env": {"id": cfg.env.id, **cfg.env.options}, "specs": [[x.name, x.scope, x.formula] for x in specs],
-                **({"sampler": sampler_settings()} if method == "is" else {}),
+                **({"sampler": SAMPLER_SETTINGS} if method == "is" else {}),
                 **({"hints": {k: v.tolist() for k, v in sorted(hints.items())}} if hints else {})}
     with DirectoryLock(out / "certify", "certification store"):
         (out / "config.toml").write_text(cfg.to_toml())
@@ -293,7 +270,7 @@ def _run_stages(rollouts: Rollouts, sampler: Sampler, specs, method: str, total:
         return rollouts.stage(Draws(pts, np.ones(len(pts))), 0, 0)
     if method == "mc":
         return rollouts.stage(sampler.uniform(total, 0), 0, 0)
-    per, _ = plan_is(total, len(specs))
+    per = stage_size(total, len(specs))
     space = sampler.space
     uniform = rollouts.stage(sampler.uniform(per, 0), 0, 0)
     used, stage = per, 1
@@ -308,23 +285,21 @@ def _run_stages(rollouts: Rollouts, sampler: Sampler, specs, method: str, total:
                 q = cross_entropy_fit(space.to_unit(seed_rows), np.zeros(len(seed_rows)), np.ones(len(seed_rows)),
                                       min_elite=len(seed_rows))
             else:
-                q = cross_entropy_fit(_unit(space, chain), _robustness(chain, spec.name),
-                                      np.array([r["weight"] for r in chain]))
+                q = _fit(space, chain, spec.name)
             recs = rollouts.stage(sampler.draw([q], [per], stage), stage, c)
             chain += recs
             used += per
             stage += 1
             if sum(r["violated"][spec.name] for r in recs) >= per // 2:
                 break  # the proposal is on the violation set: no further refit needed
-        q = cross_entropy_fit(_unit(space, chain), _robustness(chain, spec.name), np.array([r["weight"] for r in chain]))
-        proposals.append(q)
+        proposals.append(_fit(space, chain, spec.name))
         found.append(any(r["violated"][spec.name] for r in chain))
     last = total - used
     if not any(found):  # nowhere to focus: uniform draws bound p far tighter than a defensive mixture
         return rollouts.stage(sampler.uniform(last, stage), stage, -1)
-    # the final draws go to the chains that found violations
-    use = np.array(found)
+    # the final draws go to the chains that found violations, the remainder one each to the first
+    share, extra = divmod(last, sum(found))
     counts = [0] * len(specs)
-    for k, c in enumerate(np.flatnonzero(use)):
-        counts[c] = last // int(use.sum()) + (1 if k < last % int(use.sum()) else 0)
+    for k, c in enumerate(np.flatnonzero(found)):
+        counts[c] = share + (k < extra)
     return rollouts.stage(sampler.draw(proposals, counts, stage), stage, -1)

@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtr
+from scipy.special import ndtr, ndtri
 from scipy.stats import beta as beta_dist
 
 Z95 = 1.959963984540054
@@ -60,16 +60,15 @@ def weighted_interval(weights: np.ndarray, hits: np.ndarray, alpha: float = DEFE
 
 @dataclass(frozen=True)
 class Proposal:
-    """A defensive truncated-normal mixture on the unit cube (``mu``/``sigma`` None: the uniform)."""
+    """A defensive truncated-normal mixture on the unit cube: alpha uniform, 1 - alpha the product
+    of TN(mu_j, sigma_j; [0, 1])."""
 
-    mu: np.ndarray | None = None
-    sigma: np.ndarray | None = None
+    mu: np.ndarray
+    sigma: np.ndarray
     alpha: float = DEFENSIVE
 
     def density(self, u: np.ndarray) -> np.ndarray:
         """Density at unit-cube rows ``u`` (n, d) against the uniform (which is 1)."""
-        if self.mu is None:
-            return np.ones(len(u))
         mass = ndtr((1 - self.mu) / self.sigma) - ndtr(-self.mu / self.sigma)  # (d,)
         z = (u - self.mu) / self.sigma
         tn = np.exp(-0.5 * z ** 2) / (math.sqrt(2 * math.pi) * self.sigma * mass)
@@ -77,22 +76,15 @@ class Proposal:
 
     def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """n unit-cube rows from the mixture."""
-        d = 0 if self.mu is None else len(self.mu)
-        if self.mu is None:
-            raise ValueError("sample the uniform proposal through the parameter space")
+        d = len(self.mu)
         out = rng.random((n, d))
         focused = rng.random(n) >= self.alpha
         k = int(focused.sum())
         if k:  # inverse-CDF draws of the truncated normals
             lo, hi = ndtr(-self.mu / self.sigma), ndtr((1 - self.mu) / self.sigma)
             v = lo + rng.random((k, d)) * (hi - lo)
-            from scipy.special import ndtri
             out[focused] = np.clip(self.mu + self.sigma * ndtri(np.clip(v, 1e-300, 1 - 1e-16)), 0.0, 1.0)
         return out
-
-    def to_json(self) -> dict:
-        return {"mu": None if self.mu is None else self.mu.tolist(),
-                "sigma": None if self.sigma is None else self.sigma.tolist(), "alpha": self.alpha}
 
 
 def cross_entropy_fit(u: np.ndarray, robustness: np.ndarray, weights: np.ndarray, elite: float = 0.1,

@@ -135,6 +135,15 @@ class ParamSpace:
         grid = np.array(list(itertools.product(*axes)), dtype=np.float64)
         return grid[self.valid(grid)]
 
+    def grid(self, limit: int | None = None) -> np.ndarray | None:
+        """Every valid point if all parameters are integer and the box holds at most ``limit``
+        points (None: any number), else None: the finite spaces that can be enumerated."""
+        if not self.integer.all():
+            return None
+        if limit is not None and np.prod(self.high - self.low + 1) > limit:
+            return None
+        return self.enumerate()
+
     def as_dict(self, params: np.ndarray) -> list[dict[str, float]]:
         p = self.check_shape(params)
         return [{n: (int(v) if z else float(v)) for n, v, z in zip(self.names, row, self.integer)} for row in p]

@@ -52,14 +52,8 @@ class BOFalsifier(Falsifier):
         self.initial, self.n_candidates = int(initial), int(candidates)
         self.exclusion_radius, self.mc_samples = float(exclusion_radius), int(mc_samples)
         self.fallbacks = 0
-        self._grid = None
-        if space.integer.all():
-            try:
-                grid = space.enumerate()
-                if len(grid) <= candidates:
-                    self._grid = grid  # small integer space: every valid point is a candidate
-            except ValueError:
-                pass
+        grid = space.grid()
+        self._grid = grid if grid is not None and len(grid) <= candidates else None  # small: every point
 
     # -- candidates ---------------------------------------------------------- #
     def candidate_set(self) -> np.ndarray:
@@ -131,7 +125,7 @@ class BOFalsifier(Falsifier):
 
         torch.manual_seed(self.seed * 1_000_003 + len(self.X))
         X = torch.as_tensor(self.space.to_unit(self.X), dtype=torch.float64)
-        Y = _finite(self.Y)
+        Y = finite_robustness(self.Y)
         with warnings.catch_warnings():  # constant outcomes (e.g. a spec never close to failing) are fine
             warnings.simplefilter("ignore")
             models = [SingleTaskGP(X, torch.as_tensor(Y[:, k:k + 1], dtype=torch.float64),
@@ -165,7 +159,7 @@ class BOFalsifier(Falsifier):
     def _fit_fast(self):
         """One SingleTaskGP per conjunct, each fitted alone, warm-started from the last fit."""
         torch.manual_seed(self.seed * 1_000_003 + len(self.X))
-        Y = _finite(self.Y)
+        Y = finite_robustness(self.Y)
         warm = self._hypers if self._hypers is not None and len(self._hypers) == Y.shape[1] else None
         models = fit_conjunct_gps(self.space.to_unit(self.X), Y, warm=warm)
         self._hypers = [{k: v.detach().clone() for k, v in gp.state_dict().items() if _is_hyper(k)} for gp in models]
@@ -174,11 +168,7 @@ class BOFalsifier(Falsifier):
     def _fast(self, cand: np.ndarray, n: int) -> np.ndarray:
         models, Y = self._fit_fast()
         u = self.space.to_unit(cand)
-        choices = torch.as_tensor(u, dtype=torch.float64)
-        with torch.no_grad():
-            posts = [gp.posterior(choices) for gp in models]
-            mean = np.stack([p.mean.squeeze(-1).numpy() for p in posts], -1)  # (N, K)
-            std = np.sqrt(np.stack([p.variance.squeeze(-1).clamp_min(1e-12).numpy() for p in posts], -1))
+        mean, std = posterior_marginals(models, torch.as_tensor(u, dtype=torch.float64))
         z = np.random.default_rng(self.seed + len(self.X)).standard_normal((self.mc_samples, 1, mean.shape[1]))
         lowest = (mean[None] + std[None] * z).min(-1)  # (S, N): min over conjuncts
         best = float(Y.min(axis=1).min())
@@ -225,8 +215,17 @@ def fit_conjunct_gps(unit_x: np.ndarray, Y: np.ndarray, warm: list[dict] | None 
     return models
 
 
-def _finite(Y: np.ndarray) -> np.ndarray:
-    """Vacuous +inf robustness (never in window) as a large finite value (both fits)."""
+def posterior_marginals(models: list, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """(N, K) posterior means and standard deviations of each conjunct's GP at the rows ``x``."""
+    with torch.no_grad():
+        posts = [gp.posterior(x) for gp in models]
+        mean = np.stack([p.mean.squeeze(-1).numpy() for p in posts], -1)
+        std = np.sqrt(np.stack([p.variance.squeeze(-1).clamp_min(1e-12).numpy() for p in posts], -1))
+    return mean, std
+
+
+def finite_robustness(Y: np.ndarray) -> np.ndarray:
+    """Vacuous +inf robustness (never in window) as a large finite value (every GP fit)."""
     finite = np.isfinite(Y)
     cap = np.abs(Y[finite]).max() if finite.any() else 1.0
     return np.where(finite, Y, np.sign(Y) * 2 * cap)

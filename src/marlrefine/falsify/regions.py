@@ -18,7 +18,7 @@ import torch
 from scipy.special import ndtr
 
 from marlrefine.envs.base import ParamSpace
-from marlrefine.falsify.bo import _finite, fit_conjunct_gps
+from marlrefine.falsify.bo import finite_robustness, fit_conjunct_gps, posterior_marginals
 from marlrefine.falsify.sobol import sobol_points
 
 
@@ -28,12 +28,8 @@ def violation_probability(space: ParamSpace, params: np.ndarray, conjuncts: np.n
     ``conjuncts`` (n, K) robustness per conjunct); the fit is seeded by ``seed``."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        models = fit_conjunct_gps(space.to_unit(params), _finite(conjuncts))
-        x = torch.as_tensor(space.to_unit(at), dtype=torch.float64)
-        with torch.no_grad():
-            posts = [gp.posterior(x) for gp in models]
-            mean = np.stack([p.mean.squeeze(-1).numpy() for p in posts], -1)  # (N, K)
-            std = np.sqrt(np.stack([p.variance.squeeze(-1).clamp_min(1e-12).numpy() for p in posts], -1))
+        models = fit_conjunct_gps(space.to_unit(params), finite_robustness(conjuncts))
+        mean, std = posterior_marginals(models, torch.as_tensor(space.to_unit(at), dtype=torch.float64))
     return 1.0 - ndtr(mean / std).prod(axis=-1)  # Phi(mu/sigma): each conjunct holds
 
 
@@ -44,12 +40,7 @@ def predicted_violations(space: ParamSpace, params: np.ndarray, conjuncts: np.nd
     closer than ``spacing`` in the unit cube and none already evaluated; (m, P), m <= n."""
     if n < 1 or len(params) < 2:
         return np.empty((0, space.dim))
-    grid = None
-    if space.integer.all():
-        try:
-            grid = space.enumerate()
-        except ValueError:
-            grid = None
+    grid = space.grid()
     if grid is not None and len(grid) <= candidates:
         cand = grid
     else:  # Sobol points over the box, and a cloud around each of the n lowest evaluations (rare

@@ -35,7 +35,8 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def _is_number(x: Any) -> bool:
+def is_finite_number(x: Any) -> bool:
+    """A JSON number (not a bool) that is finite."""
     return (isinstance(x, (int, float)) and not isinstance(x, bool)) and math.isfinite(x)
 
 
@@ -51,10 +52,10 @@ def record_problem(rec: Any, position: int) -> str | None:
         return f"index {rec['index']!r} where {position} belongs"
     if not (_is_int(rec["batch"]) and _is_int(rec["batch_size"]) and rec["batch_size"] >= 1):
         return "batch and batch_size must be integers"
-    if not isinstance(rec["params"], dict) or not all(_is_number(v) for v in rec["params"].values()):
+    if not isinstance(rec["params"], dict) or not all(is_finite_number(v) for v in rec["params"].values()):
         return "params must map names to finite numbers"
-    if not _is_number(rec["robustness"]) or not isinstance(rec["conjuncts"], list) \
-            or not all(_is_number(v) for v in rec["conjuncts"]):
+    if not is_finite_number(rec["robustness"]) or not isinstance(rec["conjuncts"], list) \
+            or not all(is_finite_number(v) for v in rec["conjuncts"]):
         return "robustness and conjuncts must be finite numbers"
     if not isinstance(rec["violated"], bool) or not _is_int(rec["violation_step"]) or not _is_int(rec["seed"]):
         return "violated must be a bool, violation_step and seed integers"

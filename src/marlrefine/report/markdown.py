@@ -198,9 +198,10 @@ def certificate_lines(certificate: dict, fig: Path) -> list[str]:
         a, b = old[name], final.get(name)
         if b is None:
             continue
-        sep = "separate" if (b["high"] < a["low"] or a["high"] < b["low"]) else "overlap"
         if a["method"] == "exact":
             sep = "equal (exact rates)" if a["p"] == b["p"] else "differ (exact rates)"
+        else:
+            sep = "separate" if (b["high"] < a["low"] or a["high"] < b["low"]) else "overlap"
         lines.append(f"| {name} | {a['p']:.4g} [{a['low']:.4g}, {a['high']:.4g}] | "
                      f"{b['p']:.4g} [{b['low']:.4g}, {b['high']:.4g}] | {sep} |")
     some = next(iter(old.values()), None)

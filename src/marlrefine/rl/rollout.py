@@ -53,6 +53,13 @@ class DrawnStarts:
         return env.reset(seed=seeds.tolist(), params=params), params, seeds
 
 
+def nominal_draws(space, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n uniform parameter rows of ``space``, then n episode seeds, from ``rng``: the nominal
+    starts of evaluation, measurement and Type-2's guard."""
+    params = space.sample(n, rng)
+    return params, rng.integers(0, 2**31 - 1, size=len(params))
+
+
 @dataclass
 class NominalStarts(DrawnStarts):
     """Uncertain parameters drawn from the env's ParamSpace, one seed per copy."""
