@@ -206,3 +206,34 @@ def test_sub_policy_stops_once_converged_and_trains_on_otherwise():
     tr = train_sub_policy(env, sub, critic, specs=SPECS, params=params, seeds=np.zeros(1), train=cfg,
                           shaping=ShapingConfig(), progress=False)
     assert len(tr.history) == 20
+
+
+def test_episode_beta_keeps_the_margin_and_satisfies_prop_4_6():
+    """β = "episode": at fixed r and t the shaped reward strictly decreases as the violation
+    deepens (the "step" form's β (φ - t) = -safety · r cancels the margin), and Prop. 4.6's bound
+    β > r / -(φ - t) holds at every violated step."""
+    phis = np.array([-0.01, -0.5, -3.0])
+    T = 4
+    r = np.full((3, T, 1), 2.7)
+    violated = np.zeros((3, T + 1, 1), bool)
+    violated[:, 2] = True  # s_2 violated in every episode, φ = phis
+    rob = np.ones((3, T + 1, 1))
+    rob[:, 2, 0] = phis
+    ep = fake_episode(r, {"s": ~violated}, {"s": rob})
+    for time_weight in (0.0, 1.0):
+        shaped = type1_reward(ShapingConfig(beta="episode", time_weight=time_weight))(ep)[:, 1, 0]
+        assert (np.diff(shaped) < 0).all(), shaped  # deeper violation, lower reward
+        t2 = type2_reward(ShapingConfig(beta="episode", time_weight=time_weight))(ep)[:, 1, 0]
+        assert (np.diff(t2) < 0).all(), t2
+    step = type1_reward(ShapingConfig(beta="step"))(ep)[:, 1, 0]
+    assert np.allclose(step, 2.7 - 2 * 2.7)  # the margin cancels: -5.4 + 2.7 for every φ
+    rng = np.random.default_rng(0)
+    rew = rng.uniform(-10, 10, (50, 30, 2))
+    bad = rng.random((50, 30, 2)) < 0.3
+    phi = np.where(bad, -rng.exponential(1.0, bad.shape), 0.0)
+    t = np.arange(1, 31, dtype=float)[None, :, None]
+    from marlrefine.refine.shaping import episode_importance
+    beta = np.broadcast_to(episode_importance(rew, bad, t), rew.shape)
+    assert (beta[bad] > (rew / -(phi - t))[bad]).all()
+    with pytest.raises(ValueError, match="beta must be"):
+        ShapingConfig(beta="margin")

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 rtamt = pytest.importorskip("rtamt")
 
-from marlrefine.specs import Spec  # noqa: E402
+from marlrefine.specs import Spec, compose  # noqa: E402
 
 CONST = st.floats(-3, 3, allow_nan=False).map(lambda v: round(v, 3))
 
@@ -76,6 +76,19 @@ def temporal(state_str, window):
     return f"always({state_str})" if window is None else f"always[{window[0]}:{window[1]}]({state_str})"
 
 
+def check_predicate_split(spec, signals, got):
+    """BO's columns: without a disjunction their min is exactly the robustness; with one, the
+    spec's min / max tree over them is a lower bound of it (max under always), and exact on one step."""
+    cols = spec.conjunct_robustness(signals)
+    tree = spec.gp_tree(cols.shape[1])
+    if tree is None:
+        np.testing.assert_allclose(cols.min(axis=1), got, atol=0)
+        return
+    assert (compose(tree, cols) <= got + 1e-12).all()
+    first = {k: v[:, :1] for k, v in signals.items()}
+    np.testing.assert_allclose(compose(tree, spec.conjunct_robustness(first)), spec.robustness(first), atol=1e-12)
+
+
 def rtamt_robustness(formula, variables, trace):
     spec = rtamt.StlDiscreteTimeSpecification()
     for v in variables:
@@ -107,8 +120,7 @@ def test_global_robustness_matches_rtamt(terms, seed, T):
     for b in range(B):
         want = rtamt_robustness(rt_formula, "xyz", {k: v[b] for k, v in signals.items()})
         assert got[b] == pytest.approx(want, abs=1e-9, rel=1e-12)
-    # conjunct split is exact: min over columns equals the robustness
-    np.testing.assert_allclose(spec.conjunct_robustness(signals).min(axis=1), got, atol=0)
+    check_predicate_split(spec, signals, got)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -119,14 +131,13 @@ def test_local_robustness_matches_rtamt_per_agent(tree, window, seed):
     rng = np.random.default_rng(seed)
     signals = {"x": rng.normal(size=(2, T, M)), "g": rng.normal(size=(2, T))}
     got = spec.robustness(signals)
-    per_agent = spec.conjunct_robustness(signals).reshape(2, -1, M).min(axis=1)  # conjunct-major columns
+    check_predicate_split(spec, signals, got)
     for b in range(2):
         trace = {"g": signals["g"][b], **{f"x{m}": signals["x"][b, :, m] for m in range(M)}}
         wants = []
         for m in range(M):
             f = temporal(render_state(tree, lambda s: f"x{m}" if s == "x[i]" else s, True), window)
             wants.append(rtamt_robustness(f, ["g"] + [f"x{k}" for k in range(M)], trace))
-        np.testing.assert_allclose(per_agent[b], wants, atol=1e-9)
         assert got[b] == pytest.approx(min(wants), abs=1e-9)
 
 

@@ -16,6 +16,7 @@ from marlrefine.refine.shaping import ShapingConfig
 from marlrefine.refine.type1 import PolicyUpdate, update_policy
 from marlrefine.refine.type2 import SaddleStates, train_type2
 from marlrefine.rl.mappo import TrainConfig
+from marlrefine.rl.networks import ActionSpec, Architecture, Policy
 from marlrefine.rl.ppo import PPOConfig, policy_surrogate
 from marlrefine.rl.rollout import MixedStarts, ParamStarts, collect_episodes
 from marlrefine.specs import Spec
@@ -142,3 +143,74 @@ def test_seed_streams_name_the_legacy_offsets_and_rounds_get_their_own():
     assert s.for_round(0) == s
     rounds = [s.for_round(k).root for k in range(1, 6)]
     assert len(set(rounds)) == 5 and 7 not in rounds and rounds == [SeedStreams(7).for_round(k).root for k in range(1, 6)]
+
+
+def test_trajectory_gate_keeps_whole_trajectories_whose_advantage_from_the_start_is_positive():
+    """gate = "trajectory": an agent's samples are kept all together or not at all, by the sign of
+    its return from s_0 minus V_sub(s_0); the per-sample gate keeps a different subset."""
+    from marlrefine.refine.type1 import trajectory_advantage, trajectory_gate
+    from marlrefine.rl.mappo import episodes_to_samples
+
+    env = GridWorld(8)
+    sub, sub_critic = grid_networks(1)
+    ep = collect_episodes(env, sub, ParamStarts(STARTS, order="cycle"), np.random.default_rng(0),
+                          torch.Generator().manual_seed(0), critic=sub_critic, specs=SPECS)
+    gamma = 0.9
+    ep.values[::2] -= 100.0  # every other episode's V_sub(s_0) far below its return: a positive advantage
+    adv = trajectory_advantage(ep, gamma)
+    T = ep.actions.shape[1]
+    for b in range(ep.actions.shape[0]):  # by hand: Σ_t γ^t r_t (no bootstrap: no horizon cut here) - V(s_0)
+        for m in range(2):
+            live = ep.active[b, :T, m]
+            want = (gamma ** np.arange(T))[live] @ ep.rewards[b, :T, m][live] - ep.values[b, 0, m]
+            if ep.truncated[b]:
+                want += gamma ** int(live.sum()) * ep.values[b, int(live.sum()), m]
+            assert adv[b, m] == pytest.approx(want, rel=1e-6, abs=1e-6)  # values are float32
+    keep = trajectory_gate(ep, gamma).numpy()
+    samples = episodes_to_samples(ep, gamma, 0.95, sub_critic)
+    assert keep.shape == (len(samples),)
+    owner = np.broadcast_to(np.arange(ep.actions.shape[0])[:, None, None] * 2 + np.arange(2), ep.active[:, :T].shape)
+    owner = owner[ep.active[:, :T]]
+    for k in np.unique(owner):  # all or nothing per trajectory
+        assert keep[owner == k].all() or not keep[owner == k].any()
+    assert keep.any() and not keep.all()
+    with pytest.raises(ValueError, match="gate must be"):
+        PolicyUpdate(ppo=PPOConfig(), shaping=ShapingConfig(), rounds=1, rollouts=1, gamma=0.9, lam=0.9, seed=0,
+                     gate="episode")
+
+
+def test_exploring_mixture_log_prob_is_stored_and_is_the_importance_ratio():
+    """ε > 0: the behaviour log-prob is log((1-ε)π + ε/n); the trust region stays centred on π
+    (ratio 1 before an update) and the surrogate carries the weight π/μ <= 1/(1-ε)."""
+    from marlrefine.rl.mappo import episodes_to_samples
+    from marlrefine.rl.ppo import policy_surrogate
+
+    env = GridWorld(16)
+    pol, crit = grid_networks(2)
+    eps = 0.3
+    ep = collect_episodes(env, pol, ParamStarts(STARTS, order="cycle"), np.random.default_rng(0),
+                          torch.Generator().manual_seed(0), critic=crit, epsilon=eps, mixture_log_prob=True)
+    T = ep.actions.shape[1]
+    mask = ep.active[:, :T]
+    pi = np.exp(ep.log_probs[mask].astype(np.float64))
+    mu = np.exp(ep.behaviour_log_probs[mask].astype(np.float64))
+    np.testing.assert_allclose(mu, (1 - eps) * pi + eps / 3, rtol=1e-5)  # 3 grid actions
+    plain = collect_episodes(env, pol, ParamStarts(STARTS, order="cycle"), np.random.default_rng(0),
+                             torch.Generator().manual_seed(0), critic=crit, epsilon=eps)
+    assert plain.behaviour_log_probs is None and np.array_equal(plain.actions, ep.actions)
+    s = episodes_to_samples(ep, 0.99, 0.95, crit)
+    with torch.no_grad():
+        logp = pol.log_prob_features(s.features, s.actions)
+    adv = torch.ones(len(s))
+    sur, ratio, _ = policy_surrogate(logp, s.behaviour_log_prob, adv, 0.2, PPOConfig(), s.proximal_log_prob)
+    np.testing.assert_allclose(ratio.numpy(), 1.0, atol=1e-5)  # centred on π, not on the mixture
+    w = torch.exp(s.proximal_log_prob - s.behaviour_log_prob)
+    np.testing.assert_allclose(sur.numpy(), w.numpy(), rtol=1e-5)
+    assert (w <= 1 / (1 - eps) + 1e-5).all()
+    same, _, _ = policy_surrogate(logp, s.proximal_log_prob, adv, 0.2, PPOConfig())  # no mixture: weight 1
+    np.testing.assert_allclose(same.numpy(), ratio.numpy())
+    box = Policy(Architecture(obs_dim=3, state_dim=3, n_agents=1, agent_id=False,
+                              action=ActionSpec("box", low=(-1.0, 0.0), high=(1.0, 4.0))))
+    lp = np.array([[-1.0]], np.float32)
+    np.testing.assert_allclose(box.mixture_log_prob(lp, 0.2), np.log(0.8 * np.exp(-1.0) + 0.2 / 8.0), rtol=1e-6)
+    assert box.mixture_log_prob(lp, 0.0) is lp

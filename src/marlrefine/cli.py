@@ -9,6 +9,7 @@
                      [--backend local|ray] [--address auto|HOST:PORT] [--workers N] --out DIR
     marlrefine refine --run RUN [--policy DIR] [--config CONFIG]
     marlrefine report RUN
+    marlrefine check-env CONFIG [--copies 4] [--seed 0]
 
 Bad input ends with one line ``marlrefine: error: ...`` naming the problem
 and the fix, and exit status 2.
@@ -247,9 +248,11 @@ def _print_summary(metrics: dict, run: Path) -> None:
     Console().print(table)
     d = metrics["distance"]
     rk = metrics["return_kept"]
-    print(f"D_v = {d['mean']:.3f} ± {d['std']:.3f} (n = {d['n']}); return kept "
-          f"{'n/a' if rk is None else f'{rk:.3f}'}; corrected A/B/C: "
-          + " / ".join(f"{k} {b['corrected_pct']:.1f}%" for k, b in metrics["baselines"].items()))
+    norm = d.get("normalised")
+    print(f"D_v = {d['mean']:.3f} ± {d['std']:.3f}" + (f" (normalised {norm['mean']:.4f})" if norm else "")
+          + f" (n = {d['n']}); return kept {'n/a' if rk is None else f'{rk:.3f}'}; corrected A/B/C (of the recoverable "
+          "/ of all): " + " / ".join(f"{k} {b['corrected_pct']:.1f}% / {b.get('corrected_pct_all', float('nan')):.1f}%"
+                                     for k, b in metrics["baselines"].items()))
     loop = metrics.get("loop") or {}
     if loop.get("rounds"):
         per_round = "; ".join(f"π_{r['round']}: {r['recoverable']} recoverable"
@@ -310,6 +313,23 @@ def _parallel_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("local", "ray"), help="override parallel.backend (default local)")
     parser.add_argument("--workers", type=int, help="Ray actors / concurrent tasks (default parallel.workers = 2)")
     parser.add_argument("--address", help="join a running Ray cluster: auto or HOST:PORT (default: start one here)")
+
+
+def cmd_check_env(args: argparse.Namespace) -> int:
+    """The config's env against the VecEnv contract (marlrefine.envs.check), one line per check."""
+    from marlrefine.config import load_config
+    from marlrefine.envs.check import check_vec_env
+
+    cfg = load_config(args.config)
+    env = env_from(cfg, args.copies)
+    try:
+        passed = check_vec_env(env, seed=args.seed)
+    finally:
+        env.close()
+    for name in passed:
+        print(f"ok  {name}")
+    print(f"{cfg.env.id}: the env keeps the VecEnv contract ({len(passed)} checks, {args.copies} copies)")
+    return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -410,6 +430,13 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--quiet", action="store_true", help="no progress bars")
     rf.add_argument("--force", action="store_true", help=FORCE_HELP)
     rf.set_defaults(func=cmd_refine)
+
+    ce = sub.add_parser("check-env", help="check the config's env against the VecEnv contract (shapes, params, "
+                                          "determinism, snapshot/restore)")
+    ce.add_argument("config")
+    ce.add_argument("--copies", type=int, default=4, help="env copies to check (default 4)")
+    ce.add_argument("--seed", type=int, default=0)
+    ce.set_defaults(func=cmd_check_env)
 
     rp = sub.add_parser("report", help="rebuild RUN/report.md and its figures")
     rp.add_argument("run", help="run directory")

@@ -153,7 +153,14 @@ class RefineConfig:
     type2_ppo: PPOConfig = field(default_factory=_type2_ppo)  # π_safe training (Alg. 3)
     shaping: ShapingConfig = field(default_factory=ShapingConfig)
     baselines: bool = True  # also train Policy A and B
-    baseline_a_iterations: int = 0  # 0: as many as train.iterations
+    # Policy A trains until it has taken at least C's env steps, and at least this many iterations
+    baseline_a_iterations: int = 0
+    baseline_a_init: str = "fresh"  # Policy A's networks: "fresh" (the paper: from scratch) or "old" (π_old's)
+    # Alg. 2's gate: "sample" (every sample with a positive advantage from V_sub) or "trajectory"
+    # (the whole trajectory of an agent whose return from s_0 beats V_sub(s_0), the paper's wording)
+    gate: str = "sample"
+    # Type-2's PPO ratio with ε-exploration: against the exploring mixture ("mixture") or the policy alone
+    type2_log_prob: str = "mixture"
     retest: bool = True  # fresh falsification campaign of π_safe (falsify.budget per spec)
     distance_episodes: int = 1000  # n of D_v and the return kept
 
@@ -172,6 +179,10 @@ class RefineConfig:
             raise ValueError(f"refine_horizon must be >= 0 (0 = the env's horizon), got {self.refine_horizon}")
         if self.sub_init not in ("fresh", "old"):
             raise ValueError(f"sub_init must be 'fresh' or 'old', got '{self.sub_init}'")
+        for key, allowed in (("baseline_a_init", ("fresh", "old")), ("gate", ("sample", "trajectory")),
+                             ("type2_log_prob", ("mixture", "policy"))):
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"{key} must be {' or '.join(repr(a) for a in allowed)}, got '{getattr(self, key)}'")
         if self.type2_critic not in ("fresh", "copy"):
             raise ValueError(f"type2_critic must be 'fresh' or 'copy', got '{self.type2_critic}'")
 
@@ -180,7 +191,7 @@ class RefineConfig:
         """A TrainConfig for the refinement trainers (same γ, λ as π_old's training)."""
         return TrainConfig(seed=self.seed, iterations=iterations, num_envs=self.num_envs, rollouts=1,
                            gamma=train.gamma, lam=train.lam, checkpoint_every=max(iterations, 1),
-                           epsilon=epsilon, ppo=ppo or self.ppo)
+                           epsilon=epsilon, epsilon_log_prob=self.type2_log_prob, ppo=ppo or self.ppo)
 
 
 @dataclass(frozen=True)
@@ -332,6 +343,10 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
     env_table = dict(data["env"])
     if not isinstance(env_table["id"], str):
         raise ConfigError(f"{source}: [env] id must be a string such as \"gridworld\", got {env_table['id']!r}")
+    try:
+        check_name(env_table["id"], "[env] id")
+    except RunDirError as e:
+        raise ConfigError(f"{source}: {e}") from None
     env_cfg = EnvConfig(env_table.pop("id"), env_table)
     if not isinstance(data.get("specs", []), list):
         raise ConfigError(f"{source}: 'specs' must be a list of [[specs]] tables, got {data['specs']!r}")

@@ -61,7 +61,8 @@ def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], p
                         "env": {"id": cfg.env.id, **cfg.env.options},
                         **({"bo": f.bo_options()} if f.method == "bo" else {})}
             store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl", identity)
-            falsifier = make_falsifier(f.method, env.param_space, f.seed, **(f.bo_options() if f.method == "bo" else {}))
+            falsifier = make_falsifier(f.method, env.param_space, f.seed,
+                                       **({**f.bo_options(), "composition": spec.gp_tree} if f.method == "bo" else {}))
             with progress_bar(f"falsify {spec.name} ({f.method})", total=f.budget, enabled=progress) as bar:
                 done = [0]
 

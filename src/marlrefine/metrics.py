@@ -17,6 +17,7 @@ class Distance:
     std: float
     n: int
     per_episode: np.ndarray
+    normalised: dict | None = None  # mean, std of the normalised form (see policy_distance)
 
 
 def _padded_states(ep: Episodes, T: int) -> np.ndarray:
@@ -25,17 +26,43 @@ def _padded_states(ep: Episodes, T: int) -> np.ndarray:
     return np.take_along_axis(ep.states, idx[..., None], axis=1)
 
 
-def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, seeds: np.ndarray) -> Distance:
+def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, seeds: np.ndarray,
+                    n_nominal: int | None = None) -> Distance:
     """D_v(π_old || π_new), Eq. 7: per start, sqrt(Σ_t ||s_t - s'_t||²) over the global states
-    visited by both policies from the same start and seed (deterministic actions); mean ± std."""
+    visited by both policies from the same start and seed (deterministic actions); mean ± std.
+
+    Padding: both state sequences run to T = the longer episode's length + 1 states, the shorter
+    one repeating its last state. Eq. 7's sum then grows with the horizon and the state's size
+    and units, so ``normalised`` also gives, per start, the root mean square over those T steps
+    and the S state dimensions of (s_t - s'_t) / σ, σ the per-dimension standard deviation of the
+    states π_old visits from the first ``n_nominal`` starts (the nominal ones; all when None;
+    a dimension that never varies there counts with σ = 1): comparable across envs.
+    """
     n = len(params)
-    per = []
+    n_nominal = n if n_nominal is None else n_nominal
+    per, sq_per_dim, steps = [], [], []
+    moments, offset = None, 0  # (count, Σ s, Σ s²) of π_old's visited nominal states; rows done
     for (ea, keep), (eb, _) in zip(rollout_batches(env, old, params, seeds), rollout_batches(env, new, params, seeds)):
         T = int(max(ea.lengths.max(), eb.lengths.max())) + 1
-        d = _padded_states(ea, T) - _padded_states(eb, T)
-        per.append(np.sqrt((d.astype(np.float64) ** 2).sum(axis=(1, 2)))[keep])
-    per = np.concatenate(per)
-    return Distance(float(per.mean()), float(per.std()), n, per)
+        d = (_padded_states(ea, T) - _padded_states(eb, T)).astype(np.float64)
+        per.append(np.sqrt((d ** 2).sum(axis=(1, 2)))[keep])
+        sq_per_dim.append((d ** 2).sum(axis=1)[keep])
+        steps.append(np.full(len(per[-1]), T))
+        rows = np.arange(len(ea.lengths))[keep]
+        rows = rows[offset + rows < n_nominal]
+        offset += len(per[-1])
+        visited = np.arange(ea.states.shape[1])[None, :] <= ea.lengths[rows, None]  # s_0 .. s_len of π_old
+        states = ea.states[rows][visited].astype(np.float64)
+        part = np.stack([np.full(states.shape[1], len(states), float), states.sum(0), (states ** 2).sum(0)])
+        moments = part if moments is None else moments + part
+    per, sq_per_dim, steps = np.concatenate(per), np.concatenate(sq_per_dim), np.concatenate(steps)
+    count, total, total_sq = moments
+    var = total_sq / np.maximum(count, 1) - (total / np.maximum(count, 1)) ** 2
+    sigma = np.sqrt(np.maximum(var, 0.0))
+    sigma = np.where(sigma > 1e-8, sigma, 1.0)
+    norm = np.sqrt((sq_per_dim / sigma ** 2).sum(axis=1) / (steps * sq_per_dim.shape[1]))
+    return Distance(float(per.mean()), float(per.std()), n, per,
+                    {"mean": float(norm.mean()), "std": float(norm.std()), "n": n})
 
 
 def mean_return(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray) -> float:
@@ -47,3 +74,11 @@ def corrected_pct(violated_after: np.ndarray, recoverable: np.ndarray) -> float:
     if not recoverable.any():
         return 100.0
     return float(100.0 * (~violated_after[recoverable]).mean())
+
+
+def corrected_pct_all(violated_after: np.ndarray) -> float:
+    """The paper's basis: percentage of all counterexamples, irrecoverable ones included (which
+    count as not corrected), that no longer violate any spec (its ant: (185 - 10) / 185 = 94.5 %)."""
+    if not len(violated_after):
+        return 100.0
+    return float(100.0 * (~np.asarray(violated_after)).mean())

@@ -223,6 +223,9 @@ def ensure_ray(p: ParallelConfig, num_cpus: int | None = None, temp_dir: str | N
         kwargs["address"] = p.address
     else:
         kwargs.update(num_cpus=num_cpus or max(p.workers, 1), object_store_memory=256 * 2**20)
+        # workers import an [env] factory's module from the working directory, as this process does
+        path = os.pathsep.join(x for x in (os.getcwd(), os.environ.get("PYTHONPATH", "")) if x)
+        kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": path}}
         if temp_dir:
             kwargs["_temp_dir"] = temp_dir
     try:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import time
+import warnings
 from dataclasses import dataclass, replace
 from functools import cached_property, partial
 from pathlib import Path
@@ -167,7 +168,8 @@ class RunContext:
             recs = read_records(store)
             Y = np.array([r["conjuncts"] for r in recs], dtype=np.float64)
             predicted.append(predicted_violations(space, params_array(recs, space.names)[0], Y, rc.region_starts,
-                                                  threshold=rc.region_probability, seed=self.seeds.region))
+                                                  threshold=rc.region_probability, seed=self.seeds.region,
+                                                  tree=spec.gp_tree(Y.shape[1])))
         region = np.concatenate(predicted) if predicted else np.empty((0, space.dim))
         region_seeds = np.random.default_rng(self.seeds.region).integers(0, 2**31 - 1, size=len(region))
         return np.concatenate([params, region]), np.concatenate([seeds, region_seeds]), len(region)
@@ -215,22 +217,24 @@ def retest_phase(cfg: Config, safe: Policy, out: str | Path, progress: bool) -> 
 # Type-1: Alg. 1 (sub-policy) and Alg. 2 (ratio update)                        #
 # --------------------------------------------------------------------------- #
 def sub_policy_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray,
-                     starts: tuple[np.ndarray, np.ndarray]) -> MAPPOTrainer:
+                     starts: tuple[np.ndarray, np.ndarray], specs: list[Spec] | None = None,
+                     log: str = "sub.csv") -> MAPPOTrainer:
     """Alg. 1: π_sub trained from ``starts`` (params, seeds: the recoverable counterexamples
-    ``rec``, and any predicted ones), stopped early once it fixes ``rec``, checked every
-    ``sub_check_every`` iterations."""
+    ``rec``, and any predicted ones) with the penalty of ``specs`` (default all: φ_X), stopped
+    early once it violates none of them from ``rec``, checked every ``sub_check_every`` iterations."""
     rc = ctx.cfg.refine
+    specs = ctx.specs if specs is None else specs
     sub, sub_critic = ctx.start_networks(old, old_critic, ctx.seeds.sub_init)
     sub_cfg = rc.train_config(rc.sub_iterations, ctx.cfg.train)
     if rc.sub_check_every:
         sub_cfg = replace(sub_cfg, checkpoint_every=rc.sub_check_every)
 
     def converged(policy) -> bool:
-        return not ctx.recheck(policy, rec).violated.any()
+        return not replay(ctx.eval_env, policy, specs, ctx.params[rec], ctx.seeds_of_cex[rec]).violated.any()
 
-    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=ctx.specs, params=starts[0],
+    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=specs, params=starts[0],
                             seeds=starts[1], train=sub_cfg, shaping=rc.shaping, progress=ctx.progress,
-                            log_path=ctx.store.path / "logs" / "sub.csv",
+                            log_path=ctx.store.path / "logs" / log,
                             converged=converged if rc.sub_check_every else None, jitter=rc.neighbourhood)
 
 
@@ -238,24 +242,32 @@ def ratio_update_settings(ctx: RunContext, advantage: str) -> PolicyUpdate:
     rc, tc = ctx.cfg.refine, ctx.cfg.train
     return PolicyUpdate(ppo=rc.update_ppo, shaping=rc.shaping, rounds=rc.update_rounds, rollouts=rc.update_rollouts,
                         gamma=tc.gamma, lam=tc.lam, seed=ctx.seeds.ratio_update, advantage=advantage,
-                        jitter=rc.neighbourhood)
+                        jitter=rc.neighbourhood, gate=rc.gate)
 
 
 def ratio_update_phase(ctx: RunContext, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic,
-                       starts: tuple[np.ndarray, np.ndarray], advantage: str = "sub", anchor=None):
+                       starts: tuple[np.ndarray, np.ndarray], advantage: str = "sub", anchor=None,
+                       specs: list[Spec] | None = None):
     """Alg. 2: π_old updated towards π_sub from ``starts`` (params, seeds; ``advantage="one"``: Policy B)."""
-    return update_policy(ctx.train_env, old, old_critic, sub, sub_critic, specs=ctx.specs, params=starts[0],
-                         seeds=starts[1], settings=ratio_update_settings(ctx, advantage), anchor=anchor)
+    return update_policy(ctx.train_env, old, old_critic, sub, sub_critic, specs=ctx.specs if specs is None else specs,
+                         params=starts[0], seeds=starts[1], settings=ratio_update_settings(ctx, advantage),
+                         anchor=anchor)
+
+
+def type1_anchor(ctx: RunContext, old: Policy):
+    """Alg. 2's anchor, π_old's own safe nominal behaviour (None when ``[refine.update_ppo]
+    anchor_coef`` is 0); Policy B gets the same."""
+    rc = ctx.cfg.refine
+    if rc.update_ppo.anchor_coef <= 0:
+        return None
+    return safe_behaviour(ctx.anchor_env(), old, ctx.specs, rc.anchor_episodes, ctx.seeds.type1_anchor)
 
 
 def type1_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray) -> Type1Result:
     """Alg. 1 then Alg. 2 (skipped when nothing is recoverable), then the recheck; saves π_sub and π_updated."""
-    rc = ctx.cfg.refine
     predicted = 0
     if rec.any():
-        anchor = None
-        if rc.update_ppo.anchor_coef > 0:  # π_old's own safe nominal behaviour
-            anchor = safe_behaviour(ctx.anchor_env(), old, ctx.specs, rc.anchor_episodes, ctx.seeds.type1_anchor)
+        anchor = type1_anchor(ctx, old)
         params, seeds, predicted = ctx.type1_starts(rec)
         starts = (params, seeds)
         trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, old, old_critic, rec, starts))
@@ -352,36 +364,53 @@ def classify_phase(ctx: RunContext, initial: Replay, after1: Replay, after2: Rep
     return out
 
 
-def baseline_a(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray) -> BaselineResult:
-    """Policy A: MAPPO on nominal plus counterexample starts with the penalty without β (Fig. 5)."""
+def baseline_a(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray, c_steps: int) -> BaselineResult:
+    """Policy A (Fig. 5): MAPPO from fresh networks (``baseline_a_init``) on half nominal, half
+    counterexample starts with the penalty without β (β = 1), until it has taken at least C's
+    ``c_steps`` env steps (and ``baseline_a_iterations`` iterations)."""
     rc, cfg = ctx.cfg.refine, ctx.cfg
-    pol_a, crit_a = ctx.start_networks(old, old_critic, ctx.seeds.baseline_a_init)  # A starts where π_sub does
+    if rc.baseline_a_init == "old":
+        pol_a, crit_a = copy.deepcopy(old), copy.deepcopy(old_critic)
+    else:
+        pol_a, crit_a = new_networks(ctx.store.arch, ctx.seeds.baseline_a_init)
     t0 = time.perf_counter()
     steps = 0
     if rec.any():
-        tr = MAPPOTrainer(ctx.train_env, pol_a, crit_a, rc.train_config(rc.baseline_a_iterations or cfg.train.iterations,
-                                                                        cfg.train),
-                          MixedStarts(ctx.params[rec], ctx.seeds_of_cex[rec], 0.5), ctx.specs,
-                          type1_reward(rc.shaping, use_beta=False))
+        # an iteration takes at most num_envs x horizon steps; 4x that many iterations as the cap
+        per_iteration = rc.num_envs * ctx.train_env.horizon
+        cap = max(rc.baseline_a_iterations, 1) + 4 * -(-c_steps // per_iteration)
+        train = replace(rc.train_config(cap, cfg.train), checkpoint_every=1)
+        tr = MAPPOTrainer(ctx.train_env, pol_a, crit_a, train, MixedStarts(ctx.params[rec], ctx.seeds_of_cex[rec], 0.5),
+                          ctx.specs, type1_reward(rc.shaping, use_beta=False))
         tr.train(ctx.store.path / "logs" / "baseline_a.csv", progress=ctx.progress,
-                 label="baseline A (penalty without β)")
+                 label="baseline A (penalty without β)",
+                 on_checkpoint=lambda t: t.env_steps >= c_steps and len(t.history) >= rc.baseline_a_iterations)
         steps = tr.env_steps
     ctx.store.save_policy("A", pol_a, crit_a, steps=steps)
-    return BaselineResult(steps, time.perf_counter() - t0, ctx.recheck(pol_a))
+    return BaselineResult(steps, time.perf_counter() - t0, ctx.recheck(pol_a),
+                          {"init": rc.baseline_a_init, "steps_of_c": int(c_steps)})
 
 
-def baseline_b(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray, type1: Type1Result) -> BaselineResult:
-    """Policy B: Alg. 2 towards the same π_sub with the advantage fixed to 1 (the single-agent method)."""
+def baseline_b(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray) -> BaselineResult:
+    """Policy B (Fig. 5, the single-agent method): for each violated spec in turn, its own π_sub
+    (Alg. 1 with that spec's penalty, from that spec's recoverable counterexamples), then Alg. 2
+    towards it with the advantage fixed to 1; no Type-2. Anchored as C's Alg. 2 is."""
     t0 = time.perf_counter()
-    sub, sub_critic = ctx.store.load_policy("sub")
-    if rec.any():
-        pol_b, crit_b, stats = ratio_update_phase(ctx, old, old_critic, sub, sub_critic,
-                                                  (ctx.params[rec], ctx.seeds_of_cex[rec]), advantage="one")
-        steps = type1.steps_sub + stats.env_steps
-    else:
-        pol_b, crit_b, steps = old, old_critic, 0
+    pol_b, crit_b, steps, subs = old, old_critic, 0, 0
+    anchor = type1_anchor(ctx, old) if rec.any() else None
+    for spec in ctx.specs:
+        rows = rec & np.array([c.spec == spec.name for c in ctx.counterexamples], dtype=bool)
+        if not rows.any():
+            continue
+        starts = (ctx.params[rows], ctx.seeds_of_cex[rows])
+        trainer = sub_policy_phase(ctx, old, old_critic, rows, starts, specs=[spec], log=f"baseline_b_{spec.name}.csv")
+        pol_b, crit_b, stats = ratio_update_phase(ctx, pol_b, crit_b, trainer.policy, trainer.critic, starts,
+                                                  advantage="one", anchor=anchor, specs=[spec])
+        steps += trainer.env_steps + stats.env_steps
+        subs += 1
     ctx.store.save_policy("B", pol_b, crit_b, steps=steps)
-    return BaselineResult(steps, time.perf_counter() - t0 + type1.seconds.get("type1_sub", 0.0), ctx.recheck(pol_b))
+    return BaselineResult(steps, time.perf_counter() - t0, ctx.recheck(pol_b),
+                          {"anchor": anchor is not None, "sub_policies": subs})
 
 
 @dataclass
@@ -400,10 +429,10 @@ class Baselines:
 
 def baselines_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray, type1: Type1Result,
                     type2: Type2Result) -> Baselines:
-    a = baseline_a(ctx, old, old_critic, rec)
-    b = baseline_b(ctx, old, old_critic, rec, type1)
     c = BaselineResult(type1.steps_sub + type1.steps_update + type2.steps, sum(type1.seconds.values()) + type2.seconds,
                        type2.after)
+    a = baseline_a(ctx, old, old_critic, rec, c.steps)
+    b = baseline_b(ctx, old, old_critic, rec)
     return Baselines({"A": a, "B": b, "C": c})
 
 
@@ -419,10 +448,12 @@ def measure_phase(cfg: Config, old: Policy, safe: Policy, counterexamples: list[
     rng = np.random.default_rng(seeds.measure)
     nominal, nominal_seeds = nominal_draws(env.param_space, cfg.refine.distance_episodes, rng)
     cp, cs = params_array(counterexamples, env.param_space.names)
-    dist = policy_distance(env, old, safe, np.concatenate([nominal, cp]), np.concatenate([nominal_seeds, cs]))
+    dist = policy_distance(env, old, safe, np.concatenate([nominal, cp]), np.concatenate([nominal_seeds, cs]),
+                           n_nominal=len(nominal))
     r_old = mean_return(env, old, nominal, nominal_seeds)
     r_new = mean_return(env, safe, nominal, nominal_seeds)
-    return Measurement({"mean": dist.mean, "std": dist.std, "n": dist.n}, r_old, r_new, time.perf_counter() - t0)
+    return Measurement({"mean": dist.mean, "std": dist.std, "n": dist.n, "normalised": dist.normalised}, r_old, r_new,
+                       time.perf_counter() - t0)
 
 
 def certify_phase(cfg: Config, out: Path, old: Policy, final: Policy, final_campaign: Path, progress: bool) -> dict:
@@ -442,13 +473,17 @@ def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy, counterexam
     """One GIF per spec: a counterexample under π_old (left) and the refined policy (right: π_final
     of the loop), paper Fig. 3 e-h; then up to ``max_unresolved`` of the loop's unresolved
     counterexamples the same way (``figures/unresolved_<k>.gif``)."""
-    from marlrefine.envs import make_env
+    from marlrefine.envs import EnvError, make_env
     from marlrefine.report.replays import can_render, episode_frames, pick_counterexample, side_by_side, write_gif
 
     probe = env_from(cfg, 1)
     if cfg.run.replay_every < 1 or not can_render(probe):
         return []
-    env = make_env(cfg.env.id, 1, **{**cfg.env.options, "render_mode": "rgb_array"})
+    try:
+        env = make_env(cfg.env.id, 1, **{**cfg.env.options, "render_mode": "rgb_array"})
+    except EnvError as e:  # e.g. a plug-in factory without render_mode: no replays, the run goes on
+        warnings.warn(f"replays skipped: {e}", RuntimeWarning, stacklevel=2)
+        return []
     as_json = [c.to_json() for c in counterexamples]
     shown = [(pick_counterexample(as_json, spec.name), f"replay_{spec.name}", False) for spec in specs_from(cfg)]
     shown += [(c.to_json(), f"unresolved_{k}", True) for k, c in enumerate(list(unresolved)[:max_unresolved])]
@@ -457,8 +492,13 @@ def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy, counterexam
         if c is None:
             continue
         (params,), (seed,) = params_array([c], probe.param_space.names)
-        frames = side_by_side(episode_frames(env, old, params, seed, cfg.run.replay_every),
-                              episode_frames(env, safe, params, seed, cfg.run.replay_every))
+        try:
+            frames = side_by_side(episode_frames(env, old, params, seed, cfg.run.replay_every),
+                                  episode_frames(env, safe, params, seed, cfg.run.replay_every))
+        except NotImplementedError:  # a PettingZoo env without render(): no replays, the run goes on
+            warnings.warn(f"replays skipped: env '{cfg.env.id}' does not implement render()", RuntimeWarning,
+                          stacklevel=2)
+            return []
         rel = Path("figures") / f"{name}.gif"
         write_gif(out / rel, frames)
         replays.append({"spec": c["spec"], "path": rel.as_posix(), "class": c.get("class"), "params": c["params"],

@@ -19,7 +19,7 @@ from marlrefine.config import Config, ConfigError
 from marlrefine.experiment import check_trained_on, require_specs, train_policy
 from marlrefine.falsify.store import read_records
 from marlrefine.loop import run_loop
-from marlrefine.metrics import corrected_pct
+from marlrefine.metrics import corrected_pct, corrected_pct_all
 from marlrefine.phases import (Baselines, RunContext, SeedStreams, baselines_phase, classify_phase, falsify_phase,
                                certify_phase, measure_phase, replays_phase, resumable, retest_phase, type1_phase,
                                type2_phase)
@@ -77,8 +77,9 @@ def refine_counterexamples(run: Run, old, old_critic, seeds: SeedStreams | None 
                               lambda: baselines_phase(ctx, old, old_critic, rec, type1, type2))
     out = {"n": len(ctx.counterexamples), "recoverable": int(rec.sum()), "classes": classes, "baselines": {}}
     for key, b in (baselines.results if baselines else {}).items():
-        out["baselines"][key] = {"corrected_pct": corrected_pct(b.after.violated, rec), "steps": int(b.steps),
-                                 "seconds": float(b.seconds)}
+        out["baselines"][key] = {"corrected_pct": corrected_pct(b.after.violated, rec),
+                                 "corrected_pct_all": corrected_pct_all(b.after.violated), "steps": int(b.steps),
+                                 "seconds": float(b.seconds), **b.details}
     return out
 
 

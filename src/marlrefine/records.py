@@ -181,13 +181,17 @@ class BaselineResult:
     steps: int
     seconds: float
     after: Replay
+    # how the policy was made, reported beside its figures: A's "init" ("fresh" | "old"); B's
+    # "anchor" (bool) and "sub_policies" (one per violated spec)
+    details: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
-        return {"steps": self.steps, "seconds": self.seconds, "after": self.after.to_json()}
+        return {"steps": self.steps, "seconds": self.seconds, "after": self.after.to_json(), **self.details}
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> "BaselineResult":
-        return cls(d["steps"], d["seconds"], Replay.from_json(d["after"]))
+        details = {k: v for k, v in d.items() if k not in ("steps", "seconds", "after")}
+        return cls(d["steps"], d["seconds"], Replay.from_json(d["after"]), details)
 
 
 @dataclass

@@ -52,7 +52,7 @@ _ARTIFACTS = {
     "initial": ("phases/initial.json",),
     "type1": ("policies/sub", "policies/updated", "logs/sub.csv", "phases/type1.json"),
     "type2": ("policies/safe", "logs/type2*.csv", "phases/type2.json"),
-    "baselines": ("policies/A", "policies/B", "logs/baseline_a.csv", "phases/baselines.json"),
+    "baselines": ("policies/A", "policies/B", "logs/baseline_a.csv", "logs/baseline_b_*.csv", "phases/baselines.json"),
     "retest": ("retest", "phases/retest.json"),
     "measure": ("phases/measure.json",),
     "loop": ("rounds", "confirm", "policies/final", "phases/loop.json"),
@@ -60,7 +60,7 @@ _ARTIFACTS = {
     "certify": ("certify", "phases/certify.json"),
 }
 # refinement options that only their own phase reads
-_REFINE_OWN = {"baselines": ("baselines", "baseline_a_iterations"), "retest": ("retest",),
+_REFINE_OWN = {"baselines": ("baselines", "baseline_a_iterations", "baseline_a_init"), "retest": ("retest",),
                "measure": ("distance_episodes",)}
 
 
@@ -111,8 +111,6 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
            "type1": refine, "type2": refine, "replays": {**refine, "[run] replay_every": digest(cfg.run.replay_every)}}
     for phase, keys in _REFINE_OWN.items():
         extra = {k: refine_all[k] for k in keys}
-        if phase == "baselines":
-            extra["train.iterations"] = cfg.train.iterations  # Policy A's default length
         out[phase] = {**refine, f"[refine] {', '.join(keys)}": digest(extra)}
     out["retest"]["[falsify]"] = digest(falsify_options)
     loop_options = {k: v for k, v in asdict(cfg.loop).items() if k != "max_rounds"}

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import ast
 from dataclasses import dataclass, fields, is_dataclass
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping, Sequence, Union
 
 import numpy as np
 
@@ -442,6 +442,74 @@ def _signals_in(node: object) -> set[str]:
 
 
 # --------------------------------------------------------------------------- #
+# Boolean structure: one GP per predicate, composed by min / max              #
+# --------------------------------------------------------------------------- #
+# A composition tree over the columns of conjunct_robustness: a column index, or
+# ("min" | "max", (children, ...)). min composes a conjunction, max a disjunction.
+GPTree = Union[int, tuple]
+
+
+def boolean_split(state: object, negated: bool = False) -> tuple[GPTree, list[object]]:
+    """A state formula's and/or/implies/not structure, at any depth, as a min/max tree over its
+    predicates (negation pushed to them by De Morgan; ``implies(p, q)`` is ``not p or q``);
+    returns (tree over leaf numbers 0..n-1, the n leaf states in that order)."""
+    leaves: list[object] = []
+
+    def split(node, neg) -> GPTree:
+        if isinstance(node, Extremum) and node.text in ("and", "or"):
+            op = "min" if (node.text == "and") != neg else "max"
+            return op, tuple(split(a, neg) for a in node.args)
+        if isinstance(node, Implies):
+            return ("min" if neg else "max"), (split(node.premise, not neg), split(node.conclusion, neg))
+        if isinstance(node, Not):
+            return split(node.arg, not neg)
+        leaves.append(Not(node) if neg else node)
+        return len(leaves) - 1
+
+    return split(state, negated), leaves
+
+
+def _shifted(tree: GPTree, column) -> GPTree:
+    """``tree`` with each leaf number l replaced by ``column(l)``."""
+    if isinstance(tree, int):
+        return column(tree)
+    return tree[0], tuple(_shifted(t, column) for t in tree[1])
+
+
+def _has_max(tree: GPTree) -> bool:
+    return not isinstance(tree, int) and (tree[0] == "max" or any(_has_max(t) for t in tree[1]))
+
+
+def compose(tree: GPTree, Y):
+    """Compose the columns of ``Y`` (…, K), numpy or torch, by ``tree``: the spec's robustness
+    from its predicates' (exact where min / max commute with the time and agent minima, a
+    lower bound where a disjunction sits under ``always``, as in per-predicate GP falsification)."""
+    if isinstance(tree, int):
+        return Y[..., tree]
+    values = [compose(t, Y) for t in tree[1]]
+    if isinstance(Y, np.ndarray):
+        reduce = np.minimum if tree[0] == "min" else np.maximum
+    else:
+        import torch
+        reduce = torch.minimum if tree[0] == "min" else torch.maximum
+    out = values[0]
+    for v in values[1:]:
+        out = reduce(out, v)
+    return out
+
+
+def holds_probability(tree: GPTree, q: np.ndarray) -> np.ndarray:
+    """P(the composition holds) from each column's probability of holding ``q`` (…, K),
+    the columns independent: a conjunction multiplies, a disjunction fails only if all fail."""
+    if isinstance(tree, int):
+        return q[..., tree]
+    parts = [holds_probability(t, q) for t in tree[1]]
+    if tree[0] == "min":
+        return np.prod(np.stack(parts, -1), axis=-1)
+    return 1.0 - np.prod(1.0 - np.stack(parts, -1), axis=-1)
+
+
+# --------------------------------------------------------------------------- #
 # Spec                                                                        #
 # --------------------------------------------------------------------------- #
 class Spec:
@@ -461,6 +529,14 @@ class Spec:
         self.name, self.scope, self.formula = str(name), scope, str(formula)
         self.terms: tuple[Conjunct, ...] = _Parser(self.name, scope, self.formula).parse()
         self._signal_names = frozenset(n for c in self.terms for n in _signals_in(c.state))
+        # the predicates of every conjunct (one GP each) and each conjunct's tree over them
+        leaves, trees = [], []
+        for c in self.terms:
+            tree, states = boolean_split(c.state)
+            trees.append(_shifted(tree, lambda k, base=len(leaves): base + k))
+            leaves += [Conjunct(st, c.start, c.stop) for st in states]
+        self.leaves: tuple[Conjunct, ...] = tuple(leaves)
+        self._trees = tuple(trees)
 
     def __repr__(self) -> str:
         return f"Spec({self.name!r}, {self.scope!r}, {self.formula!r})"
@@ -523,20 +599,21 @@ class Spec:
             alive = np.arange(T)[None, :] < lengths[:, None]
         return arrays, B, T, n_agents, alive
 
-    def _term_values(self, signals, lengths, boolean: bool = False):
-        """Per conjunct, the state valuation in scope layout: robustness with
-        +inf where masked, or (``boolean``) the Boolean semantics with True
-        where masked. Both reduce with min (min of bools is logical and)."""
+    def _term_values(self, signals, lengths, boolean: bool = False, terms: tuple[Conjunct, ...] | None = None):
+        """Per conjunct (or per term of ``terms``), the state valuation in scope layout: robustness
+        with +inf where masked, or (``boolean``) the Boolean semantics with True where masked.
+        Both reduce with min (min of bools is logical and)."""
         arrays, B, T, M, alive = self._prepare(signals, lengths)
         ctx = _Ctx(arrays, self.scope, self)
-        raws = [c.state.holds(ctx) if boolean else c.state.evaluate(ctx) for c in self.terms]
+        terms = self.terms if terms is None else terms
+        raws = [c.state.holds(ctx) if boolean else c.state.evaluate(ctx) for c in terms]
         if self.scope != "global" and M is None:
             raise SpecError(f"spec '{self.name}': a {self.scope} spec needs at least one per-agent or per-pair signal")
         extra = {"global": 0, "local": 1, "mutual": 2}[self.scope]
         full = (B, T) + (M,) * extra
         neutral = True if boolean else np.inf
         out = []
-        for c, raw in zip(self.terms, raws):
+        for c, raw in zip(terms, raws):
             mask = alive.copy()
             mask[:, : c.start] = False
             if c.stop is not None:
@@ -605,13 +682,15 @@ class Spec:
         return self.step_satisfied(signals, lengths).all(axis=1)
 
     def conjunct_robustness(self, signals, lengths=None) -> np.ndarray:
-        """(B,K) robustness per conjunct; a local spec's agents are conjuncts too.
+        """(B,K) robustness per predicate of the spec's Boolean structure (``leaves``: each
+        top-level conjunct split at every and / or / implies, at any depth), the columns BO
+        models with one GP each; a local spec's agents are columns too.
 
-        Columns are conjunct-major: for a local spec with C conjuncts and M
-        agents, column c*M + m is conjunct c of agent m. The row-wise min equals
-        ``robustness``.
+        Columns are predicate-major: for a local spec with L predicates and M agents, column
+        l*M + m is predicate l of agent m. ``compose(self.gp_tree(K), ·)`` composes them; for a
+        spec without a disjunction that is the row-wise min, which equals ``robustness``.
         """
-        terms, B, T, M = self._term_values(signals, lengths)
+        terms, B, T, M = self._term_values(signals, lengths, terms=self.leaves)
         cols = []
         for v in terms:
             if self.scope == "local":
@@ -619,6 +698,17 @@ class Spec:
             else:
                 cols.append(v.reshape(B, T, -1).min(axis=2).min(axis=1)[:, None])
         return np.concatenate(cols, axis=1)
+
+    def gp_tree(self, columns: int) -> GPTree | None:
+        """How the ``columns`` of :meth:`conjunct_robustness` compose into the spec's robustness
+        (min over conjuncts and agents of each conjunct's and/or tree); None when that is the
+        plain min over all columns (no disjunction anywhere)."""
+        if not any(_has_max(t) for t in self._trees):
+            return None
+        if self.scope != "local":
+            return "min", self._trees
+        M = columns // len(self.leaves)
+        return "min", tuple(_shifted(t, lambda l, m=m: l * M + m) for t in self._trees for m in range(M))
 
     def first_violation(self, signals, lengths=None) -> np.ndarray:
         """(B,) first step where the spec is violated, -1 where never."""

@@ -149,6 +149,9 @@ class ParamSpace:
         return [{n: (int(v) if z else float(v)) for n, v, z in zip(self.names, row, self.integer)} for row in p]
 
 
+SIGNAL_KINDS = ("global", "agent", "pair")  # signal_shapes values: (B,), (B,M), (B,M,M)
+
+
 class VecEnv(ABC):
     """B copies of a cooperative M-agent env stepped together with numpy arrays.
 

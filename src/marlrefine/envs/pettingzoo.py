@@ -13,7 +13,7 @@ from typing import Any, Callable
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from marlrefine.envs.base import EnvError, VecEnv
+from marlrefine.envs.base import SIGNAL_KINDS, EnvError, VecEnv
 
 
 class VecEnvParallel(ParallelEnv):
@@ -103,7 +103,11 @@ class _Copies:
         if missing:
             raise EnvError(f"the signal function did not return {sorted(missing)}")
         for k in self.signal_names:
-            self.buf["sig_" + k][b] = np.asarray(raw[k], np.float64)
+            value, want = np.asarray(raw[k], np.float64), self.buf["sig_" + k].shape[1:]
+            if value.shape != want:  # never broadcast: a scalar declared 'agent' would hide a bug
+                raise EnvError(f"signal '{k}' has shape {value.shape} but its signal_shapes kind needs {want} "
+                               f"(global: a scalar, agent: (M,), pair: (M, M)); fix the signal or its kind")
+            self.buf["sig_" + k][b] = value
 
     def _active(self, b: int) -> None:
         self.buf["active"][b] = [a in self.envs[b].agents for a in self.agent_names]
@@ -261,6 +265,10 @@ class ParallelEnvVec(VecEnv):
         if num_envs < 1 or horizon < 1 or n_workers < 1:
             raise EnvError(f"{env_id}: num_envs, horizon and n_workers must be >= 1")
         self.env_id, self.num_envs, self.horizon = env_id, int(num_envs), int(horizon)
+        for name, kind in dict(signal_shapes).items():
+            if kind not in SIGNAL_KINDS:
+                raise EnvError(f"{env_id}: signal_shapes['{name}'] is {kind!r}; use one of "
+                               f"{', '.join(map(repr, SIGNAL_KINDS))}")
         self.param_space, self.signal_shapes = param_space, dict(signal_shapes)
         probe = make_env()
         self.agent_names = tuple(probe.possible_agents)

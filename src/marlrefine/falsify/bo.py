@@ -1,7 +1,9 @@
 """Bayesian optimisation falsifier on BoTorch (paper §3.2).
 
-One SingleTaskGP per spec conjunct (a local spec's agents are conjuncts
-too), composed by min in a Monte-Carlo objective; q-batch log expected
+One SingleTaskGP per predicate of the spec's Boolean structure (a local spec's
+agents are columns too), composed by the spec's min / max tree (``Spec.gp_tree``:
+min for and, max for or, at any depth; a plain min without a disjunction) in a
+Monte-Carlo objective; q-batch log expected
 improvement maximised over a large Sobol candidate set (or every valid point
 of a small integer space); inputs in the unit cube, outputs standardised.
 After each counterexample a ball around it is removed from the candidates,
@@ -20,6 +22,7 @@ numpy); the q-batch is picked greedily, each pick removing the candidates within
 from __future__ import annotations
 
 import warnings
+from typing import Callable
 
 import numpy as np
 import torch
@@ -27,6 +30,7 @@ import torch
 from marlrefine.envs.base import ParamSpace
 from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.sobol import sobol_points
+from marlrefine.specs import GPTree, compose
 
 
 ACQUISITIONS = ("qlogei", "fast")
@@ -41,8 +45,12 @@ class BOFalsifier(Falsifier):
     method = "bo"
 
     def __init__(self, space: ParamSpace, seed: int = 0, initial: int = 10, candidates: int = 2048,
-                 exclusion_radius: float = 0.05, mc_samples: int = 128, acquisition: str = "qlogei"):
+                 exclusion_radius: float = 0.05, mc_samples: int = 128, acquisition: str = "qlogei",
+                 composition: Callable[[int], GPTree | None] | None = None):
+        """``composition(K)``: how the K columns told compose into the robustness (a spec's
+        ``gp_tree``); None: their min."""
         super().__init__(space, seed)
+        self.composition = composition
         if initial < 1 or candidates < 1 or exclusion_radius < 0:
             raise ValueError("bo: initial and candidates must be >= 1, exclusion_radius >= 0")
         if acquisition not in ACQUISITIONS:
@@ -54,6 +62,13 @@ class BOFalsifier(Falsifier):
         self.fallbacks = 0
         grid = space.grid()
         self._grid = grid if grid is not None and len(grid) <= candidates else None  # small: every point
+
+    def lowest(self, Y):
+        """The composed robustness of columns ``Y`` (…, K), numpy or torch (min without a tree)."""
+        tree = self.composition(Y.shape[-1]) if self.composition is not None else None
+        if tree is not None:
+            return compose(tree, Y)
+        return Y.min(axis=-1) if isinstance(Y, np.ndarray) else Y.min(dim=-1).values
 
     # -- candidates ---------------------------------------------------------- #
     def candidate_set(self) -> np.ndarray:
@@ -142,8 +157,8 @@ class BOFalsifier(Falsifier):
 
         model, Y = self.fit_model()
         # minimise the spec robustness = maximise the objective -min_k y_k
-        objective = GenericMCObjective(lambda Z, X=None: -Z.min(dim=-1).values)
-        best_f = float((-Y.min(axis=1)).max())
+        objective = GenericMCObjective(lambda Z, X=None: -self.lowest(Z))
+        best_f = float((-self.lowest(Y)).max())
         sampler = SobolQMCNormalSampler(torch.Size([self.mc_samples]), seed=self.seed + len(self.X))
         acq = qLogExpectedImprovement(model, best_f=best_f, sampler=sampler, objective=objective)
         choices = torch.as_tensor(self.space.to_unit(cand), dtype=torch.float64)
@@ -170,11 +185,11 @@ class BOFalsifier(Falsifier):
         u = self.space.to_unit(cand)
         mean, std = posterior_marginals(models, torch.as_tensor(u, dtype=torch.float64))
         z = np.random.default_rng(self.seed + len(self.X)).standard_normal((self.mc_samples, 1, mean.shape[1]))
-        lowest = (mean[None] + std[None] * z).min(-1)  # (S, N): min over conjuncts
-        best = float(Y.min(axis=1).min())
+        lowest = self.lowest(mean[None] + std[None] * z)  # (S, N): composed over the columns
+        best = float(self.lowest(Y).min())
         gain = np.maximum(best - lowest, 0.0).mean(0)  # EI of the min robustness below the best so far
         # candidates with no gain at all are ranked by how far below the best their mean reaches
-        score = np.where(gain > 0, np.log(np.maximum(gain, 1e-300)), -1e6 - (mean.min(-1) - best))
+        score = np.where(gain > 0, np.log(np.maximum(gain, 1e-300)), -1e6 - (self.lowest(mean) - best))
         picked, alive = [], np.ones(len(u), bool)
         r2 = self.exclusion_radius ** 2
         for _ in range(min(n, len(u))):

@@ -8,6 +8,16 @@ penalty never vanishes (with the step index t, a boundary violation
 φ_X(s') per agent is the sum, over the specs that agent violates at s', of
 their (non-positive) robustness; attribution follows the scope: local, the
 agent itself; mutual, both agents of the pair; global, every agent.
+
+β (Prop. 4.6 asks for β_h > r_h / (t'_h - φ_h) at every violated step h) comes in two forms:
+
+* ``"episode"`` (default): one β per episode and agent, the safety factor times the largest
+  φ-free bound max(r_h, 0) / t'_h over the episode's violated steps. Since φ_h <= 0, that bound is
+  at least r_h / (t'_h - φ_h) whatever the margin, so Prop. 4.6 holds at every step, and as β does
+  not depend on φ the penalty β (φ - t') still grows with the violation margin (paper §4: "the
+  penalty increases with an increase in the margin of violation").
+* ``"step"``: β_h = safety · max(r_h, 0) / (t'_h - φ_h) per step (earlier releases). Where r_h > 0
+  the penalty is then β_h (φ_h - t'_h) = -safety · r_h whatever φ_h is: the margin cancels.
 """
 
 from __future__ import annotations
@@ -22,7 +32,8 @@ from marlrefine.rl.rollout import Episodes
 
 @dataclass(frozen=True)
 class ShapingConfig:
-    safety_factor: float = 2.0  # β_t = safety · r_t / (t' - φ), so β_t exceeds Prop. 4.6's bound
+    safety_factor: float = 2.0  # β = safety · Prop. 4.6's bound, so β exceeds it
+    beta: str = "episode"  # "episode" (φ-free, the margin kept) or "step" (per step, the margin cancels)
     beta_floor: float = 1.0  # β when the bound is <= 0 (r_t <= 0)
     beta_cap: float = 100.0
     delta: float = 3.0  # Type-2 reward for each safe step beyond the saddle state
@@ -30,6 +41,12 @@ class ShapingConfig:
     # 0 keeps it at β(φ - 1), so that delaying a violation (Type-2's first step towards avoiding
     # it) is not punished by a larger penalty.
     time_weight: float = 0.0
+
+    def __post_init__(self):
+        if self.beta not in ("episode", "step"):
+            raise ValueError(f"beta must be 'episode' (one β per episode, the margin kept) or 'step', got '{self.beta}'")
+        if self.safety_factor <= 1 or not 0 < self.beta_floor <= self.beta_cap:
+            raise ValueError("safety_factor must be > 1 and 0 < beta_floor <= beta_cap")
 
 
 def importance_factor(reward: np.ndarray, phi: np.ndarray, t: np.ndarray, safety_factor: float = 2.0,
@@ -42,6 +59,23 @@ def importance_factor(reward: np.ndarray, phi: np.ndarray, t: np.ndarray, safety
     denom = np.maximum(t - np.minimum(phi, 0.0), 1.0)
     bound = np.maximum(reward, 0.0) / denom
     return np.clip(safety_factor * bound, floor, cap)
+
+
+def episode_importance(reward: np.ndarray, violated: np.ndarray, t: np.ndarray, safety_factor: float = 2.0,
+                       floor: float = 1.0, cap: float = 100.0) -> np.ndarray:
+    """(B,1,M) β per episode and agent: safety · max over the violated steps h of max(r_h, 0) / t'_h,
+    clipped to [floor, cap]. It exceeds Prop. 4.6's bound r_h / (t'_h - φ_h) at every violated step
+    for every φ_h <= 0, and does not depend on φ, so β (φ - t') keeps the violation margin."""
+    reward, t = np.broadcast_arrays(np.asarray(reward, float), np.asarray(t, float))
+    bound = np.where(violated, np.maximum(reward, 0.0) / np.maximum(t, 1.0), 0.0)
+    return np.clip(safety_factor * bound.max(axis=1, keepdims=True), floor, cap)
+
+
+def beta_of(cfg: ShapingConfig, reward: np.ndarray, phi: np.ndarray, violated: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """β of ``cfg.beta``'s form, broadcastable to (B,T,M)."""
+    if cfg.beta == "episode":
+        return episode_importance(reward, violated, t, cfg.safety_factor, cfg.beta_floor, cfg.beta_cap)
+    return importance_factor(reward, phi, t, cfg.safety_factor, cfg.beta_floor, cfg.beta_cap)
 
 
 def violation_terms(ep: Episodes, specs: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -75,7 +109,7 @@ def type1_reward(cfg: ShapingConfig, use_beta: bool = True):
         violated, phi, _ = violation_terms(ep)
         r = ep.env_rewards
         t1 = penalty_time(cfg, r.shape[1])
-        beta = importance_factor(r, phi, t1, cfg.safety_factor, cfg.beta_floor, cfg.beta_cap) if use_beta else 1.0
+        beta = beta_of(cfg, r, phi, violated, t1) if use_beta else 1.0
         return np.where(violated, r + beta * (phi - t1), r)
     return shape
 
@@ -88,6 +122,5 @@ def type2_reward(cfg: ShapingConfig):
         violated, phi, _ = violation_terms(ep)
         r = ep.env_rewards
         t1 = penalty_time(cfg, r.shape[1])
-        beta = importance_factor(r, phi, t1, cfg.safety_factor, cfg.beta_floor, cfg.beta_cap)
-        return np.where(violated, beta * (phi - t1), cfg.delta)
+        return np.where(violated, beta_of(cfg, r, phi, violated, t1) * (phi - t1), cfg.delta)
     return shape

@@ -6,9 +6,12 @@ the Type-1 reward r + β_t (φ_X(s') - t').
 
 Alg. 2: π_old is updated by the clipped surrogate with ratio
 π_old(a|s) / π_sub(a|s) (Eq. 4) times the advantage from V_sub, on π_sub's
-actions, keeping only the samples whose advantage is positive; V_old is
-regressed to the returns. Policy B (the single-agent method) is the same
-update with the advantage fixed to 1.
+actions, keeping only the samples whose advantage is positive (``gate =
+"sample"``) or the whole trajectories of an agent whose advantage from its start,
+return minus V_sub(s_0), is positive (``gate = "trajectory"``: the paper's "the
+advantage of taking all actions a_l in π_sub for failure trajectory ξ_fl is
+positive"); V_old is regressed to the returns. Policy B (the single-agent method)
+is the same update with the advantage fixed to 1 on every sample.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from marlrefine.refine.shaping import ShapingConfig, type1_reward
 from marlrefine.rl.mappo import MAPPOTrainer, TrainConfig, concat_samples, episodes_to_samples
 from marlrefine.rl.networks import Critic, Policy
 from marlrefine.rl.ppo import PPOConfig, make_optimizer, ppo_update
-from marlrefine.rl.rollout import ParamStarts, collect_episodes
+from marlrefine.rl.rollout import Episodes, ParamStarts, collect_episodes, gae
 from marlrefine.specs import Spec
 
 
@@ -80,10 +83,27 @@ class PolicyUpdate:
     seed: int
     advantage: str = "sub"
     jitter: float = 0.0
+    gate: str = "sample"  # with advantage "sub": keep positive samples, or whole positive trajectories
 
     def __post_init__(self):
         if self.advantage not in ("sub", "one"):
             raise ValueError("advantage must be 'sub' (from V_sub, positive only) or 'one' (Policy B)")
+        if self.gate not in ("sample", "trajectory"):
+            raise ValueError(f"gate must be 'sample' or 'trajectory', got '{self.gate}'")
+
+
+def trajectory_advantage(ep: Episodes, gamma: float) -> np.ndarray:
+    """(B,M) each agent's advantage over its whole trajectory: the discounted return from s_0
+    (bootstrapped where the horizon cut it) minus V(s_0), i.e. GAE with λ = 1 at t = 0."""
+    return gae(ep, gamma, 1.0)[0][:, 0]
+
+
+def trajectory_gate(ep: Episodes, gamma: float) -> torch.Tensor:
+    """Per flat sample (the order of :func:`episodes_to_samples`): True where the sample's
+    trajectory, for its agent, has a positive :func:`trajectory_advantage`."""
+    T = ep.actions.shape[1]
+    keep = np.broadcast_to((trajectory_advantage(ep, gamma) > 0)[:, None, :], ep.active[:, :T].shape)
+    return torch.as_tensor(keep[ep.active[:, :T]])
 
 
 def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic, *,
@@ -105,11 +125,15 @@ def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub
         batches = [collect_episodes(env, sub, start, rng, gen, critic=sub_critic, specs=specs,
                                     reward_shaping=type1_reward(s.shaping)) for _ in range(s.rollouts)]
         steps += sum(ep.num_steps for ep in batches)
-        samples = concat_samples([episodes_to_samples(ep, s.gamma, s.lam, sub_critic) for ep in batches])
-        n_samples += len(samples)
-        if s.advantage == "sub":
+        parts = [episodes_to_samples(ep, s.gamma, s.lam, sub_critic) for ep in batches]
+        n_samples += sum(len(p) for p in parts)
+        if s.advantage == "sub" and s.gate == "trajectory":
+            samples = concat_samples([p.select(trajectory_gate(ep, s.gamma)) for p, ep in zip(parts, batches)])
+        elif s.advantage == "sub":
+            samples = concat_samples(parts)
             samples = samples.select(samples.advantages > 0)
         else:
+            samples = concat_samples(parts)
             samples.advantages = torch.ones_like(samples.advantages)
         n_positive += len(samples)
         policy.train()

@@ -28,6 +28,16 @@ PAPER = {
 }
 
 
+def baseline_how(key: str, b: dict) -> str:
+    """How a baseline policy was made, in words (from its recorded details)."""
+    if key == "A":
+        return f"MAPPO from {b.get('init', 'old')} networks, penalty without β, {b['steps']} steps (C: {b.get('steps_of_c', '?')})"
+    if key == "B":
+        anchor = "anchored as C" if b.get("anchor") else "no anchor (as C)"
+        return f"{b.get('sub_policies', 1)} sub-policies (one per violated spec), advantage 1, no Type-2, {anchor}"
+    return "ours: Type-1 (Alg. 1-2) then Type-2 (Alg. 3)"
+
+
 def plot_baselines(metrics: dict, path: Path) -> Path | None:
     """Fig. 5: counterexamples corrected (%) and training steps of Policy A, B, C."""
     b = metrics.get("baselines") or {}
@@ -36,14 +46,21 @@ def plot_baselines(metrics: dict, path: Path) -> Path | None:
     keys = [k for k in ("A", "B", "C") if k in b]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(8, 3.2), dpi=120)
     colors = ["tab:gray", "tab:orange", "tab:green"]
-    a1.bar(keys, [b[k]["corrected_pct"] for k in keys], color=colors[: len(keys)])
+    x = np.arange(len(keys))
+    rec = [b[k]["corrected_pct"] for k in keys]
+    every = [b[k].get("corrected_pct_all", np.nan) for k in keys]
+    a1.bar(x - 0.2, rec, 0.4, color=colors[: len(keys)], label="of the recoverable")
+    a1.bar(x + 0.2, every, 0.4, color=colors[: len(keys)], alpha=0.45, hatch="//", label="of all (paper)")
     a1.set_ylabel("counterexamples corrected (%)")
-    a1.set_ylim(0, 105)
-    for x, k in enumerate(keys):
-        a1.text(x, b[k]["corrected_pct"] + 2, f"{b[k]['corrected_pct']:.0f}", ha="center")
+    a1.set_ylim(0, 128)
+    for k in range(len(keys)):
+        a1.text(x[k] - 0.2, rec[k] + 2, f"{rec[k]:.0f}", ha="center", fontsize=7)
+        if np.isfinite(every[k]):
+            a1.text(x[k] + 0.2, every[k] + 2, f"{every[k]:.0f}", ha="center", fontsize=7)
+    a1.legend(fontsize=6, loc="upper center", ncol=2, frameon=False)
     a2.bar(keys, [b[k]["steps"] for k in keys], color=colors[: len(keys)])
     a2.set_ylabel("training env steps")
-    labels = {"A": "A: from scratch", "B": "B: adv = 1", "C": "C: ours"}
+    labels = {"A": "A: from scratch", "B": "B: per spec, adv = 1", "C": "C: ours"}
     for ax in (a1, a2):
         ax.set_xticks(range(len(keys)), [labels[k] for k in keys], fontsize=8)
         ax.grid(axis="y", alpha=0.3)
@@ -228,7 +245,9 @@ def write_report(run: str | Path) -> Path:
         lines.append(f"| {name} | {s['found']} | {s['distinct']} | {s['after_type1']} | {s['after_type2']} | "
                      f"{s['irrecoverable']} | {s['retest_found']} ({s['retest_recoverable']}) of {s['retest_evaluations']} |")
     d = metrics["distance"]
-    lines += ["", f"D_v(π_old ‖ π_safe) = {d['mean']:.3f} ± {d['std']:.3f} (n = {d['n']}); "
+    norm = d.get("normalised")
+    norm_text = "" if not norm else f", normalised {norm['mean']:.4f} ± {norm['std']:.4f}"
+    lines += ["", f"D_v(π_old ‖ π_safe) = {d['mean']:.3f} ± {d['std']:.3f} (Eq. 7{norm_text}; n = {d['n']}); "
                   f"nominal return kept {metrics['return_kept'] if metrics['return_kept'] is None else round(metrics['return_kept'], 3)} "
                   f"({metrics['return_new']:.3f} / {metrics['return_old']:.3f}); refinement steps: "
                   f"sub {metrics['steps']['sub']}, update {metrics['steps']['update']}, type-2 {metrics['steps']['type2']}.",
@@ -246,9 +265,13 @@ def write_report(run: str | Path) -> Path:
     if metrics.get("certificate"):
         lines += certificate_lines(metrics["certificate"], fig)
     if metrics.get("baselines"):
-        lines += ["", "## Baselines (paper Fig. 5)", "", "| policy | corrected (%) | steps | seconds |", "|---|---|---|---|"]
+        lines += ["", "## Baselines (paper Fig. 5)", "",
+                  "| policy | how | corrected, of the recoverable (%) | corrected, of all (%, the paper's basis) | "
+                  "steps | seconds |", "|---|---|---|---|---|---|"]
         for k, b in metrics["baselines"].items():
-            lines.append(f"| {k} | {b['corrected_pct']:.1f} | {b['steps']} | {b['seconds']:.1f} |")
+            all_pct = b.get("corrected_pct_all")
+            lines.append(f"| {k} | {baseline_how(k, b)} | {b['corrected_pct']:.1f} | "
+                         f"{'–' if all_pct is None else f'{all_pct:.1f}'} | {b['steps']} | {b['seconds']:.1f} |")
         if plot_baselines(metrics, fig / "baselines.png"):
             lines += ["", "![baselines](figures/baselines.png)"]
     old_log = Path(metrics["policy"]) / "train_log.csv"

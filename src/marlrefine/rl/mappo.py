@@ -38,6 +38,9 @@ class TrainConfig:
     checkpoint_every: int = 10
     epsilon: float = 0.0  # probability of a uniform random action during collection
     epsilon_steps: int = 0  # explore only in the first k steps of each episode (0: every step)
+    # with ε > 0: "mixture", PPO's importance ratio against the exploring mixture that sampled the
+    # actions (its trust region around the policy); "policy", against the policy alone (earlier releases)
+    epsilon_log_prob: str = "mixture"
     # refill finished copies with new episodes until each copy stepped `horizon` times, so no
     # copy idles while long episodes run (whole episodes still; off: lock-step batches)
     refill: bool = False
@@ -47,6 +50,8 @@ class TrainConfig:
         for key, least in (("num_envs", 1), ("rollouts", 1), ("iterations", 0)):
             if getattr(self, key) < least:
                 raise ValueError(f"{key} must be >= {least}, got {getattr(self, key)}")
+        if self.epsilon_log_prob not in ("mixture", "policy"):
+            raise ValueError(f"epsilon_log_prob must be 'mixture' or 'policy', got '{self.epsilon_log_prob}'")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -83,16 +88,21 @@ def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) 
     return Samples(
         features=t(np.ascontiguousarray(ep.features[:, :T][mask])),
         actions=t(np.ascontiguousarray(ep.actions[mask])),
-        behaviour_log_prob=t(ep.log_probs[mask]),
+        behaviour_log_prob=t((ep.log_probs if ep.behaviour_log_probs is None else ep.behaviour_log_probs)[mask]),
         advantages=t(adv[mask].astype(np.float32)),
         returns=t(ret[mask].astype(np.float32)),
         critic_features=t(np.ascontiguousarray(cf[mask])),
         old_values=t(ep.values[:, :T][mask].astype(np.float32)),
+        proximal_log_prob=None if ep.behaviour_log_probs is None else t(ep.log_probs[mask]),
     )
 
 
 def concat_samples(parts: Sequence[Samples]) -> Samples:
-    return Samples(*(torch.cat([getattr(p, f) for p in parts]) for f in Samples.__dataclass_fields__))
+    """One Samples of ``parts`` (the proximal log-probs kept only when every part has them)."""
+    def cat(f: str):
+        values = [getattr(p, f) for p in parts]
+        return None if any(v is None for v in values) else torch.cat(values)
+    return Samples(*(cat(f) for f in Samples.__dataclass_fields__))
 
 
 class MAPPOTrainer:
@@ -114,6 +124,7 @@ class MAPPOTrainer:
         return [collect_episodes(self.env, self.policy, self.start, self.rng, self.generator,
                                  critic=self.critic, specs=self.specs, reward_shaping=self.reward_shaping,
                                  epsilon=self.cfg.epsilon, epsilon_steps=self.cfg.epsilon_steps,
+                                 mixture_log_prob=self.cfg.epsilon > 0 and self.cfg.epsilon_log_prob == "mixture",
                                  refill_steps=self.env.horizon if self.cfg.refill else 0)
                 for _ in range(self.cfg.rollouts)]
 

@@ -181,9 +181,9 @@ class Policy(nn.Module):
         """Actions (B,M[,A]) and their log-probs (B,M) under this policy, for obs (B,M,O).
 
         ``epsilon`` > 0 explores: with probability ε an agent's action is drawn uniformly
-        instead. The log-prob returned is still this policy's, so that the PPO ratio and its
-        trust region are measured against the policy (not the exploring mixture, whose
-        ratio would only ever push the greedy action down and raise the entropy).
+        instead. The log-prob returned is still this policy's (the trust region's centre);
+        :meth:`mixture_log_prob` gives the exploring mixture's, the importance ratio's
+        denominator.
         """
         x = torch.as_tensor(self.features(obs))
         out = self._head(x)
@@ -212,6 +212,18 @@ class Policy(nn.Module):
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> torch.Tensor:
         return self.log_prob_features(torch.as_tensor(self.features(obs)), torch.as_tensor(actions))
+
+    def mixture_log_prob(self, log_prob: np.ndarray, epsilon: float) -> np.ndarray:
+        """log((1 - ε) π(a|s) + ε u(a)) from log π(a|s): the density of the exploring mixture
+        that :meth:`act` samples with ``epsilon``, u uniform over the actions (1/n, or 1/volume
+        of the action box)."""
+        if epsilon <= 0:
+            return log_prob
+        if self.arch.action.kind == "discrete":
+            log_uniform = -math.log(self.arch.action.n)
+        else:
+            log_uniform = -float(torch.log(self.high - self.low).sum())
+        return np.logaddexp(math.log1p(-epsilon) + log_prob, math.log(epsilon) + log_uniform).astype(log_prob.dtype)
 
 
 class Critic(nn.Module):

@@ -60,12 +60,16 @@ class Samples:
     returns: torch.Tensor  # (N,)
     critic_features: torch.Tensor  # (N, D_critic)
     old_values: torch.Tensor  # (N,)
+    # (N,) log-probs of the policy that acted, where an exploring mixture sampled the actions
+    # (``behaviour_log_prob`` is then the mixture's): the trust region's centre (decoupled PPO,
+    # Hilton et al. 2022). None: the behaviour policy itself.
+    proximal_log_prob: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.features.shape[0])
 
     def select(self, mask: torch.Tensor) -> "Samples":
-        return Samples(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+        return Samples(*(None if (v := getattr(self, f)) is None else v[mask] for f in self.__dataclass_fields__))
 
 
 def make_optimizer(policy: Policy, critic: Critic, lr: float) -> torch.optim.Optimizer:
@@ -80,28 +84,38 @@ def normalised_advantages(adv: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
 
 
 def policy_surrogate(logp: torch.Tensor, behaviour_logp: torch.Tensor, adv: torch.Tensor, eps: float,
-                     cfg: PPOConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The per-sample surrogate L(θ) of Eq. 2 and the ratio ρ = π_θ/π_behaviour (and log ρ).
+                     cfg: PPOConfig, proximal_logp: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The per-sample surrogate L(θ) of Eq. 2 and the ratio ρ = π_θ/π_proximal (and log ρ).
 
     Args:
         logp: (N,) log π_θ(a|s) of the minibatch.
-        behaviour_logp: (N,) log-prob of the behaviour policy that acted (π_old, or π_sub in Alg. 2).
+        behaviour_logp: (N,) log-prob of what sampled the actions (π_old, π_sub in Alg. 2, or
+            an exploring mixture).
         adv: (N,) advantages.
         eps: the clip range ε (ε/M per agent with ``per_agent_clip``).
+        proximal_logp: (N,) log-prob of the policy at collection, the trust region's centre,
+            where it differs from the behaviour (an exploring mixture); None: the behaviour.
 
-    ``"ratio"``: min(ρA, clip(ρ, 1±ε)A), with dual clip max(·, cA) for A < 0 (Ye et al. 2020);
-    ``"log"``: A·log π inside the trust region, 0 outside it.
+    ``"ratio"``: w·min(ρA, clip(ρ, 1±ε)A), with dual clip max(·, w·cA) for A < 0 (Ye et al.
+    2020); ``"log"``: w·A·log π inside the trust region, 0 outside it. w = π_proximal/π_behaviour
+    is the importance weight of the decoupled objective (Hilton et al. 2022); 1 without a
+    separate proximal policy, and at most 1/(1 - ε) for an ε-mixture.
     """
     # bounded: a saturated tanh action recomputed in float32 can give a log-prob far from
     # the behaviour one when the std is small; exp() of that must not overflow
-    log_ratio = (logp - behaviour_logp).clamp(-20.0, 20.0)
+    centre = behaviour_logp if proximal_logp is None else proximal_logp
+    log_ratio = (logp - centre).clamp(-20.0, 20.0)
     ratio = log_ratio.exp()
     if cfg.surrogate == "log":
         outside = ((adv > 0) & (ratio > 1 + eps)) | ((adv < 0) & (ratio < 1 - eps))
-        return torch.where(outside, torch.zeros_like(logp), adv * logp), ratio, log_ratio
-    surrogate = torch.min(ratio * adv, ratio.clamp(1 - eps, 1 + eps) * adv)
-    if cfg.dual_clip:  # for A < 0 the objective is bounded below by c·A
-        surrogate = torch.where(adv < 0, torch.max(surrogate, cfg.dual_clip * adv), surrogate)
+        surrogate = torch.where(outside, torch.zeros_like(logp), adv * logp)
+    else:
+        surrogate = torch.min(ratio * adv, ratio.clamp(1 - eps, 1 + eps) * adv)
+        if cfg.dual_clip:  # for A < 0 the objective is bounded below by c·A
+            surrogate = torch.where(adv < 0, torch.max(surrogate, cfg.dual_clip * adv), surrogate)
+    if proximal_logp is not None:
+        surrogate = (proximal_logp - behaviour_logp).clamp(-20.0, 20.0).exp() * surrogate
     return surrogate, ratio, log_ratio
 
 
@@ -159,7 +173,9 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
             if update_actor:
                 logp = policy.log_prob_features(samples.features[idx], samples.actions[idx])
                 adv = normalised_advantages(samples.advantages[idx], cfg)
-                surrogate, ratio, log_ratio = policy_surrogate(logp, samples.behaviour_log_prob[idx], adv, eps, cfg)
+                proximal = None if samples.proximal_log_prob is None else samples.proximal_log_prob[idx]
+                surrogate, ratio, log_ratio = policy_surrogate(logp, samples.behaviour_log_prob[idx], adv, eps, cfg,
+                                                               proximal)
                 entropy = policy.entropy_features(samples.features[idx]).mean()
                 policy_loss = -surrogate.mean()
                 loss = loss + policy_loss - cfg.ent_coef * entropy

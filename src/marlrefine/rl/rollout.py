@@ -148,7 +148,7 @@ class Episodes:
     features: np.ndarray  # (B,T+1,M,D) actor inputs
     states: np.ndarray  # (B,T+1,S)
     actions: np.ndarray  # (B,T,M[,A])
-    log_probs: np.ndarray  # (B,T,M) behaviour log-probs of the actions
+    log_probs: np.ndarray  # (B,T,M) log-probs of the actions under the acting policy
     env_rewards: np.ndarray  # (B,T,M) as the env gave them
     rewards: np.ndarray  # (B,T,M) after shaping
     active: np.ndarray  # (B,T+1,M) agent acts at step t
@@ -162,6 +162,9 @@ class Episodes:
     satisfied: dict[str, np.ndarray] = field(default_factory=dict)  # spec -> (B,T+1,M) bool
     values: np.ndarray | None = None  # (B,T+1,M)
     snapshots: list[dict] | None = None  # env.snapshot() of s_0 .. s_T, when asked for
+    # (B,T,M) log-probs under the exploring mixture that sampled the actions, when it differs from
+    # the policy (ε > 0 with mixture_log_prob); None: the policy's own (log_probs) sampled them
+    behaviour_log_probs: np.ndarray | None = None
 
     @property
     def num_steps(self) -> int:
@@ -181,12 +184,15 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
                      generator: torch.Generator | None = None, *, deterministic: bool = False,
                      critic: Critic | None = None, specs: Sequence[Spec] = (),
                      reward_shaping: RewardShaping | None = None, epsilon: float = 0.0,
-                     epsilon_steps: int = 0, snapshots: bool = False, refill_steps: int = 0) -> Episodes:
+                     epsilon_steps: int = 0, snapshots: bool = False, refill_steps: int = 0,
+                     mixture_log_prob: bool = False) -> Episodes:
     """Roll out B episodes in lock-step until all are done (at most ``env.horizon`` steps).
 
     ``epsilon`` > 0 explores: each agent acts uniformly at random with probability ε, in
     the first ``epsilon_steps`` steps of the episode only when that is > 0 (Type-2 explores
-    the decision at the saddle state, then follows the policy). ``snapshots`` keeps
+    the decision at the saddle state, then follows the policy). With ``mixture_log_prob`` the
+    exploring mixture's log-probs are kept too (``Episodes.behaviour_log_probs``), so that PPO's
+    importance ratio is taken against what sampled the actions. ``snapshots`` keeps
     ``env.snapshot()`` of every state (saddle-state search).
 
     ``refill_steps > 0`` refills: a copy whose episode ends starts a new one at once from
@@ -198,10 +204,21 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
         if snapshots or epsilon_steps > 0 or not hasattr(start, "draw"):
             raise ValueError("refill_steps needs a start provider with draw() (nominal, params, mixed starts) "
                              "and no snapshots or epsilon_steps")
-        raw = _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps)
+        raw = _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps,
+                              mixture_log_prob)
     else:
-        raw = _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, epsilon_steps, snapshots)
+        raw = _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, epsilon_steps, snapshots,
+                              mixture_log_prob)
     return _as_episodes(raw, env.n_agents, policy, critic, specs, reward_shaping)
+
+
+def _move(policy, live, actions, logp, reward, eps: float, mixture_log_prob: bool) -> dict:
+    """One step's actions, log-probs (and the mixture's, when kept) and rewards, 0 where not ``live``."""
+    move = {"actions": actions, "log_probs": np.where(live[:, None], logp, 0.0),
+            "rewards": np.where(live[:, None], reward, 0.0)}
+    if mixture_log_prob:
+        move["behaviour_log_probs"] = np.where(live[:, None], policy.mixture_log_prob(logp, eps), 0.0)
+    return move
 
 
 def _env_actions(policy: Policy, actions: np.ndarray) -> np.ndarray:
@@ -229,7 +246,8 @@ def _stacked(items: list[dict[str, np.ndarray]], axis: int) -> dict[str, np.ndar
     return {k: np.stack([item[k] for item in items], axis) for k in items[0]}
 
 
-def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, epsilon_steps, snapshots) -> dict:
+def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, epsilon_steps, snapshots,
+                    mixture_log_prob) -> dict:
     """Every copy steps until all are done; a finished copy stays frozen (the env's contract)."""
     B = env.num_envs
     obs, params, seeds = start(env, rng)
@@ -251,8 +269,7 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
         truncated = np.where(newly, info["truncated"], truncated)
         done = done | step_done
         seen.append(_state_view(env, obs))
-        moves.append({"actions": actions, "log_probs": np.where(live[:, None], logp, 0.0),
-                      "rewards": np.where(live[:, None], reward, 0.0)})
+        moves.append(_move(policy, live, actions, logp, reward, 0.0 if deterministic else eps, mixture_log_prob))
         if snapshots:
             snap_l.append(env.snapshot())
         if done.all():
@@ -261,7 +278,7 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
             "truncated": truncated, "params": params, "seeds": np.asarray(seeds), "snapshots": snap_l}
 
 
-def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps) -> dict:
+def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps, mixture_log_prob) -> dict:
     """Step every copy, refilling finished ones (see :func:`collect_episodes`); then cut the
     per-copy streams into whole episodes, one per row, with a finished episode's last state
     repeated after its end as a frozen lock-step copy would show it."""
@@ -283,8 +300,8 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
         k += 1
         stepped += running
         seen.append(_state_view(env, obs))
-        moves.append({"actions": actions, "log_probs": np.where(running[:, None], logp, 0.0),
-                      "rewards": np.where(running[:, None], reward, 0.0)})
+        moves.append(_move(policy, running, actions, logp, reward, 0.0 if deterministic else epsilon,
+                           mixture_log_prob))
         ended = np.flatnonzero(step_done & running)
         e = current[ended]
         ep["length"][e] = k - ep["start"][e]
@@ -332,6 +349,7 @@ def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs
         log_probs=raw["log_probs"].astype(np.float32), env_rewards=raw["rewards"], rewards=raw["rewards"],
         active=active, lengths=lengths, success=raw["success"], truncated=raw["truncated"], signals=signals,
         params=raw["params"], seeds=raw["seeds"], snapshots=raw["snapshots"],
+        behaviour_log_probs=raw["behaviour_log_probs"].astype(np.float32) if "behaviour_log_probs" in raw else None,
     )
     for spec in specs:
         ep.robustness[spec.name] = spec.agent_robustness(signals, lengths + 1, n_agents=M)
