@@ -12,7 +12,7 @@ export MUJOCO_GL := egl
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
-	$(PY) -m pip install -q -c constraints.txt -e ".[test,sisl,mujoco,ray]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[test,sisl,mujoco,ray,sb3,onnx,tb]"
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -121,3 +121,30 @@ def test_python_api_example_runs(tmp_path):
     assert lines[0].startswith("trained: return") and lines[2].startswith("counterexamples:")
     assert lines[3].startswith("classes:") and "normalised" in lines[3]
     assert (tmp_path / "api" / "run" / "report.md").exists()
+
+
+def test_black_box_callable_is_falsified_like_the_cli_and_refinement_says_it_needs_a_checkpoint(tmp_path, capsys):
+    """marlrefine.falsify on a plain function: the same store format as the CLI, seeded, resumable."""
+    import marlrefine
+    from marlrefine.falsify.store import read_records
+    from marlrefine.specs import Spec
+
+    env, _ = carts(num_envs=8)
+    apart = Spec("apart", "mutual", "always(dist[i,j] > 0.5)")
+
+    def drive(obs):  # full speed while behind x = 5, then slow: cart 1 catches up from some starts
+        return np.where(obs[..., :1] < 0.5, 1.0, 0.2).astype(np.float32)  # (B, M, 1)
+
+    res = marlrefine.falsify(drive, env, apart, out=tmp_path / "bb", budget=24, batch=8, seed=3, progress=False,
+                             candidates=256)
+    recs = read_records(tmp_path / "bb" / "falsify" / "apart.jsonl")
+    assert len(recs) == 24 and res["apart"].evaluations == 24
+    cex = json.loads((tmp_path / "bb" / "counterexamples.json").read_text())
+    assert len(cex) >= 1 and all(c["spec"] == "apart" for c in cex)
+    again = marlrefine.falsify(drive, env, apart, out=tmp_path / "bb2", budget=24, batch=8, seed=3, progress=False,
+                               candidates=256)
+    assert [r["params"] for r in again["apart"].records] == [r["params"] for r in recs]  # seeded
+    with pytest.raises(EnvError, match=r"returned actions of shape \(8, 2\)"):
+        marlrefine.falsify(lambda obs: obs[..., 0], env, apart, out=tmp_path / "bad", budget=8, progress=False)
+    assert main(["refine", "--run", str(tmp_path / "bb")]) == 2
+    assert "black-box policy; refinement changes a policy's weights" in capsys.readouterr().err

@@ -214,3 +214,18 @@ def test_exploring_mixture_log_prob_is_stored_and_is_the_importance_ratio():
     lp = np.array([[-1.0]], np.float32)
     np.testing.assert_allclose(box.mixture_log_prob(lp, 0.2), np.log(0.8 * np.exp(-1.0) + 0.2 / 8.0), rtol=1e-6)
     assert box.mixture_log_prob(lp, 0.0) is lp
+
+
+def test_corrected_on_both_bases():
+    """Recoverable basis (ours) and the paper's, where an irrecoverable counterexample counts as not
+    corrected: 185 found, 10 of them still violated after refinement -> 94.5 % (the paper's ant)."""
+    from marlrefine.metrics import corrected_pct, corrected_pct_all
+
+    violated_after = np.zeros(185, bool)
+    violated_after[:10] = True  # e.g. the irrecoverable ones, violated at s_0 whatever the policy
+    recoverable = np.ones(185, bool)
+    recoverable[:10] = False
+    assert corrected_pct(violated_after, recoverable) == 100.0
+    assert corrected_pct_all(violated_after) == pytest.approx(100 * 175 / 185)
+    assert round(corrected_pct_all(violated_after), 1) == 94.6  # the paper rounds (185 - 10) / 185 down to 94.5
+    assert corrected_pct_all(np.zeros(0, bool)) == 100.0

@@ -10,6 +10,8 @@
     marlrefine refine --run RUN [--policy DIR] [--config CONFIG]
     marlrefine report RUN
     marlrefine check-env CONFIG [--copies 4] [--seed 0]
+    marlrefine import sb3 MODEL.zip --config CONFIG --out DIR
+    marlrefine export --policy DIR --format onnx --out FILE
 
 Bad input ends with one line ``marlrefine: error: ...`` naming the problem
 and the fix, and exit status 2.
@@ -280,8 +282,12 @@ def cmd_refine(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
     from marlrefine.pipeline import require_counterexamples, run_pipeline
 
+    from marlrefine.blackbox import require_refinable
+
     run = Path(args.run)
     require_counterexamples(run)  # before reading the run's config.toml
+    if not args.policy:
+        require_refinable(run)
     cfg = load_config(args.config or run / "config.toml")
     if args.policy:
         cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, policy=args.policy))
@@ -329,6 +335,31 @@ def cmd_check_env(args: argparse.Namespace) -> int:
     for name in passed:
         print(f"ok  {name}")
     print(f"{cfg.env.id}: the env keeps the VecEnv contract ({len(passed)} checks, {args.copies} copies)")
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """A policy trained elsewhere as a marlrefine checkpoint (``import sb3 MODEL.zip``)."""
+    from marlrefine.config import load_config
+    from marlrefine.sb3 import import_sb3
+
+    cfg = load_config(args.config)
+    out = import_sb3(args.model, cfg, args.out,
+                     command=f"marlrefine import sb3 {args.model} --config {args.config} --out {args.out}")
+    print(f"checkpoint: {out}/ (actor.pt, critic.pt, meta.json); falsify or refine it with --policy {out}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """A checkpoint's deterministic actor to a file another runtime executes (``--format onnx``)."""
+    try:
+        from marlrefine.export import export_onnx
+        import onnx  # noqa: F401
+    except ImportError:
+        from marlrefine.config import ConfigError
+        raise ConfigError("export --format onnx needs the onnx extra: pip install 'marlrefine[onnx]'") from None
+    out = export_onnx(args.policy, args.out)
+    print(f"wrote {out}: input 'obs' (batch, agents, obs_dim) float32 -> output 'actions' (deterministic)")
     return 0
 
 
@@ -437,6 +468,19 @@ def build_parser() -> argparse.ArgumentParser:
     ce.add_argument("--copies", type=int, default=4, help="env copies to check (default 4)")
     ce.add_argument("--seed", type=int, default=0)
     ce.set_defaults(func=cmd_check_env)
+
+    im = sub.add_parser("import", help="a policy trained elsewhere as a checkpoint: import sb3 MODEL.zip")
+    im.add_argument("kind", choices=["sb3"], help="sb3: a Stable-Baselines3 PPO MlpPolicy (SuperSuit parameter sharing)")
+    im.add_argument("model", help="the .zip that model.save() wrote")
+    im.add_argument("--config", required=True, help="the config of the env it was trained on")
+    im.add_argument("--out", required=True, help="the checkpoint directory to write")
+    im.set_defaults(func=cmd_import)
+
+    ex = sub.add_parser("export", help="a policy's deterministic actor as an ONNX file")
+    ex.add_argument("--policy", required=True, help="checkpoint directory")
+    ex.add_argument("--format", choices=["onnx"], default="onnx")
+    ex.add_argument("--out", required=True, help="the file to write, e.g. policy.onnx")
+    ex.set_defaults(func=cmd_export)
 
     rp = sub.add_parser("report", help="rebuild RUN/report.md and its figures")
     rp.add_argument("run", help="run directory")

@@ -156,11 +156,15 @@ class RefineConfig:
     # Policy A trains until it has taken at least C's env steps, and at least this many iterations
     baseline_a_iterations: int = 0
     baseline_a_init: str = "fresh"  # Policy A's networks: "fresh" (the paper: from scratch) or "old" (π_old's)
-    # Alg. 2's gate: "sample" (every sample with a positive advantage from V_sub) or "trajectory"
-    # (the whole trajectory of an agent whose return from s_0 beats V_sub(s_0), the paper's wording)
-    gate: str = "sample"
-    # Type-2's PPO ratio with ε-exploration: against the exploring mixture ("mixture") or the policy alone
-    type2_log_prob: str = "mixture"
+    # Alg. 2's gate: "trajectory" (the whole trajectory of an agent whose return from s_0 beats
+    # V_sub(s_0), the paper's wording) or "sample" (every sample with a positive advantage from V_sub,
+    # earlier releases). "trajectory" by measurement on CACC (docs/departures.md)
+    gate: str = "trajectory"
+    # Type-2's PPO ratio with ε-exploration: against the policy alone ("policy") or against the exploring
+    # mixture that sampled the actions ("mixture": the importance ratio, its trust region centred on the
+    # policy). "policy" by measurement: on the grid world the mixture's weight π/μ all but drops the
+    # exploratory actions that find the safe alternative (docs/departures.md)
+    type2_log_prob: str = "policy"
     retest: bool = True  # fresh falsification campaign of π_safe (falsify.budget per spec)
     distance_episodes: int = 1000  # n of D_v and the return kept
 

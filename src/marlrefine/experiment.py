@@ -101,7 +101,8 @@ def train_policy(cfg: Config, out: str | Path, progress: bool = True, command: s
         command = f"{init_meta.get('command', '')} && {command}".lstrip(" &")
     else:
         policy, critic = new_networks(arch, cfg.train.seed)
-    trainer = MAPPOTrainer(env, policy, critic, cfg.train, NominalStarts())
+    # the specs only measure (their violation rates go to TensorBoard when it is installed); no shaping
+    trainer = MAPPOTrainer(env, policy, critic, cfg.train, NominalStarts(), specs_from(cfg))
     t0 = time.perf_counter()
     steps0 = int(earlier[-1]["env_steps"]) if earlier else 0
 

@@ -30,7 +30,8 @@ from typing import Any
 from marlrefine.builders import env_from
 from marlrefine.config import Config
 from marlrefine.experiment import architecture_for
-from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
+from marlrefine.rl.checkpoint import CheckpointError, load_checkpoint, read_meta, save_checkpoint
+from marlrefine.rl.networks import Architecture
 from marlrefine.rundir import RunDirError, digest, write_json
 
 INPUTS_FORMAT = "marlrefine-run-inputs/1"
@@ -121,12 +122,27 @@ def phase_inputs(cfg: Config, policy_identity: str | None = None, given: str | N
     return {p: out[p] for p in PHASES}
 
 
+def given_architecture(cfg: Config) -> Architecture | None:
+    """The architecture of ``[run] policy`` when it fits the config's env (so that π_sub, V_safe and
+    Policy A start as networks of π_old's shape, e.g. an imported SB3 policy's); None otherwise
+    (no given policy, or one that does not fit, which loading it then reports)."""
+    if not cfg.run.policy or not (Path(cfg.run.policy) / "meta.json").is_file():
+        return None
+    try:
+        given = Architecture.from_dict(read_meta(cfg.run.policy)["architecture"])
+    except (CheckpointError, KeyError, TypeError, ValueError):
+        return None
+    env_arch = architecture_for(env_from(cfg, 1), cfg)
+    fits = all(getattr(given, k) == getattr(env_arch, k) for k in ("obs_dim", "state_dim", "n_agents", "action"))
+    return given if fits else None
+
+
 class Run:
     """A run directory with resumable phases (see the module docstring)."""
 
     def __init__(self, path: str | Path, cfg: Config, progress: bool = True):
         self.path, self.cfg, self.progress = Path(path), cfg, progress
-        self.arch = architecture_for(env_from(cfg, 1), cfg)
+        self.arch = given_architecture(cfg) or architecture_for(env_from(cfg, 1), cfg)
 
     # -- phase results --------------------------------------------------------- #
     def phase_file(self, name: str) -> Path:

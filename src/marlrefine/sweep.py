@@ -81,7 +81,10 @@ def refine_task(config: dict, policy: str, seed: int, out: str, inputs: str = ""
     loop = m.get("loop") or {}
     summary = {"kind": "refine", "seed": int(seed), "specs": m["specs"],
                "distance": m["distance"]["mean"], "return_kept": m["return_kept"],
+               "distance_normalised": (m["distance"].get("normalised") or {}).get("mean"),
                "corrected": {k: v["corrected_pct"] for k, v in m.get("baselines", {}).items()},
+               "corrected_all": {k: v.get("corrected_pct_all") for k, v in m.get("baselines", {}).items()},
+               "steps": {k: v["steps"] for k, v in m.get("baselines", {}).items()},
                "clean": loop.get("clean"), "refinement_rounds": loop.get("refinement_rounds"), "inputs": inputs}
     write_json(out_dir / "result.json", summary)
     return summary
@@ -160,8 +163,11 @@ def aggregate(results: dict[str, dict]) -> dict:
                       for s in specs},
             "distance": _stats([r["distance"] for r in runs]),
             "return_kept": _stats([r["return_kept"] for r in runs]),
-            "corrected": {k: _stats([r["corrected"][k] for r in runs if k in r["corrected"]])
-                          for k in sorted({k for r in runs for k in r["corrected"]})},
+            "distance_normalised": _stats([r["distance_normalised"] for r in runs
+                                           if r.get("distance_normalised") is not None]),
+            **{field: {k: _stats([r[field][k] for r in runs if r.get(field, {}).get(k) is not None])
+                       for k in sorted({k for r in runs for k in r.get(field, {})})}
+               for field in ("corrected", "corrected_all", "steps")},
             # the loop: refinement rounds of the runs that came back clean, and how many did
             "rounds_to_clean": _stats([r["refinement_rounds"] for r in runs if r.get("clean")]),
             "clean": sum(bool(r.get("clean")) for r in runs),
@@ -192,8 +198,11 @@ def markdown_table(agg: dict, failures: dict[str, str]) -> str:
             lines.append(f"| {spec} | " + " | ".join(_pm(cols[c]) for c in
                                                    ("found", "after_type1", "after_type2", "irrecoverable",
                                                     "retest_found")) + " |")
-        lines += ["", f"D_v {_pm(r['distance'], 2)}; return kept {_pm(r['return_kept'], 3)}; corrected % " +
-                  ", ".join(f"{k} {_pm(v)}" for k, v in r["corrected"].items())]
+        lines += ["", f"D_v {_pm(r['distance'], 2)} (normalised {_pm(r.get('distance_normalised'), 3)}); return kept "
+                      f"{_pm(r['return_kept'], 3)}; corrected % of the recoverable " +
+                  ", ".join(f"{k} {_pm(v)}" for k, v in r["corrected"].items()) + "; of all (the paper's basis) " +
+                  ", ".join(f"{k} {_pm(v)}" for k, v in r.get("corrected_all", {}).items()) + "; env steps " +
+                  ", ".join(f"{k} {_pm(v, 0)}" for k, v in r.get("steps", {}).items())]
         if "clean" in r:
             lines += ["", f"The loop came back clean in {r['clean']} of {r['seeds']} seeds; refinement rounds "
                           f"to clean {_pm(r['rounds_to_clean'])}."]

@@ -40,7 +40,7 @@ class TrainConfig:
     epsilon_steps: int = 0  # explore only in the first k steps of each episode (0: every step)
     # with ε > 0: "mixture", PPO's importance ratio against the exploring mixture that sampled the
     # actions (its trust region around the policy); "policy", against the policy alone (earlier releases)
-    epsilon_log_prob: str = "mixture"
+    epsilon_log_prob: str = "policy"
     # refill finished copies with new episodes until each copy stepped `horizon` times, so no
     # copy idles while long episodes run (whole episodes still; off: lock-step batches)
     refill: bool = False
@@ -76,6 +76,21 @@ def write_log(path: str | Path, rows: list[dict]) -> None:
         writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
         writer.writeheader()
         writer.writerows(_log_row(row) for row in rows)
+
+
+def tensorboard_writer(log_path: str | Path):
+    """A TensorBoard SummaryWriter beside a training log, when the ``tensorboard`` extra is installed
+    (None otherwise: the CSV log and PNG curves are all there is). A run's ``RUN/logs/<name>.csv``
+    writes to ``RUN/tb/<name>``; a checkpoint's ``DIR/train_log.csv`` to ``DIR/tb/train_log``."""
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is None:
+        return None
+    from torch.utils.tensorboard import SummaryWriter
+
+    log_path = Path(log_path)
+    root = log_path.parent.parent if log_path.parent.name == "logs" else log_path.parent
+    return SummaryWriter(log_dir=str(root / "tb" / log_path.stem))
 
 
 def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) -> Samples:
@@ -119,6 +134,7 @@ class MAPPOTrainer:
         self.optimizer = make_optimizer(policy, critic, cfg.ppo.lr)
         self.env_steps = 0
         self.history: list[dict] = []
+        self.violation_rates: dict[str, float] = {}  # per spec, the last iteration's share of violating episodes
 
     def collect(self) -> list[Episodes]:
         return [collect_episodes(self.env, self.policy, self.start, self.rng, self.generator,
@@ -140,6 +156,9 @@ class MAPPOTrainer:
         self.critic.eval()
         steps = sum(ep.num_steps for ep in batches)
         self.env_steps += steps
+        self.violation_rates = {name: float(np.mean(np.concatenate([~ep.satisfied[name].all(axis=(1, 2))
+                                                                    for ep in batches])))
+                                for name in batches[0].satisfied}
         row = {
             "iteration": k, "env_steps": self.env_steps, "episodes": sum(len(ep.lengths) for ep in batches),
             "mean_return": float(np.mean(np.concatenate([ep.returns() for ep in batches]))),
@@ -159,12 +178,13 @@ class MAPPOTrainer:
         value, a saved path say, does not stop it)."""
         from marlrefine.progress import progress_bar
 
-        writer, fh = None, None
+        writer, fh, board = None, None, None
         if log_path is not None:
             Path(log_path).parent.mkdir(parents=True, exist_ok=True)
             fh = open(log_path, "w", newline="")
             writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
             writer.writeheader()
+            board = tensorboard_writer(log_path)
         try:
             with progress_bar(label, total=self.cfg.iterations, enabled=progress) as bar:
                 for k in range(1, self.cfg.iterations + 1):
@@ -172,6 +192,12 @@ class MAPPOTrainer:
                     if writer is not None:
                         writer.writerow(_log_row(row))
                         fh.flush()
+                    if board is not None:
+                        for key, value in row.items():
+                            if key not in ("iteration", "env_steps"):
+                                board.add_scalar(key, value, row["env_steps"])
+                        for name, rate in self.violation_rates.items():
+                            board.add_scalar(f"violation_rate/{name}", rate, row["env_steps"])
                     bar.advance(f"return {row['mean_return']:.2f}  success {row['success_rate']:.0%}")
                     if on_checkpoint is not None and (k % self.cfg.checkpoint_every == 0 or k == self.cfg.iterations):
                         stop = on_checkpoint(self)
@@ -180,4 +206,6 @@ class MAPPOTrainer:
         finally:
             if fh is not None:
                 fh.close()
+            if board is not None:
+                board.close()
         return self.history

@@ -57,10 +57,15 @@ class Architecture:
     agent_id: bool = True
     critic: str = "central"  # "central" (env.state() + agent id) or "local" (the agent's obs)
     log_std_init: float = -0.5
+    # box actions: "tanh" squashes the Gaussian into [low, high] (ours); "clip" clips it there
+    # (Stable-Baselines3's Gaussian policies, imported by marlrefine.sb3)
+    action_squash: str = "tanh"
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["hidden"], d["action"]["low"], d["action"]["high"] = list(self.hidden), list(self.action.low), list(self.action.high)
+        if self.action_squash == "tanh":  # the default: checkpoints stay as they were written before the option
+            del d["action_squash"]
         return d
 
     @classmethod
@@ -149,6 +154,8 @@ class Policy(nn.Module):
         return self.body(x)
 
     def _squash(self, u: torch.Tensor) -> torch.Tensor:
+        if self.arch.action_squash == "clip":
+            return torch.maximum(torch.minimum(u, self.high), self.low)
         return self.low + (torch.tanh(u) + 1.0) * 0.5 * (self.high - self.low)
 
     def log_prob_features(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -159,6 +166,9 @@ class Policy(nn.Module):
         """log π(a|s) from the head's output on the rows (the same arithmetic as log_prob_features)."""
         if self.arch.action.kind == "discrete":
             return torch.log_softmax(out, dim=-1).gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+        if self.arch.action_squash == "clip":  # the Gaussian's density at the (clipped) action, as SB3 takes it
+            normal = -0.5 * ((actions - out) / self.log_std.exp()) ** 2 - self.log_std - 0.5 * math.log(2 * math.pi)
+            return normal.sum(-1)
         y = (2.0 * (actions - self.low) / (self.high - self.low) - 1.0).clamp(-1 + _EPS, 1 - _EPS)
         u = torch.atanh(y)
         std = self.log_std.exp()
