@@ -59,16 +59,22 @@ def cart_signals(env: Carts) -> dict:
     return {"x": env.x.copy(), "dist": d}
 
 
-env = ParallelEnvVec(Carts, num_envs=4, horizon=50, env_id="carts",
-                     param_space=ParamSpace(["x0", "x1"], [0, 1], [1, 3]),
-                     set_params=set_start, signals=cart_signals,
-                     signal_shapes={"x": "agent", "dist": "pair"})
-apart = Spec("apart", "mutual", "always(dist[i,j] > 0.5)")
+def make_carts(num_envs: int, horizon: int = 50, render_mode: str | None = None) -> ParallelEnvVec:
+    """The factory ``[env] factory = "custom_env:make_carts"`` names (examples/carts.toml)."""
+    return ParallelEnvVec(Carts, num_envs=num_envs, horizon=horizon, env_id="carts",
+                          param_space=ParamSpace(["x0", "x1"], [0, 1], [1, 3]),
+                          set_params=set_start, signals=cart_signals,
+                          signal_shapes={"x": "agent", "dist": "pair"},
+                          success=lambda env, by_horizon: bool((env.x >= 10).all()))
 
-obs = env.reset(seed=0)  # params drawn from the ParamSpace
-trace = [env.signals()]
-for _ in range(50):
-    obs, reward, done, info = env.step(np.ones((4, 2, 1), np.float32))
-    trace.append(env.signals())
-signals = {k: np.stack([s[k] for s in trace], axis=1) for k in trace[0]}
-print("obs", obs.shape, "done", done.tolist(), "apart:", apart.robustness(signals).round(2).tolist())
+
+if __name__ == "__main__":
+    env = make_carts(4)
+    apart = Spec("apart", "mutual", "always(dist[i,j] > 0.5)")
+    obs = env.reset(seed=0)  # params drawn from the ParamSpace
+    trace = [env.signals()]
+    for _ in range(50):
+        obs, reward, done, info = env.step(np.ones((4, 2, 1), np.float32))
+        trace.append(env.signals())
+    signals = {k: np.stack([s[k] for s in trace], axis=1) for k in trace[0]}
+    print("obs", obs.shape, "done", done.tolist(), "apart:", apart.robustness(signals).round(2).tolist())

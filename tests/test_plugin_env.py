@@ -19,8 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture
 def plugin_dir(tmp_path, monkeypatch):
-    """examples/carts_env.py and carts.toml copied to a directory outside the package, made the cwd."""
-    for name in ("carts_env.py", "carts.toml"):
+    """examples/custom_env.py and carts.toml copied to a directory outside the package, made the cwd."""
+    for name in ("custom_env.py", "carts.toml"):
         shutil.copy(ROOT / "examples" / name, tmp_path / name)
     monkeypatch.chdir(tmp_path)
     return tmp_path
@@ -31,7 +31,7 @@ def test_factory_env_runs_train_falsify_and_run_from_the_cli(plugin_dir, capsys)
     assert "keeps the VecEnv contract" in capsys.readouterr().out
     assert main(["train", "carts.toml", "--out", "pol", "--iterations", "2"]) == 0
     meta = json.loads((plugin_dir / "pol" / "meta.json").read_text())
-    assert meta["config"]["env"]["factory"] == "carts_env:make_carts"  # what reproduces it
+    assert meta["config"]["env"]["factory"] == "custom_env:make_carts"  # what reproduces it
     assert main(["falsify", "--policy", "pol", "--config", "carts.toml", "--budget", "16", "--out", "fals"]) == 0
     records = (plugin_dir / "fals" / "falsify" / "apart.jsonl").read_text().splitlines()
     assert len(records) == 1 + 16  # the identity header and 16 evaluations
@@ -49,11 +49,11 @@ def test_unknown_env_and_bad_factories_name_the_way_out(plugin_dir):
     with pytest.raises(EnvError, match=r"unknown env 'nope'.*\[env\] factory.*entry point"):
         make_env("nope", 1)
     with pytest.raises(EnvError, match="must be 'package.module:function'"):
-        make_env("carts", 1, factory="carts_env.make_carts")
+        make_env("carts", 1, factory="custom_env.make_carts")
     with pytest.raises(EnvError, match="cannot import 'no_such_module'"):
         make_env("carts", 1, factory="no_such_module:make")
     with pytest.raises(EnvError, match="has no function 'missing'"):
-        make_env("carts", 1, factory="carts_env:missing")
+        make_env("carts", 1, factory="custom_env:missing")
     (plugin_dir / "bad_env.py").write_text("def make(num_envs):\n    return [num_envs]\n\n"
                                            "def broken(num_envs):\n    raise RuntimeError('no simulator')\n")
     with pytest.raises(EnvError, match="returned list, not a VecEnv"):
@@ -68,14 +68,14 @@ def carts(**overrides):
     import sys
     sys.path.insert(0, str(ROOT / "examples"))
     try:
-        import carts_env
+        import custom_env
     finally:
         sys.path.remove(str(ROOT / "examples"))
     kwargs = dict(num_envs=4, horizon=20, env_id="carts", param_space=ParamSpace(["x0", "x1"], [0.0, 0.4], [1.0, 3.0]),
-                  set_params=carts_env.set_start, signals=carts_env.cart_signals,
+                  set_params=custom_env.set_start, signals=custom_env.cart_signals,
                   signal_shapes={"x": "agent", "dist": "pair"})
     kwargs.update(overrides)
-    return ParallelEnvVec(carts_env.Carts, **kwargs), carts_env
+    return ParallelEnvVec(custom_env.Carts, **kwargs), custom_env
 
 
 def test_checker_passes_the_example_and_each_mistake_gets_one_line():
@@ -132,8 +132,8 @@ def test_black_box_callable_is_falsified_like_the_cli_and_refinement_says_it_nee
     env, _ = carts(num_envs=8)
     apart = Spec("apart", "mutual", "always(dist[i,j] > 0.5)")
 
-    def drive(obs):  # full speed while behind x = 5, then slow: cart 1 catches up from some starts
-        return np.where(obs[..., :1] < 0.5, 1.0, 0.2).astype(np.float32)  # (B, M, 1)
+    def drive(obs):  # full speed while behind x = 5, then slow: the cart behind catches up from some starts
+        return np.where(obs[..., :1] < 5.0, 1.0, 0.2).astype(np.float32)  # (B, M, 1)
 
     res = marlrefine.falsify(drive, env, apart, out=tmp_path / "bb", budget=24, batch=8, seed=3, progress=False,
                              candidates=256)

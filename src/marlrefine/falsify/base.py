@@ -40,7 +40,8 @@ class Falsifier(ABC):
         return out[:n]
 
     def tell(self, params: np.ndarray, values: np.ndarray, violated: np.ndarray | None = None) -> None:
-        """Record robustness ``values`` (n,K); ``violated`` defaults to ``min(values) < 0``."""
+        """Record robustness ``values`` (n,K); ``violated`` defaults to ``min(values) < 0`` (pass it for a
+        spec with a disjunction, whose columns compose by its min / max tree)."""
         params = self.space.check_shape(params)
         values = np.asarray(values, dtype=np.float64)
         if values.ndim == 1:
