@@ -376,9 +376,9 @@ def baseline_a(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray
     t0 = time.perf_counter()
     steps = 0
     if rec.any():
-        # an iteration takes at most num_envs x horizon steps; 4x that many iterations as the cap
-        per_iteration = rc.num_envs * ctx.train_env.horizon
-        cap = max(rc.baseline_a_iterations, 1) + 4 * -(-c_steps // per_iteration)
+        # an iteration takes at least num_envs steps (episodes of a fresh policy can end at once), so
+        # this many iterations always reach C's steps; training stops as soon as they are reached
+        cap = max(rc.baseline_a_iterations, 1) + -(-c_steps // rc.num_envs)
         train = replace(rc.train_config(cap, cfg.train), checkpoint_every=1)
         tr = MAPPOTrainer(ctx.train_env, pol_a, crit_a, train, MixedStarts(ctx.params[rec], ctx.seeds_of_cex[rec], 0.5),
                           ctx.specs, type1_reward(rc.shaping, use_beta=False))
