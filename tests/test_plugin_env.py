@@ -37,7 +37,7 @@ def test_factory_env_runs_train_falsify_and_run_from_the_cli(plugin_dir, capsys)
     assert len(records) == 1 + 16  # the identity header and 16 evaluations
     run_toml = (plugin_dir / "carts.toml").read_text().replace("[loop]", '[run]\npolicy = "pol"\n\n[loop]')
     (plugin_dir / "run.toml").write_text(run_toml)
-    with pytest.warns(RuntimeWarning, match="does not implement render"):
+    with pytest.warns(RuntimeWarning, match="does not render"):
         assert main(["run", "run.toml", "--out", "run"]) == 0
     metrics = json.loads((plugin_dir / "run" / "metrics.json").read_text())
     assert metrics["env"] == "carts" and metrics["baselines"]["A"]["init"] == "fresh"

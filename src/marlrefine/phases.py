@@ -495,9 +495,9 @@ def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy, counterexam
         try:
             frames = side_by_side(episode_frames(env, old, params, seed, cfg.run.replay_every),
                                   episode_frames(env, safe, params, seed, cfg.run.replay_every))
-        except NotImplementedError:  # a PettingZoo env without render(): no replays, the run goes on
-            warnings.warn(f"replays skipped: env '{cfg.env.id}' does not implement render()", RuntimeWarning,
-                          stacklevel=2)
+        except (NotImplementedError, EnvError) as e:  # an env that cannot render: no replays, the run goes on
+            warnings.warn(f"replays skipped: env '{cfg.env.id}' does not render ({e or 'no render()'})",
+                          RuntimeWarning, stacklevel=2)
             return []
         rel = Path("figures") / f"{name}.gif"
         write_gif(out / rel, frames)
