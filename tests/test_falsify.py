@@ -210,8 +210,7 @@ def test_cli_falsify_prints_table_and_rejects_unknown_spec(tmp_path, capsys):
 
 def test_or_spec_splits_into_one_gp_per_predicate_composed_by_max():
     """A disjunction, at any depth, gives one column (GP) per predicate, composed by the spec's
-    min / max tree; BO on the split finds about as many violations of an ``or`` spec as one GP on
-    the composed value (measured: 91 vs 86 over seeds 0-3 at 40 evaluations) and far more than random."""
+    min / max tree (the recall against one GP: the slow test below, and benchmarks/disjunction.py)."""
     from marlrefine.specs import Spec, compose
 
     spec = Spec("either", "global", "always(a > 0 or (b > 0 and not(c > 1)))")
@@ -228,6 +227,13 @@ def test_or_spec_splits_into_one_gp_per_predicate_composed_by_max():
     np.testing.assert_allclose(compose(spec.gp_tree(3), spec.conjunct_robustness(one_step)), spec.robustness(one_step))
     local = Spec("lo", "local", "always(a[i] > 0 or b[i] > 0)")
     assert local.gp_tree(6) == ("min", (("max", (0, 3)), ("max", (1, 4)), ("max", (2, 5))))  # per agent
+
+
+@pytest.mark.slow
+def test_bo_recall_on_an_or_spec_per_predicate_gps_against_one_gp():
+    """BO on the split finds about as many violations of an ``or`` spec as one GP on the composed
+    value, and far more than random (benchmarks/disjunction.py measures more seeds)."""
+    from marlrefine.specs import Spec
 
     either = Spec("either", "global", "always(a > 0 or b > 0)")
 

@@ -107,6 +107,7 @@ def test_checker_passes_the_example_and_each_mistake_gets_one_line():
         check_vec_env(carts(signals=noisy)[0])
 
 
+@pytest.mark.slow
 def test_python_api_example_runs(tmp_path):
     """examples/python_api.py (README "Python API"), shortened with QUICK=1."""
     import os

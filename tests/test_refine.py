@@ -178,7 +178,8 @@ def test_loop_with_no_counterexample_completes(tmp_path):
     data["loop"] = {"max_rounds": 1}
     m = run_pipeline(parse_config(data, "c.toml"), tmp_path / "run", progress=False)
     assert m["specs"]["inside"]["found"] == 0 and m["specs"]["inside"]["retest_found"] == 0
-    assert m["distance"] == {"mean": 0.0, "std": 0.0, "n": 50}  # π_safe is π_old
+    assert m["distance"] == {"mean": 0.0, "std": 0.0, "n": 50,  # π_safe is π_old
+                             "normalised": {"mean": 0.0, "std": 0.0, "n": 50}}
     assert json.loads((tmp_path / "run" / "counterexamples.json").read_text()) == []
 
 

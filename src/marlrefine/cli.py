@@ -464,9 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     ce = sub.add_parser("check-env", help="check the config's env against the VecEnv contract (shapes, params, "
                                           "determinism, snapshot/restore)")
-    ce.add_argument("config")
+    ce.add_argument("config", help="the config whose env (built in or [env] factory) to check")
     ce.add_argument("--copies", type=int, default=4, help="env copies to check (default 4)")
-    ce.add_argument("--seed", type=int, default=0)
+    ce.add_argument("--seed", type=int, default=0, help="seed of the drawn starts and actions (default 0)")
     ce.set_defaults(func=cmd_check_env)
 
     im = sub.add_parser("import", help="a policy trained elsewhere as a checkpoint: import sb3 MODEL.zip")
@@ -478,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ex = sub.add_parser("export", help="a policy's deterministic actor as an ONNX file")
     ex.add_argument("--policy", required=True, help="checkpoint directory")
-    ex.add_argument("--format", choices=["onnx"], default="onnx")
+    ex.add_argument("--format", choices=["onnx"], default="onnx", help="the file format (default onnx)")
     ex.add_argument("--out", required=True, help="the file to write, e.g. policy.onnx")
     ex.set_defaults(func=cmd_export)
 
