@@ -19,11 +19,9 @@ import numpy as np
 from gymnasium import spaces
 
 from marlrefine.envs.base import EnvError, VecEnv
-from marlrefine.falsify import make_falsifier
-from marlrefine.falsify.campaign import CampaignResult, run_campaign, write_counterexamples
-from marlrefine.falsify.store import EvaluationStore
+from marlrefine.falsification import spec_campaign
+from marlrefine.falsify.campaign import CampaignResult, write_counterexamples
 from marlrefine.parallel import LocalEvaluator
-from marlrefine.progress import progress_bar
 from marlrefine.rl.checkpoint import policy_fingerprint
 from marlrefine.rl.networks import Policy
 from marlrefine.rundir import DirectoryLock, check_name, prepare_dir, write_json
@@ -74,36 +72,23 @@ def falsify(policy: Callable[[np.ndarray], np.ndarray] | Policy, env: VecEnv | C
     for spec in specs:
         spec.check_signals(list(vec.signal_shapes))
     if isinstance(policy, Policy):
-        acting, identity = policy, policy_id or policy_fingerprint(policy)
+        acting, policy_name = policy, policy_id or policy_fingerprint(policy)
     elif callable(policy):
         acting = CallablePolicy(policy, vec)
-        identity = policy_id or f"callable {getattr(policy, '__module__', '?')}.{getattr(policy, '__qualname__', '?')}"
+        policy_name = policy_id or f"callable {getattr(policy, '__module__', '?')}.{getattr(policy, '__qualname__', '?')}"
     else:
         raise TypeError(f"falsify: policy must be a callable obs -> actions or a marlrefine Policy, "
                         f"got {type(policy).__name__}")
     run = prepare_dir(out, "out")
     results = {}
     with DirectoryLock(run / "falsify", "falsification store"):
-        write_json(run / "source.json", {"policy": identity, "black_box": not isinstance(policy, Policy),
+        write_json(run / "source.json", {"policy": policy_name, "black_box": not isinstance(policy, Policy),
                                          "env": vec.env_id, "specs": [s.name for s in specs]})
         evaluator = LocalEvaluator(vec, acting, specs[0], deterministic=True)
         for spec in specs:
-            store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl",
-                                    {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, "method": method,
-                                     "seed": seed, "batch": batch, "deterministic": True, "policy": identity,
-                                     "env": {"id": vec.env_id, "space": repr(vec.param_space)},
-                                     **({"bo": bo_options} if method == "bo" else {})})
-            options = {**bo_options, "composition": spec.gp_tree} if method == "bo" else {}
-            falsifier = make_falsifier(method, vec.param_space, seed, **options)
-            with progress_bar(f"falsify {spec.name} ({method})", total=budget, enabled=progress) as bar:
-                done = [0]
-
-                def on_batch(res, bar=bar, done=done):
-                    bar.advance(f"counterexamples {len(res.violations)}", n=res.evaluations - done[0])
-                    done[0] = res.evaluations
-
-                results[spec.name] = run_campaign(evaluator.with_spec(spec), falsifier, store, budget, batch, seed,
-                                                  on_batch)
+            identity = {"method": method, "seed": seed, "batch": batch, "deterministic": True, "policy": policy_name,
+                        "env": {"id": vec.env_id, "space": repr(vec.param_space)}}
+            results[spec.name] = spec_campaign(evaluator.with_spec(spec), run, identity, budget, bo_options, progress)
         write_counterexamples(run, results, vec.param_space, bo_options.get("exclusion_radius", 0.05))
     return results
 

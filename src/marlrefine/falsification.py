@@ -37,6 +37,28 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
         return _falsify_locked(cfg, policy, run, specs, progress, plots)
 
 
+def spec_campaign(evaluator, run: Path, identity: dict, budget: int, bo_options: dict,
+                  progress: bool) -> CampaignResult:
+    """The resumable campaign of ``evaluator.spec`` in ``run/falsify/<spec>.jsonl``, with a progress
+    bar: ``identity`` (method, seed, batch, deterministic, policy, env; in that order) names the store
+    beside the spec, and BO (``bo_options``) composes its GPs by the spec's min / max tree."""
+    spec, method, seed, batch = evaluator.spec, identity["method"], identity["seed"], identity["batch"]
+    store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl",
+                            {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, **identity,
+                             **({"bo": bo_options} if method == "bo" else {})})
+    options = {**bo_options, "composition": spec.gp_tree} if method == "bo" else {}
+    falsifier = make_falsifier(method, evaluator.param_space, seed, **options)
+    with progress_bar(f"falsify {spec.name} ({method})", total=budget, enabled=progress) as bar:
+        done = [0]
+
+        def on_batch(res):
+            bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
+                        n=res.evaluations - done[0])
+            done[0] = res.evaluations
+
+        return run_campaign(evaluator, falsifier, store, budget, batch, seed, on_batch)
+
+
 def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], progress: bool,
                     plots: bool) -> dict[str, CampaignResult]:
     from marlrefine.report.plots import plot_falsification  # matplotlib: only when plotting
@@ -56,23 +78,10 @@ def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], p
     results = {}
     try:
         for spec in specs:
-            identity = {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, "method": f.method,
-                        "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic, "policy": fingerprint,
-                        "env": {"id": cfg.env.id, **cfg.env.options},
-                        **({"bo": f.bo_options()} if f.method == "bo" else {})}
-            store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl", identity)
-            falsifier = make_falsifier(f.method, env.param_space, f.seed,
-                                       **({**f.bo_options(), "composition": spec.gp_tree} if f.method == "bo" else {}))
-            with progress_bar(f"falsify {spec.name} ({f.method})", total=f.budget, enabled=progress) as bar:
-                done = [0]
-
-                def on_batch(res, bar=bar, done=done):
-                    bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
-                                n=res.evaluations - done[0])
-                    done[0] = res.evaluations
-
-                results[spec.name] = run_campaign(evaluator.with_spec(spec), falsifier, store, f.budget, f.batch,
-                                                  f.seed, on_batch)
+            identity = {"method": f.method, "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic,
+                        "policy": fingerprint, "env": {"id": cfg.env.id, **cfg.env.options}}
+            results[spec.name] = spec_campaign(evaluator.with_spec(spec), run, identity, f.budget,
+                                               f.bo_options() if f.method == "bo" else {}, progress)
             if plots and results[spec.name].records:
                 plot_falsification(results[spec.name].records, param, run / "figures" / f"falsify_{spec.name}.png",
                                    f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")

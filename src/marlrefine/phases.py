@@ -120,6 +120,7 @@ class RunContext:
         self.counterexamples = counterexamples
         self.params, self.seeds_of_cex = params_array(counterexamples, self.param_names)
         self.seeds = seeds or SeedStreams(self.cfg.refine.seed)
+        self.old_anchor = None  # type1_anchor's rollouts of π_old, shared by Alg. 2 and Policy B
 
     @cached_property
     def param_space(self):
@@ -256,11 +257,13 @@ def ratio_update_phase(ctx: RunContext, old: Policy, old_critic: Critic, sub: Po
 
 def type1_anchor(ctx: RunContext, old: Policy):
     """Alg. 2's anchor, π_old's own safe nominal behaviour (None when ``[refine.update_ppo]
-    anchor_coef`` is 0); Policy B gets the same."""
+    anchor_coef`` is 0); Policy B gets the same one (rolled out once per context)."""
     rc = ctx.cfg.refine
     if rc.update_ppo.anchor_coef <= 0:
         return None
-    return safe_behaviour(ctx.anchor_env(), old, ctx.specs, rc.anchor_episodes, ctx.seeds.type1_anchor)
+    if ctx.old_anchor is None:
+        ctx.old_anchor = safe_behaviour(ctx.anchor_env(), old, ctx.specs, rc.anchor_episodes, ctx.seeds.type1_anchor)
+    return ctx.old_anchor
 
 
 def type1_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray) -> Type1Result:
@@ -473,14 +476,14 @@ def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy, counterexam
     """One GIF per spec: a counterexample under π_old (left) and the refined policy (right: π_final
     of the loop), paper Fig. 3 e-h; then up to ``max_unresolved`` of the loop's unresolved
     counterexamples the same way (``figures/unresolved_<k>.gif``)."""
-    from marlrefine.envs import EnvError, make_env
+    from marlrefine.envs import EnvError
     from marlrefine.report.replays import can_render, episode_frames, pick_counterexample, side_by_side, write_gif
 
     probe = env_from(cfg, 1)
     if cfg.run.replay_every < 1 or not can_render(probe):
         return []
     try:
-        env = make_env(cfg.env.id, 1, **{**cfg.env.options, "render_mode": "rgb_array"})
+        env = env_from(cfg, 1, render_mode="rgb_array")
     except EnvError as e:  # e.g. a plug-in factory without render_mode: no replays, the run goes on
         warnings.warn(f"replays skipped: {e}", RuntimeWarning, stacklevel=2)
         return []

@@ -32,22 +32,22 @@ _KNOWN = re.compile(r"^(mlp_extractor\.(policy_net|value_net)\.\d+\.(weight|bias
                     r"value_net\.(weight|bias)|log_std)$")
 
 
-class ImportError_(ConfigError):
+class SB3ImportError(ConfigError):
     """The SB3 model cannot be imported (the message says what is unsupported)."""
 
 
 def _read(model: Path) -> tuple[dict[str, torch.Tensor], dict]:
     if not model.is_file():
-        raise ImportError_(f"no SB3 model at '{model}'; pass the .zip that model.save() wrote")
+        raise SB3ImportError(f"no SB3 model at '{model}'; pass the .zip that model.save() wrote")
     try:
         with zipfile.ZipFile(model) as z:
             names = set(z.namelist())
             if "policy.pth" not in names:
-                raise ImportError_(f"'{model}' has no policy.pth; is it a Stable-Baselines3 model.save() zip?")
+                raise SB3ImportError(f"'{model}' has no policy.pth; is it a Stable-Baselines3 model.save() zip?")
             state = torch.load(io.BytesIO(z.read("policy.pth")), weights_only=True, map_location="cpu")
             data = json.loads(z.read("data")) if "data" in names else {}
     except zipfile.BadZipFile:
-        raise ImportError_(f"'{model}' is not a zip file; pass the .zip that model.save() wrote") from None
+        raise SB3ImportError(f"'{model}' is not a zip file; pass the .zip that model.save() wrote") from None
     return state, data
 
 
@@ -64,33 +64,33 @@ def _activation(data: dict) -> str:
     for name, ours in (("ReLU", "relu"), ("Tanh", "tanh")):
         if re.search(rf"activation\.{name}\b|\b{name}'", text):
             return ours
-    raise ImportError_("the model's activation_fn is neither ReLU nor Tanh; only those two are supported")
+    raise SB3ImportError("the model's activation_fn is neither ReLU nor Tanh; only those two are supported")
 
 
 def architecture_from_sb3(state: dict, data: dict, cfg: Config) -> Architecture:
     """The marlrefine architecture of an SB3 MlpPolicy state dict on the config's env."""
     unknown = sorted(k for k in state if not _KNOWN.match(k))
     if unknown:
-        raise ImportError_(f"unsupported SB3 policy: '{unknown[0]}' (only MlpPolicy with a flatten extractor is "
+        raise SB3ImportError(f"unsupported SB3 policy: '{unknown[0]}' (only MlpPolicy with a flatten extractor is "
                            f"supported, no CNN, shared or custom extractor)")
     pi, vf = _layers(state, "mlp_extractor.policy_net"), _layers(state, "mlp_extractor.value_net")
     hidden = tuple(int(w.shape[0]) for w, _ in pi)
     if not hidden:
-        raise ImportError_("unsupported SB3 policy: no hidden layers in mlp_extractor.policy_net (net_arch=[])")
+        raise SB3ImportError("unsupported SB3 policy: no hidden layers in mlp_extractor.policy_net (net_arch=[])")
     if tuple(int(w.shape[0]) for w, _ in vf) != hidden:
-        raise ImportError_(f"unsupported SB3 policy: the value net's widths {[int(w.shape[0]) for w, _ in vf]} differ "
+        raise SB3ImportError(f"unsupported SB3 policy: the value net's widths {[int(w.shape[0]) for w, _ in vf]} differ "
                            f"from the policy net's {list(hidden)}; train with the same net_arch for pi and vf")
     env = env_from(cfg, 1)
     obs_dim = int(np.prod(env.observation_space.shape))
     if int(pi[0][0].shape[1]) != obs_dim:
-        raise ImportError_(f"the SB3 policy takes {int(pi[0][0].shape[1])} inputs but {cfg.env.id}'s agents observe "
+        raise SB3ImportError(f"the SB3 policy takes {int(pi[0][0].shape[1])} inputs but {cfg.env.id}'s agents observe "
                            f"{obs_dim}; train it on this config's env (marlrefine.envs.as_parallel_env)")
     action = ActionSpec.from_space(env.action_space)
     if int(state["action_net.weight"].shape[0]) != action.dim:
-        raise ImportError_(f"the SB3 policy has {int(state['action_net.weight'].shape[0])} action outputs, "
+        raise SB3ImportError(f"the SB3 policy has {int(state['action_net.weight'].shape[0])} action outputs, "
                            f"{cfg.env.id} needs {action.dim}")
     if action.kind == "box" and ("log_std" not in state or tuple(state["log_std"].shape) != (action.dim,)):
-        raise ImportError_("unsupported SB3 policy: a Box action without a state-independent log_std "
+        raise SB3ImportError("unsupported SB3 policy: a Box action without a state-independent log_std "
                            "(gSDE or squashed policies are not supported)")
     return Architecture(obs_dim=obs_dim, state_dim=env.state_dim, n_agents=env.n_agents, action=action,
                         hidden=hidden, activation=_activation(data), agent_id=False, critic="local",
@@ -129,4 +129,4 @@ def import_sb3(model: str | Path, cfg: Config, out: str | Path, command: str | N
     return save_checkpoint(out, policy, critic, meta)
 
 
-__all__ = ["ImportError_", "architecture_from_sb3", "import_sb3"]
+__all__ = ["SB3ImportError", "architecture_from_sb3", "import_sb3"]
