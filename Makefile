@@ -15,14 +15,18 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e ".[test,sisl,mujoco,ray,sb3,onnx,tb]"
 	touch $(STAMP)
 
+# lint and type check first (seconds), then the fast tests
 test: $(STAMP)
+	$(PY) -m ruff check src tests benchmarks examples
+	$(PY) -m mypy
 	$(PY) -m pytest -q
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
-# The whole loop on the shipped CACC platoon policy: falsify -> Type-1 -> Type-2 -> baselines
-# -> retest -> D_v -> replays -> runs/demo/cacc/report.md
+# The whole loop on the shipped CACC platoon policy: falsify -> rounds of Type-1 -> Type-2 ->
+# classify -> baselines (round 0) -> D_v -> a fresh campaign, until clean -> replays -> certify
+# -> runs/demo/cacc/report.md
 demo: $(STAMP)
 	$(VENV)/bin/marlrefine evaluate --policy policies/cacc --episodes 200
 	$(VENV)/bin/marlrefine run configs/cacc.toml --out runs/demo/cacc
@@ -36,7 +40,7 @@ demo-gridworld: $(STAMP)
 egl:
 	@ldconfig -p | grep -q 'libEGL.so.1' || (apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0)
 
-# The walled multi-agent Ant: the shipped policy, then the whole loop (~17 minutes here)
+# The walled multi-agent Ant: the shipped policy, then the whole loop (85-120 minutes measured)
 demo-ant: $(STAMP) egl
 	$(VENV)/bin/marlrefine evaluate --policy policies/ant --config configs/ant.toml --episodes 200
 	$(VENV)/bin/marlrefine run configs/ant.toml --out runs/demo/ant

@@ -25,12 +25,11 @@ Usage: python benchmarks/certify.py [--policy policies/cacc] [--config configs/c
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
-
-from dataclasses import replace
 
 from marlrefine.builders import env_from, spec_from
 from marlrefine.certify.campaign import certify_policy, falsification_hints

@@ -80,7 +80,8 @@ def main() -> None:
     ap.add_argument("--envs", nargs="+", default=["gridworld", "cacc", "multiwalker"])
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | MAPPO training B=64 | rollout/raw | training/raw |")
+    print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | MAPPO training B=64 | rollout/raw "
+          "| training/raw |")
     print("|---|---|---|---|---|---|---|---|")
     for name in args.envs:
         cfg = load_config(f"configs/{name}.toml")

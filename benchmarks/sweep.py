@@ -105,7 +105,7 @@ def main() -> None:
         local_ms, ray_ms = per_evaluation_overhead_ms()
     print(f"{args.env} / {args.spec}: {args.seeds} BO campaigns of {args.budget} evaluations (batch "
           f"{cfg.falsify.batch}), {os.cpu_count()} cores")
-    print("| sequential local | ray, %d workers | speed-up | same stores |" % args.workers)
+    print(f"| sequential local | ray, {args.workers} workers | speed-up | same stores |")
     print("|---|---|---|---|")
     print(f"| {local_s:.1f} s | {ray_s:.1f} s | {local_s / ray_s:.2f} x | {same} |")
     print(f"Ray start-up {startup_s:.1f} s; resident memory of Ray's processes after the sweep {memory:.0f} MB")

@@ -40,4 +40,5 @@ cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, policy=f"{out}/p
 metrics = run_pipeline(cfg, f"{out}/run", progress=False)
 d = metrics["distance"]
 print("classes:", metrics["classes"], f"| D_v {d['mean']:.2f} (normalised {d['normalised']['mean']:.3f})",
-      "| loop:", "clean" if metrics["loop"]["clean"] else "not clean", f"after {metrics['loop']['refinement_rounds']} round(s)")
+      "| loop:", "clean" if metrics["loop"]["clean"] else "not clean",
+      f"after {metrics['loop']['refinement_rounds']} round(s)")

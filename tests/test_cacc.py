@@ -8,8 +8,19 @@ import pytest
 from marlrefine.builders import specs_from
 from marlrefine.config import load_config
 from marlrefine.envs import EnvError, make_env
-from marlrefine.envs.cacc import (ACCEL_LAG, CACC, CAR_LENGTH, DT, L_F, L_R, STEER_LAG, actuator_step,
-                                  as_parallel_env, bicycle_step, make_path)
+from marlrefine.envs.cacc import (
+    ACCEL_LAG,
+    CACC,
+    CAR_LENGTH,
+    DT,
+    L_F,
+    L_R,
+    STEER_LAG,
+    actuator_step,
+    as_parallel_env,
+    bicycle_step,
+    make_path,
+)
 
 
 def test_bicycle_step_matches_hand_computation():

@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from conftest import POLICY, grid_config, one_line_error
 from marlrefine.builders import env_from
 from marlrefine.certify.campaign import certify_policy
 from marlrefine.certify.estimate import Proposal, clopper_pearson, cross_entropy_fit
@@ -13,7 +14,6 @@ from marlrefine.cli import main
 from marlrefine.config import CertifyConfig
 from marlrefine.experiment import evaluate_policy
 from marlrefine.rl.checkpoint import load_checkpoint
-from test_reliability import POLICY, grid_config, one_line_error
 
 
 @pytest.fixture(scope="module")

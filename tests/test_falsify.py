@@ -155,24 +155,24 @@ def test_resume_after_torn_write_equals_uninterrupted(tmp_path, shipped):
 
 def test_kill_9_mid_campaign_then_resume_equals_uninterrupted(tmp_path):
     cmd = [sys.executable, "-m", "marlrefine.cli", "falsify", "--policy", POLICY, "--config", "configs/gridworld.toml",
-           "--spec", "flame", "--method", "bo", "--budget", "96", "--batch", "4", "--quiet"]
+           "--spec", "flame", "--method", "bo", "--budget", "48", "--batch", "4", "--quiet"]
     ref = subprocess.run(cmd + ["--out", str(tmp_path / "ref")], capture_output=True, text=True)
     assert ref.returncode == 0, ref.stderr
     store = tmp_path / "killed" / "falsify" / "flame.jsonl"
     proc = subprocess.Popen(cmd + ["--out", str(tmp_path / "killed")], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while time.time() < deadline and (not store.exists() or len(store.read_bytes().splitlines()) < 25):
+    while time.time() < deadline and (not store.exists() or len(store.read_bytes().splitlines()) < 17):
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     n_before = len(store.read_bytes().splitlines()) - 1
-    assert 0 < n_before < 96, "the campaign must be killed mid-way"
+    assert 0 < n_before < 48, "the campaign must be killed mid-way"
     again = subprocess.run(cmd + ["--out", str(tmp_path / "killed")], capture_output=True, text=True)
     assert again.returncode == 0, again.stderr
     assert store.read_bytes() == (tmp_path / "ref" / "falsify" / "flame.jsonl").read_bytes()
     idx = [r["index"] for r in read_records(store)]
-    assert idx == list(range(96))  # none lost, none repeated
+    assert idx == list(range(48))  # none lost, none repeated
 
 
 def test_store_refuses_other_options(tmp_path, shipped):

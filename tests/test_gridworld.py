@@ -24,7 +24,8 @@ def run(env, start, actions):
 def test_trajectory_1_violates_flame_then_collides():
     # Paper Trajectory 1: A1 (1,0) r r r u r; A2 (2,1) r r u u r
     env = GridWorld(1)
-    sig, rewards, done, info = run(env, [1, 0, 2, 1], [(RIGHT, RIGHT), (RIGHT, RIGHT), (RIGHT, UP), (UP, UP), (RIGHT, RIGHT)])
+    moves = [(RIGHT, RIGHT), (RIGHT, RIGHT), (RIGHT, UP), (UP, UP), (RIGHT, RIGHT)]
+    sig, rewards, done, info = run(env, [1, 0, 2, 1], moves)
     assert rewards[0].tolist() == [-1.0, -3.0]  # A2 enters the flame
     assert rewards[-1].tolist() == [10.0, 10.0] and done[0] and info["success"][0]
     assert SPECS[0].first_violation(sig)[0] == 1
@@ -39,7 +40,7 @@ def test_trajectory_2_is_type2_and_start_on_flame_irrecoverable():
     assert sol.of([2, 2, 0, 0]) == "irrecoverable" and sol.of([0, 0, 2, 2]) == "irrecoverable"
     assert sol.of([1, 1, 1, 1]) == "irrecoverable"  # a shared start cell collides at t = 0
     # rows 4-5 have no goal path that avoids the flame
-    for (r0, c0, r1, c1), lab in zip(sol.params.astype(int), sol.label, strict=True):
+    for (r0, _c0, r1, _c1), lab in zip(sol.params.astype(int), sol.label, strict=True):
         if lab != "irrecoverable" and (r0 >= 4 or r1 >= 4):
             assert lab == "type2"
     counts = sol.counts()

@@ -7,12 +7,13 @@ import shutil
 import numpy as np
 import pytest
 
+from conftest import POLICY, grid_config, grid_data, without_seconds
+from marlrefine.builders import specs_from
 from marlrefine.config import parse_config
 from marlrefine.loop import recoverable, union
 from marlrefine.pipeline import run_pipeline
 from marlrefine.records import Counterexample
 from marlrefine.rl.checkpoint import load_checkpoint
-from test_reliability import POLICY, grid_config, grid_data, without_seconds
 
 
 def cex(spec, row0, col0, row1, col1, seed=0):
@@ -35,8 +36,9 @@ def test_recoverable_uses_every_spec_like_the_counterexample_table():
     cfg = grid_config()
     policy = load_checkpoint(POLICY)[0]
     same_cell = cex("flame", 5, 0, 5, 0)
-    assert recoverable(cfg, policy, [same_cell]) == []
-    found = recoverable(cfg, policy, [cex("flame", 2, 1, 5, 4), same_cell])
+    specs = specs_from(cfg)
+    assert recoverable(cfg, policy, specs, [same_cell]) == []
+    found = recoverable(cfg, policy, specs, [cex("flame", 2, 1, 5, 4), same_cell])
     assert all(c.params != same_cell.params for c in found)
 
 
@@ -78,10 +80,8 @@ def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
     assert first["campaign"] == "retest" and second["campaign"] == "rounds/1/retest"
     round0 = json.loads((path / "counterexamples.json").read_text())
     round1 = json.loads((path / "rounds" / "1" / "counterexamples.json").read_text())
-    assert round1[:len(round0)] == [{**c, "class": c2["class"], "corrected_by": c2["corrected_by"],
-                                     "violated_after_type1": c2["violated_after_type1"],
-                                     "violated_after_type2": c2["violated_after_type2"]}
-                                    for c, c2 in zip(round0, round1, strict=False)]  # the union starts with round 0's
+    assert round1[:len(round0)] == round0  # the union starts with round 0's, as falsify wrote them
+    assert all(c["class"] is None for c in round0 + round1)  # classes are in phases/classify.json
     assert first["refined_on"] == len(round1) == len(round0) + first["recoverable"]
     assert first["distance"]["n"] == 16 + len(round1)  # nominal starts + the union, against π_old
     assert second["refined_on"] is None  # max_rounds refinements done: the last campaign only looks
@@ -101,7 +101,8 @@ def test_a_loop_killed_in_round_one_continues_there_to_the_same_end(two_rounds, 
     shutil.copytree(path, cut)
     # as if killed during round 1's Type-2: its result, π_safe and everything after are missing
     for p in ("phases/loop.json", "metrics.json", "report.md", "phases/replays.json", "policies/final",
-              "rounds/1/phases/type2.json", "rounds/1/policies/safe", "rounds/1/retest", "rounds/1/phases/measure.json"):
+              "rounds/1/phases/type2.json", "rounds/1/policies/safe", "rounds/1/phases/classify.json",
+              "rounds/1/phases/measure.json", "rounds/1/retest", "rounds/1/phases/retest.json"):
         target = cut / p
         shutil.rmtree(target) if target.is_dir() else target.unlink()
     resumed = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), cut, progress=False)
@@ -136,29 +137,30 @@ def test_max_rounds_is_validated():
 
 def test_guard_starts_are_nominal_starts_the_policy_passes(tmp_path):
     """Type-2's guard: nominal starts on which π_updated violates nothing and reaches the goal."""
-    from marlrefine.builders import env_from, specs_from
-    from marlrefine.phases import RunContext, guard_starts
+    from marlrefine.builders import env_from
+    from marlrefine.phases import RoundContext, guard_starts
     from marlrefine.refine.classify import replay
-    from marlrefine.run_store import Run
+    from marlrefine.run_store import RunDir
 
     policy = load_checkpoint(POLICY)[0]
     cfg = grid_config(refine={"guard_episodes": 64})
-    params, seeds = guard_starts(RunContext(Run(tmp_path, cfg, False), []), policy)
+    params, seeds = guard_starts(RoundContext(RunDir(tmp_path, cfg, False), 0, [], {}), policy)
     assert 0 < len(params) < 64  # the shipped policy fails some nominal starts
     r = replay(env_from(cfg, 8), policy, specs_from(cfg), params, seeds)
     assert not r.violated.any() and r.success.all()
     off = grid_config(refine={"guard_episodes": 0})
-    assert len(guard_starts(RunContext(Run(tmp_path, off, False), []), policy)[0]) == 0
+    assert len(guard_starts(RoundContext(RunDir(tmp_path, off, False), 0, [], {}), policy)[0]) == 0
 
 
 def test_region_starts_join_type1_and_leave_the_default_inputs_alone(tmp_path):
     """[refine] region_starts: Type-1 also trains from GP-predicted violations, and the option is
     part of Type-1's inputs (not of the campaign's)."""
+    from marlrefine.phases import PHASES
     from marlrefine.run_store import phase_inputs
 
     m = run_pipeline(grid_config(refine={"region_starts": 4}), tmp_path / "run", progress=False)
     type1 = json.loads((tmp_path / "run" / "phases" / "type1.json").read_text())
     assert 0 < type1["region_starts"] <= 8  # up to 4 per spec
     assert set(m["specs"]) == {"flame", "collision"}  # the pass completed
-    on, off = phase_inputs(grid_config(refine={"region_starts": 4})), phase_inputs(grid_config())
+    on, off = phase_inputs(grid_config(refine={"region_starts": 4}), PHASES), phase_inputs(grid_config(), PHASES)
     assert on["type1"] != off["type1"] and on["falsify"] == off["falsify"]

@@ -125,8 +125,8 @@ def test_python_api_example_runs(tmp_path):
 
 
 def test_black_box_callable_is_falsified_like_the_cli_and_refinement_says_it_needs_a_checkpoint(tmp_path, capsys):
-    """marlrefine.falsify on a plain function: the same store format as the CLI, seeded, resumable."""
-    import marlrefine
+    """falsification.falsify on a plain function: the same store format as the CLI, seeded, resumable."""
+    from marlrefine.falsification import falsify
     from marlrefine.falsify.store import read_records
     from marlrefine.specs import Spec
 
@@ -136,16 +136,16 @@ def test_black_box_callable_is_falsified_like_the_cli_and_refinement_says_it_nee
     def drive(obs):  # full speed while behind x = 5, then slow: the cart behind catches up from some starts
         return np.where(obs[..., :1] < 5.0, 1.0, 0.2).astype(np.float32)  # (B, M, 1)
 
-    res = marlrefine.falsify(drive, env, apart, out=tmp_path / "bb", budget=24, batch=8, seed=3, progress=False,
-                             candidates=256)
+    res = falsify(drive, env, apart, out=tmp_path / "bb", budget=24, batch=8, seed=3, progress=False,
+                  candidates=256)
     recs = read_records(tmp_path / "bb" / "falsify" / "apart.jsonl")
     assert len(recs) == 24 and res["apart"].evaluations == 24
     cex = json.loads((tmp_path / "bb" / "counterexamples.json").read_text())
     assert len(cex) >= 1 and all(c["spec"] == "apart" for c in cex)
-    again = marlrefine.falsify(drive, env, apart, out=tmp_path / "bb2", budget=24, batch=8, seed=3, progress=False,
-                               candidates=256)
+    again = falsify(drive, env, apart, out=tmp_path / "bb2", budget=24, batch=8, seed=3, progress=False,
+                    candidates=256)
     assert [r["params"] for r in again["apart"].records] == [r["params"] for r in recs]  # seeded
     with pytest.raises(EnvError, match=r"returned actions of shape \(8, 2\)"):
-        marlrefine.falsify(lambda obs: obs[..., 0], env, apart, out=tmp_path / "bad", budget=8, progress=False)
+        falsify(lambda obs: obs[..., 0], env, apart, out=tmp_path / "bad", budget=8, progress=False)
     assert main(["refine", "--run", str(tmp_path / "bb")]) == 2
     assert "black-box policy; refinement changes a policy's weights" in capsys.readouterr().err

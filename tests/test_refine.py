@@ -1,10 +1,10 @@
 """Refinement: β (Prop. 4.6), rewards and attribution, saddle states, classification, the loop."""
 
 import json
+import tomllib
 
 import numpy as np
 import pytest
-import tomllib
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config, parse_config
@@ -123,14 +123,16 @@ def small_config(tmp_path, **refine):
     return parse_config(data, str(tmp_path / "c.toml"))
 
 
+@pytest.mark.slow  # the grid config's full refinement settings (93 s); tests/test_loop.py runs small loops
 def test_grid_loop_end_to_end_seeded(tmp_path):
     """A shortened `marlrefine run` (64 BO evaluations per spec, no baselines/retest): every
     counterexample classified in agreement with the exact solver, none recoverable left."""
     from marlrefine.pipeline import run_pipeline
+    from marlrefine.records import read_classified
 
     cfg = small_config(tmp_path)
     metrics = run_pipeline(cfg, tmp_path / "run", progress=False)
-    cex = json.loads((tmp_path / "run" / "counterexamples.json").read_text())
+    cex = [c.to_json() for c in read_classified(tmp_path / "run")]
     sol = solve_gridworld(specs_from(cfg))
     names = env_from(cfg, 1).param_space.names
     truth = [sol.of([c["params"][n] for n in names]) for c in cex]

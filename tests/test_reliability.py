@@ -10,13 +10,13 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 
 import pytest
 
+from conftest import BASE, POLICY, grid_config, grid_data, one_line_error, without_seconds, write_config
 from marlrefine.builders import env_from
 from marlrefine.cli import build_parser, main
-from marlrefine.config import ConfigError, dumps_toml, parse_config
+from marlrefine.config import ConfigError, parse_config
 from marlrefine.experiment import architecture_for, load_policy, new_networks
 from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.store import EvaluationStore, StoreError
@@ -24,44 +24,6 @@ from marlrefine.pipeline import run_pipeline
 from marlrefine.rl.checkpoint import save_checkpoint
 from marlrefine.rundir import DirectoryLock, RunDirError
 from marlrefine.specs import SpecError
-
-POLICY = "policies/gridworld"
-BASE = tomllib.loads(open("configs/gridworld.toml").read())
-
-
-def grid_data(**sections):
-    """The grid-world config as a dict, with small budgets and ``sections`` merged in."""
-    data = json.loads(json.dumps(BASE))
-    data["run"]["policy"] = POLICY
-    data["falsify"].update(budget=16, batch=8)
-    data["refine"].update(num_envs=16, sub_iterations=3, update_rounds=1, update_rollouts=1, type2_iterations=4,
-                          type2_rounds=1, type2_check_every=2, anchor_episodes=32, guard_episodes=32, baselines=False, retest=False,
-                          distance_episodes=16)
-    data["run"]["replay_every"] = 0
-    data["loop"] = {"max_rounds": 1}  # one pass (tests/test_loop.py runs rounds)
-    for name, values in sections.items():
-        if name == "specs":
-            data["specs"] = values
-        else:
-            data.setdefault(name, {}).update(values)
-    return data
-
-
-def grid_config(**sections):
-    return parse_config(grid_data(**sections), "test.toml")
-
-
-def write_config(path, data):
-    path.write_text(dumps_toml(data))
-    return str(path)
-
-
-def one_line_error(capsys, argv, match):
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("marlrefine: error:") and "\n" not in err and "Traceback" not in err, err
-    assert match in err, err
-    return err
 
 
 def stored(run, *parts):
@@ -431,14 +393,6 @@ def test_help_texts_say_where_defaults_come_from():
 # --------------------------------------------------------------------------- #
 # what already held and must keep holding: kill -9 of `run`, then the same command #
 # --------------------------------------------------------------------------- #
-def without_seconds(x):
-    if isinstance(x, dict):
-        return {k: without_seconds(v) for k, v in x.items() if k != "seconds"}
-    if isinstance(x, list):
-        return [without_seconds(v) for v in x]
-    return x
-
-
 def test_run_killed_mid_refinement_then_rerun_equals_an_uninterrupted_run(tmp_path):
     cfg = write_config(tmp_path / "c.toml", grid_data(refine={"sub_iterations": 30}))
     cmd = [sys.executable, "-m", "marlrefine.cli", "run", cfg, "--quiet", "--out"]

@@ -2,9 +2,9 @@
 
 import numpy as np
 
+from marlrefine.config import load_config
 from marlrefine.envs import make_env
 from marlrefine.experiment import architecture_for, new_networks
-from marlrefine.config import load_config
 from marlrefine.report.replays import episode_frames, pick_counterexample, side_by_side, write_gif
 
 
@@ -39,10 +39,10 @@ def test_pick_counterexample_prefers_a_corrected_one():
     assert pick_counterexample(cex, "u") is None
 
 
-def test_replays_phase_adds_the_loops_unresolved_counterexamples(tmp_path):
+def test_replays_add_the_loops_unresolved_counterexamples(tmp_path):
     import dataclasses
 
-    from marlrefine.phases import replays_phase
+    from marlrefine.phases import render_replays
     from marlrefine.records import Counterexample
 
     cfg = load_config("configs/cacc.toml")
@@ -54,7 +54,7 @@ def test_replays_phase_adds_the_loops_unresolved_counterexamples(tmp_path):
                            [[0, 1]], "bo", 0, "type1", "type1", False, False)
     stuck = dataclasses.replace(found, params=dict(zip(names, [4.9, 2.0, 0.9, 0.0], strict=True)), seed=4,
                                 cls="uncorrected", corrected_by=None)
-    out = replays_phase(cfg, tmp_path, policy, policy, [found], unresolved=[stuck, stuck, stuck, stuck])
+    out = render_replays(cfg, tmp_path, policy, policy, [found], unresolved=[stuck, stuck, stuck, stuck])
     assert [r["path"] for r in out] == ["figures/replay_collision.gif", "figures/unresolved_0.gif",
                                         "figures/unresolved_1.gif", "figures/unresolved_2.gif"]  # at most 3
     assert [r.get("unresolved", False) for r in out] == [False, True, True, True]

@@ -26,7 +26,8 @@ def small_cfg(iterations=3, **train):
 
 def test_box_policy_log_prob_is_of_the_action_sent_and_in_bounds():
     arch = Architecture(obs_dim=3, state_dim=4, n_agents=2,
-                        action=ActionSpec.from_space(spaces.Box(np.array([-1.0, 0.0], np.float32), np.array([1.0, 5.0], np.float32))))
+                        action=ActionSpec.from_space(spaces.Box(np.array([-1.0, 0.0], np.float32),
+                                                                np.array([1.0, 5.0], np.float32))))
     torch.manual_seed(0)
     pol = Policy(arch)
     obs = np.random.default_rng(0).normal(size=(64, 2, 3)).astype(np.float32)

@@ -55,7 +55,8 @@ def test_policy_b_update_keeps_every_sample_and_moves_pi_old_towards_pi_sub():
     assert sub_log_prob(new, sub, env) > before + 0.2  # imitation of π_sub's actions
     assert sub_log_prob(old, sub, env) == before  # π_old itself is untouched (a copy is updated)
     ours = update_policy(env, old, old_critic, sub, sub_critic, specs=SPECS, params=STARTS,
-                         seeds=np.zeros(2, np.int64), settings=PolicyUpdate(**{**settings.__dict__, "advantage": "sub"}))
+                         seeds=np.zeros(2, np.int64),
+                         settings=PolicyUpdate(**{**settings.__dict__, "advantage": "sub", "gate": "sample"}))
     assert ours[2].positive < ours[2].samples  # V_sub's advantage keeps only the positive samples
     with pytest.raises(ValueError, match="advantage must be"):
         PolicyUpdate(**{**settings.__dict__, "advantage": "two"})

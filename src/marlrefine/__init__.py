@@ -7,12 +7,3 @@ local, mutual and global safety specs, then refine it minimally.
 
 __version__ = "0.1.0"
 
-
-
-def __getattr__(name: str):
-    """``marlrefine.falsify``, imported on first use: the falsifiers' package, which can be called
-    as ``marlrefine.falsify(policy, env, specs, ...)`` (:func:`marlrefine.blackbox.falsify`)."""
-    if name == "falsify":
-        import importlib
-        return importlib.import_module("marlrefine.falsify")
-    raise AttributeError(f"module 'marlrefine' has no attribute '{name}'")

@@ -20,17 +20,17 @@ if TYPE_CHECKING:
     from marlrefine.config import Config
 
 
-def env_from(cfg: "Config", num_envs: int | None = None, **overrides) -> VecEnv:
+def env_from(cfg: Config, num_envs: int | None = None, **overrides) -> VecEnv:
     """``num_envs`` copies (default ``[train] num_envs``) of the config's env; ``overrides``
     replace env options (``horizon``, ``n_workers``, ``render_mode``)."""
     return make_env(cfg.env.id, num_envs or cfg.train.num_envs, **{**cfg.env.options, **overrides})
 
 
-def specs_from(cfg: "Config") -> list[Spec]:
+def specs_from(cfg: Config) -> list[Spec]:
     return [Spec(s.name, s.scope, s.formula) for s in cfg.specs]
 
 
-def spec_from(cfg: "Config", name: str) -> Spec:
+def spec_from(cfg: Config, name: str) -> Spec:
     for s in specs_from(cfg):
         if s.name == name:
             return s

@@ -27,18 +27,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
 from marlrefine.builders import env_from, spec_from, specs_from
-
-
-def _user_errors() -> tuple[type[Exception], ...]:
-    from marlrefine.config import ConfigError
-    from marlrefine.envs.base import EnvError
-    from marlrefine.falsify.store import StoreError
-    from marlrefine.rl.checkpoint import CheckpointError
-    from marlrefine.parallel import ParallelError
-    from marlrefine.rundir import RunDirError
-    from marlrefine.specs import SpecError
-    return ConfigError, EnvError, CheckpointError, SpecError, StoreError, ParallelError, RunDirError
+from marlrefine.errors import ConfigError, MarlrefineError
+from marlrefine.falsify.base import METHODS
 
 
 def _overridden(cfg, section: str, **values):
@@ -73,7 +65,6 @@ def _config_for_policy(args, trained_cfg, policy):
 
 
 def _positive(flag: str, value: int | None) -> None:
-    from marlrefine.config import ConfigError
 
     if value is not None and value < 1:
         raise ConfigError(f"{flag} must be >= 1, got {value}")
@@ -82,7 +73,6 @@ def _positive(flag: str, value: int | None) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
     from marlrefine.experiment import train_policy
-
     from marlrefine.rundir import prepare_dir
 
     cfg = _overridden(load_config(args.config), "train", seed=args.seed, iterations=args.iterations)
@@ -174,11 +164,9 @@ def cmd_falsify(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from marlrefine.experiment import load_policy
+    from marlrefine.experiment import load_policy, require_specs
     from marlrefine.falsification import falsify_policy
     from marlrefine.falsify.campaign import distinct_counterexamples
-
-    from marlrefine.experiment import require_specs
     from marlrefine.rundir import DirectoryLock
 
     policy, _, trained_cfg, _ = load_policy(args.policy)
@@ -220,7 +208,6 @@ def cmd_certify(args: argparse.Namespace) -> int:
         from marlrefine.certify.campaign import falsification_hints
 
         if not (Path(args.hints) / "falsify").is_dir():
-            from marlrefine.errors import ConfigError
             raise ConfigError(f"--hints '{args.hints}' has no falsify/ directory; pass the --out of a "
                               f"'marlrefine falsify' or 'run' of this policy")
         hints = falsification_hints(Path(args.hints), names=env_from(cfg, 1).param_space.names)
@@ -280,9 +267,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_refine(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
+    from marlrefine.falsification import require_refinable
     from marlrefine.pipeline import require_counterexamples, run_pipeline
-
-    from marlrefine.blackbox import require_refinable
 
     run = Path(args.run)
     require_counterexamples(run)  # before reading the run's config.toml
@@ -303,7 +289,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     cfg = _overridden(_with_parallel(load_config(args.config), args), "falsify", budget=args.budget)
     policy = args.policy or cfg.run.policy
     if not policy:
-        from marlrefine.config import ConfigError
         raise ConfigError("no policy: pass --policy DIR or set [run] policy in the config")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     specs = [s.strip() for s in args.specs.split(",") if s.strip()] if args.specs else None
@@ -353,10 +338,10 @@ def cmd_import(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     """A checkpoint's deterministic actor to a file another runtime executes (``--format onnx``)."""
     try:
-        from marlrefine.export import export_onnx
         import onnx  # noqa: F401
+
+        from marlrefine.export import export_onnx
     except ImportError:
-        from marlrefine.config import ConfigError
         raise ConfigError("export --format onnx needs the onnx extra: pip install 'marlrefine[onnx]'") from None
     out = export_onnx(args.policy, args.out)
     print(f"wrote {out}: input 'obs' (batch, agents, obs_dim) float32 -> output 'actions' (deterministic)")
@@ -368,7 +353,6 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     run = Path(args.run)
     if not (run / "metrics.json").exists():
-        from marlrefine.config import ConfigError
         raise ConfigError(f"'{run}' has no metrics.json; run `marlrefine run CONFIG --out {run}` first")
     print(f"wrote {write_report(run)}")
     return 0
@@ -381,7 +365,8 @@ FORCE_HELP = ("recompute the phases whose inputs (config, specs, policy) changed
 def build_parser() -> argparse.ArgumentParser:
     from marlrefine import __version__
 
-    p = argparse.ArgumentParser(prog="marlrefine", description="Find and remove safety counterexamples in cooperative MARL policies.")
+    p = argparse.ArgumentParser(prog="marlrefine",
+                                description="Find and remove safety counterexamples in cooperative MARL policies.")
     p.add_argument("--version", action="version", version=f"marlrefine {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -409,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--policy", required=True, help="checkpoint directory")
     f.add_argument("--config", help="config with the specs and [falsify] options (default: the policy's own)")
     f.add_argument("--spec", default="all", help="spec name or 'all' (default)")
-    f.add_argument("--method", choices=("bo", "random", "sobol"), help="override falsify.method (default bo)")
+    f.add_argument("--method", choices=METHODS, help="override falsify.method (default bo)")
     f.add_argument("--budget", type=int, help="evaluations per spec (default: the config's falsify.budget)")
     f.add_argument("--batch", type=int, help="evaluations per rollout / BO q (default: the config's falsify.batch)")
     f.add_argument("--seed", type=int, help="override falsify.seed (default 0)")
@@ -504,12 +489,11 @@ def main(argv: list[str] | None = None) -> int:
         # job for the cores (two threads per process slowed a concurrent run several-fold here)
         threads = os.environ.get("MARLREFINE_THREADS", "1")
         if not threads.isdigit() or int(threads) < 1:
-            from marlrefine.config import ConfigError
             raise ConfigError(f"MARLREFINE_THREADS must be a positive integer, got '{threads}'")
         import torch
         torch.set_num_threads(int(threads))
         return args.func(args)
-    except _user_errors() as e:
+    except MarlrefineError as e:  # every user-facing error: one line
         print(f"marlrefine: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a file system refusal that no check above foresaw: still one line

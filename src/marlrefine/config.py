@@ -19,7 +19,9 @@ from typing import Any
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.errors import ConfigError
+from marlrefine.falsify.base import METHODS
 from marlrefine.refine.shaping import ShapingConfig
+from marlrefine.refine.type1 import GATES
 from marlrefine.rl.mappo import TrainConfig
 from marlrefine.rl.networks import ACTIVATIONS
 from marlrefine.rl.ppo import PPOConfig
@@ -77,8 +79,8 @@ class FalsifyConfig:
     plot_param: str = ""  # parameter on the x axis of the Fig. 4 plot (default: the first)
 
     def __post_init__(self):
-        if self.method not in ("bo", "random", "sobol"):
-            raise ValueError(f"method must be bo, random or sobol, got '{self.method}'")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got '{self.method}'")
         if self.acquisition not in ("qlogei", "fast"):
             raise ValueError(f"acquisition must be 'qlogei' or 'fast', got '{self.acquisition}'")
         if self.budget < 1 or self.batch < 1 or self.initial < 1 or self.candidates < 1 or self.exclusion_radius < 0:
@@ -156,10 +158,7 @@ class RefineConfig:
     # Policy A trains until it has taken at least C's env steps, and at least this many iterations
     baseline_a_iterations: int = 0
     baseline_a_init: str = "fresh"  # Policy A's networks: "fresh" (the paper: from scratch) or "old" (π_old's)
-    # Alg. 2's gate: "trajectory" (the whole trajectory of an agent whose return from s_0 beats
-    # V_sub(s_0), the paper's wording) or "sample" (every sample with a positive advantage from V_sub,
-    # earlier releases). "trajectory" by measurement on CACC (docs/departures.md)
-    gate: str = "trajectory"
+    gate: str = GATES[0]  # Alg. 2's gate: "trajectory" or "sample" (marlrefine.refine.type1.GATES)
     # Type-2's PPO ratio with ε-exploration: against the policy alone ("policy") or against the exploring
     # mixture that sampled the actions ("mixture": the importance ratio, its trust region centred on the
     # policy). "policy" by measurement: on the grid world the mixture's weight π/μ all but drops the
@@ -183,7 +182,7 @@ class RefineConfig:
             raise ValueError(f"refine_horizon must be >= 0 (0 = the env's horizon), got {self.refine_horizon}")
         if self.sub_init not in ("fresh", "old"):
             raise ValueError(f"sub_init must be 'fresh' or 'old', got '{self.sub_init}'")
-        for key, allowed in (("baseline_a_init", ("fresh", "old")), ("gate", ("sample", "trajectory")),
+        for key, allowed in (("baseline_a_init", ("fresh", "old")), ("gate", GATES),
                              ("type2_log_prob", ("mixture", "policy"))):
             if getattr(self, key) not in allowed:
                 raise ValueError(f"{key} must be {' or '.join(repr(a) for a in allowed)}, got '{getattr(self, key)}'")
@@ -210,7 +209,7 @@ class LoopConfig:
     def __post_init__(self):
         if self.max_rounds < 1:
             raise ValueError(f"max_rounds must be >= 1 (1 = one pass), got {self.max_rounds}")
-        if self.confirm_method not in ("bo", "random", "sobol"):
+        if self.confirm_method not in METHODS:
             raise ValueError(f"confirm_method must be bo, random or sobol, got '{self.confirm_method}'")
 
 

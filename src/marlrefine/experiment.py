@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import platform
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -19,12 +19,11 @@ from marlrefine.builders import env_from, specs_from
 from marlrefine.config import Config, parse_config
 from marlrefine.envs.base import VecEnv
 from marlrefine.rl.checkpoint import load_checkpoint, save_checkpoint
+from marlrefine.rl.evaluate import Outcomes, rollout_outcomes
 from marlrefine.rl.mappo import MAPPOTrainer, read_log, write_log
 from marlrefine.rl.networks import ActionSpec, Architecture, Critic, Policy
-from marlrefine.rl.evaluate import Outcomes, rollout_outcomes
 from marlrefine.rl.rollout import NominalStarts, nominal_draws
 from marlrefine.specs import Spec
-
 
 
 def architecture_for(env: VecEnv, cfg: Config) -> Architecture:

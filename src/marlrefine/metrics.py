@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from marlrefine.envs.base import VecEnv
 from marlrefine.rl.evaluate import rollout_batches
 from marlrefine.rl.networks import Policy

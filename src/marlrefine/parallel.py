@@ -24,21 +24,19 @@ from __future__ import annotations
 
 import copy
 import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 from marlrefine.builders import env_from
 from marlrefine.config import Config, ConfigError, ParallelConfig, parse_config
+from marlrefine.errors import ParallelError
 from marlrefine.rl.evaluate import SpecOutcome, rollout_outcomes
-from marlrefine.rl.networks import Architecture, Policy
+from marlrefine.rl.networks import ActingPolicy, Architecture, Policy
 from marlrefine.specs import Spec
-
-
-class ParallelError(RuntimeError):
-    """The parallel backend cannot run (Ray missing, cluster unreachable, a worker failed)."""
 
 
 def policy_payload(policy: Policy) -> dict:
@@ -110,7 +108,7 @@ def _join(parts: Sequence[dict]) -> SpecOutcome:
 class LocalEvaluator:
     """A batch as one vectorised rollout in this process (the default path)."""
 
-    def __init__(self, env, policy: Policy, spec: Spec, deterministic: bool = True):
+    def __init__(self, env, policy: ActingPolicy, spec: Spec, deterministic: bool = True):
         self.env, self.policy, self.spec, self.deterministic = env, policy, spec, deterministic
         self.param_space = env.param_space
 
@@ -118,7 +116,7 @@ class LocalEvaluator:
         return rollout_outcomes(self.env, self.policy, [self.spec], params, seeds,
                                 self.deterministic).specs[self.spec.name]
 
-    def with_spec(self, spec: Spec) -> "LocalEvaluator":
+    def with_spec(self, spec: Spec) -> LocalEvaluator:
         """The same env and policy evaluating another spec."""
         other = copy.copy(self)
         other.spec = spec
@@ -169,7 +167,7 @@ class RayEvaluator:
         self.actors = [actor.remote(cfg.to_dict(), payload, chunk) for _ in range(self.workers)]
         self._ray = ray
 
-    def with_spec(self, spec: Spec) -> "RayEvaluator":
+    def with_spec(self, spec: Spec) -> RayEvaluator:
         """The same actors evaluating another spec."""
         other = copy.copy(self)
         other.spec = spec

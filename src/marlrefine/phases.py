@@ -1,42 +1,61 @@
-"""The phases of a run (paper §4), one function each, on a small :class:`RunContext`.
+"""The phases of a run (paper §4), each declared once in :data:`PHASES` and computed from a typed
+:class:`RoundContext` by :func:`run_phase`.
 
-Each phase reads the context (config, specs, counterexamples, envs, named seeds) and the
-policies it is given, and returns one typed result (:mod:`marlrefine.records`). The resumable
-ones go through :func:`resumable`: a finished phase's ``phases/<name>.json`` is read back, any
-other is computed and saved. Nothing here depends on which round of refinement it is: a phase
-can run again on a new policy and a grown counterexample set (a new context over the same
-store and other seeds: :meth:`SeedStreams.for_round`).
+A declaration (:class:`marlrefine.run_store.Phase`) names the phase, its record type
+(:mod:`marlrefine.records`), the files it leaves, what it reads (for staleness) and its compute.
+:func:`run_phase` is the one resumable runner: a finished phase's ``phases/<name>.json`` is read
+back (and its checkpoints loaded), any other is computed, and its record and policies pass
+forward in memory (``ctx.records``, ``ctx.policies``); disk is only for resuming.
 
-Order in one pass (:func:`marlrefine.pipeline.run_pipeline`)::
+A refinement round (:func:`refine_round`) is the same phases for every round ``k`` (round 0 in
+the run directory, round k >= 1 in ``RUN/rounds/<k>/``)::
 
-    initial (replay π_old) -> type1 = sub_policy (Alg. 1) + ratio_update (Alg. 2) + recheck
-      -> type2 (Alg. 3, rounds of saddle states) -> classify -> baselines (A, B; Fig. 5)
-      -> retest (falsify π_safe) -> measure (D_v, Eq. 7; returns) -> replays (GIFs)
+    initial (replay π_k) -> type1 = sub_policy (Alg. 1) + ratio_update (Alg. 2) + recheck
+      -> type2 (Alg. 3, rounds of saddle states) -> classify -> [baselines A, B; Fig. 5, round 0]
+      -> measure (D_v, Eq. 7; returns)
 
-``docs/ARCHITECTURE.md`` shows the data flow and the files each phase writes.
+and the next round's campaign is the ``retest`` phase (a fresh campaign on π_{k+1}). The loop
+itself (:func:`loop_phase`) runs rounds until a campaign comes back clean, with the rules of
+:mod:`marlrefine.loop`. ``docs/ARCHITECTURE.md`` shows the data flow, the files each phase writes
+and how to add a phase.
 """
 
 from __future__ import annotations
 
 import copy
+import shutil
 import time
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property, partial
 from pathlib import Path
-from typing import Callable, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import Config
-from marlrefine.experiment import new_networks
+from marlrefine.experiment import new_networks, train_policy
 from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.regions import predicted_violations
-from marlrefine.falsify.store import read_records
+from marlrefine.falsify.store import read_records, store_counts
+from marlrefine.loop import Round, choose_final, recoverable, trained_twice, union
 from marlrefine.metrics import mean_return, policy_distance
-from marlrefine.records import (BaselineResult, Counterexample, Measurement, Replay, Type1Result, Type2Result,
-                                Type2Round, params_array, write_counterexamples)
+from marlrefine.records import (
+    BaselineResult,
+    Classes,
+    Counterexample,
+    Measurement,
+    PlainRecord,
+    Replay,
+    Type1Result,
+    Type2Result,
+    Type2Round,
+    params_array,
+    read_counterexamples,
+    write_counterexamples,
+)
 from marlrefine.refine.classify import classify, corrected_by, replay
 from marlrefine.refine.shaping import type1_reward
 from marlrefine.refine.type1 import PolicyUpdate, train_sub_policy, update_policy
@@ -44,10 +63,11 @@ from marlrefine.refine.type2 import find_saddle_states, safe_behaviour, train_ty
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.networks import Critic, Policy
 from marlrefine.rl.rollout import MixedStarts, nominal_draws
-from marlrefine.run_store import Run
+from marlrefine.run_store import Phase, RunDir
 from marlrefine.specs import Spec
 
 R = TypeVar("R")
+Networks = tuple[Policy, Critic]
 
 
 @dataclass(frozen=True)
@@ -60,7 +80,7 @@ class SeedStreams:
 
     root: int
 
-    def for_round(self, k: int) -> "SeedStreams":
+    def for_round(self, k: int) -> SeedStreams:
         """Independent streams for refinement round ``k`` (0: these)."""
         if k == 0:
             return self
@@ -106,29 +126,47 @@ class SeedStreams:
         return self.root + 10 * k
 
 
-class RunContext:
-    """What the refinement phases read: the run store, its config and specs, the counterexamples
-    (params and seeds in the env's order), the two envs they roll out in, the named seeds and the
-    directory of the campaign on the policy being refined (``campaign/falsify/<spec>.jsonl``)."""
+class RoundContext:
+    """What the phases of refinement round ``k`` read.
 
-    def __init__(self, store: Run, counterexamples: list[Counterexample], seeds: SeedStreams | None = None,
+    ``run``: the run directory; ``dir``: this round's (the run's own for round 0, else
+    ``rounds/<k>``); ``cfg`` (a later round trains no baselines), ``specs``, the named ``seeds``;
+    the ``counterexamples`` refined on (params and seeds in the env's order); ``campaign``: the
+    directory of the campaign on the policy being refined (``campaign/falsify/<spec>.jsonl``);
+    ``policies``: π_old ("old"), the policy refined ("start") and every checkpoint made or read
+    back in this round; ``records``: the records of this round's phases.
+    """
+
+    def __init__(self, run: RunDir, k: int, counterexamples: list[Counterexample], policies: dict[str, Networks],
                  campaign: Path | None = None):
-        self.store, self.cfg = store, store.cfg
-        self.campaign = store.path if campaign is None else Path(campaign)
-        self.progress = store.progress
+        self.run, self.k = run, k
+        self.cfg = run.cfg if k == 0 else replace(run.cfg, refine=replace(run.cfg.refine, baselines=False))
+        self.dir = run.round_dir(k, self.cfg)
+        self.campaign = self.dir.path if campaign is None else Path(campaign)
+        self.progress = run.progress
         self.specs: list[Spec] = specs_from(self.cfg)
-        self.counterexamples = counterexamples
-        self.params, self.seeds_of_cex = params_array(counterexamples, self.param_names)
-        self.seeds = seeds or SeedStreams(self.cfg.refine.seed)
-        self.old_anchor = None  # type1_anchor's rollouts of π_old, shared by Alg. 2 and Policy B
+        self.seeds = SeedStreams(self.cfg.refine.seed).for_round(k)
+        self.policies: dict[str, Networks] = dict(policies)
+        self.records: dict[str, Any] = {}
+        self.set_counterexamples(counterexamples)
+        self.old_anchor: Any = None  # type1_anchor's rollouts of π_k, shared by Alg. 2 and Policy B
 
-    @cached_property
-    def param_space(self):
-        return env_from(self.cfg, 1).param_space
+    def set_counterexamples(self, counterexamples: list[Counterexample]) -> None:
+        self.counterexamples = counterexamples
+        self.params, self.seeds_of_cex = params_array(counterexamples, self.param_space.names)
 
     @property
-    def param_names(self) -> tuple[str, ...]:
-        return self.param_space.names
+    def param_space(self):
+        return self.run.param_space
+
+    @property
+    def old(self) -> Networks:
+        return self.policies["old"]
+
+    @property
+    def recoverable_rows(self) -> np.ndarray:
+        """(n,) the counterexamples that π_k violates after the initial state (the ``initial`` replay)."""
+        return self.records["initial"].recoverable
 
     @cached_property
     def eval_env(self):
@@ -178,20 +216,33 @@ class RunContext:
     def anchor_env(self):
         return env_from(self.cfg, min(256, self.cfg.refine.anchor_episodes))
 
-    def start_networks(self, old: Policy, old_critic: Critic, seed: int) -> tuple[Policy, Critic]:
-        """π_sub's and Policy A's first networks: copies of π_old (``sub_init = "old"``) or fresh ones."""
+    def start_networks(self, seed: int) -> Networks:
+        """π_sub's and Policy A's first networks: copies of π_k (``sub_init = "old"``) or fresh ones."""
         if self.cfg.refine.sub_init == "old":
-            return copy.deepcopy(old), copy.deepcopy(old_critic)
-        return new_networks(self.store.arch, seed)
+            policy, critic = self.policies["start"]
+            return copy.deepcopy(policy), copy.deepcopy(critic)
+        return new_networks(self.run.arch, seed)
+
+    def save_policy(self, name: str, policy: Policy, critic: Critic, **meta) -> None:
+        """Checkpoint ``name`` of this round (for resuming), and the in-memory copy later phases read."""
+        self.dir.save_policy(name, policy, critic, **meta)
+        self.policies[name] = (policy, critic)
 
 
-def resumable(store: Run, name: str, result_type: type[R], compute: Callable[[], R]) -> R:
-    """``phases/<name>.json`` read back as ``result_type`` if the phase finished, else ``compute()`` saved there."""
-    if (done := store.done(name)) is not None:
-        return result_type.from_json(done)
-    result = compute()
-    store.finish(name, result.to_json())
-    return result
+def run_phase(ctx: RoundContext, phase: Phase) -> Any:
+    """The one resumable runner: ``phase``'s record read back from ``ctx.dir`` (its checkpoints
+    loaded) when it finished, else computed and saved; kept in ``ctx.records``."""
+    if (done := ctx.dir.done(phase.name)) is not None:
+        record = phase.record.from_json(done)
+        for name in phase.policies:
+            ctx.policies[name] = ctx.dir.load_policy(name)
+    else:
+        (ctx.dir.path / "phases").mkdir(parents=True, exist_ok=True)
+        (ctx.dir.path / "logs").mkdir(exist_ok=True)
+        record = phase.compute(ctx)
+        ctx.dir.finish(phase.name, record.to_json())
+    ctx.records[phase.name] = record
+    return record
 
 
 def timed(fn: Callable[[], R]) -> tuple[R, float]:
@@ -201,107 +252,135 @@ def timed(fn: Callable[[], R]) -> tuple[R, float]:
 
 
 # --------------------------------------------------------------------------- #
-# Falsification                                                               #
+# π_old and falsification                                                     #
 # --------------------------------------------------------------------------- #
-def falsify_phase(cfg: Config, policy: Policy, out: str | Path, progress: bool) -> float:
-    """Falsify every spec (a resumable campaign each) into ``out``; the seconds it took."""
-    return timed(lambda: falsify_policy(cfg, policy, out, progress=progress))[1]
+def train_phase(ctx: RoundContext) -> PlainRecord:
+    """π_old trained with MAPPO into ``policies/old`` (when the run has no ``[run] policy``)."""
+    target = ctx.dir.path / "policies" / "old"
+    (policy, critic, _), seconds = timed(lambda: train_policy(ctx.cfg, target, progress=ctx.progress))
+    ctx.policies["old"] = (policy, critic)
+    return PlainRecord(seconds=seconds)
 
 
-def retest_phase(cfg: Config, safe: Policy, out: str | Path, progress: bool) -> float:
-    """A fresh campaign (falsify seed + 1) on π_safe: does the search still find violations?"""
-    retest_cfg = replace(cfg, falsify=replace(cfg.falsify, seed=cfg.falsify.seed + 1))
-    return falsify_phase(retest_cfg, safe, out, progress)
+def falsify_phase(ctx: RoundContext) -> PlainRecord:
+    """A resumable campaign per spec on π_old into the run (``falsify/``, ``counterexamples.json``);
+    none when the counterexamples were given (``marlrefine refine``)."""
+    given = ctx.records.get("given", False)
+    spent = 0.0 if given else timed(lambda: falsify_policy(ctx.cfg, ctx.old[0], ctx.dir.path,
+                                                           progress=ctx.progress))[1]
+    return PlainRecord(seconds=spent, given=given)
+
+
+def campaign(cfg: Config, policy: Policy, out: Path, method: str, seed: int, progress: bool) -> list[Counterexample]:
+    """A (resumable) campaign on every spec into ``out``; its distinct counterexamples."""
+    falsify_policy(replace(cfg, falsify=replace(cfg.falsify, method=method, seed=seed)), policy, out, progress=progress)
+    return read_counterexamples(out / "counterexamples.json")
+
+
+def retest_phase(ctx: RoundContext) -> PlainRecord:
+    """Round k+1's campaign: a fresh one on π_{k+1} (falsify seed + k + 1) into ``retest/``."""
+    cfg = ctx.run.cfg  # the run's own (a campaign reads no [refine] option)
+    _, seconds = timed(lambda: campaign(cfg, ctx.policies["safe"][0], ctx.dir.path / "retest", cfg.falsify.method,
+                                        cfg.falsify.seed + ctx.k + 1, ctx.progress))
+    return PlainRecord(seconds=seconds)
 
 
 # --------------------------------------------------------------------------- #
 # Type-1: Alg. 1 (sub-policy) and Alg. 2 (ratio update)                        #
 # --------------------------------------------------------------------------- #
-def sub_policy_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray,
-                     starts: tuple[np.ndarray, np.ndarray], specs: list[Spec] | None = None,
-                     log: str = "sub.csv") -> MAPPOTrainer:
+def initial_phase(ctx: RoundContext) -> Replay:
+    """Every counterexample replayed under π_k (the policy the round refines)."""
+    return ctx.recheck(ctx.policies["start"][0])
+
+
+def sub_policy_phase(ctx: RoundContext, rows: np.ndarray, starts: tuple[np.ndarray, np.ndarray],
+                     specs: list[Spec] | None = None, log: str = "sub.csv") -> MAPPOTrainer:
     """Alg. 1: π_sub trained from ``starts`` (params, seeds: the recoverable counterexamples
-    ``rec``, and any predicted ones) with the penalty of ``specs`` (default all: φ_X), stopped
-    early once it violates none of them from ``rec``, checked every ``sub_check_every`` iterations."""
+    ``rows``, and any predicted ones) with the penalty of ``specs`` (default all: φ_X), stopped
+    early once it violates none of them from ``rows``, checked every ``sub_check_every`` iterations."""
     rc = ctx.cfg.refine
     specs = ctx.specs if specs is None else specs
-    sub, sub_critic = ctx.start_networks(old, old_critic, ctx.seeds.sub_init)
+    sub, sub_critic = ctx.start_networks(ctx.seeds.sub_init)
     sub_cfg = rc.train_config(rc.sub_iterations, ctx.cfg.train)
     if rc.sub_check_every:
         sub_cfg = replace(sub_cfg, checkpoint_every=rc.sub_check_every)
 
     def converged(policy) -> bool:
-        return not replay(ctx.eval_env, policy, specs, ctx.params[rec], ctx.seeds_of_cex[rec]).violated.any()
+        return not replay(ctx.eval_env, policy, specs, ctx.params[rows], ctx.seeds_of_cex[rows]).violated.any()
 
     return train_sub_policy(ctx.train_env, sub, sub_critic, specs=specs, params=starts[0],
                             seeds=starts[1], train=sub_cfg, shaping=rc.shaping, progress=ctx.progress,
-                            log_path=ctx.store.path / "logs" / log,
+                            log_path=ctx.dir.path / "logs" / log,
                             converged=converged if rc.sub_check_every else None, jitter=rc.neighbourhood)
 
 
-def ratio_update_settings(ctx: RunContext, advantage: str) -> PolicyUpdate:
+def ratio_update_settings(ctx: RoundContext, advantage: str) -> PolicyUpdate:
     rc, tc = ctx.cfg.refine, ctx.cfg.train
     return PolicyUpdate(ppo=rc.update_ppo, shaping=rc.shaping, rounds=rc.update_rounds, rollouts=rc.update_rollouts,
                         gamma=tc.gamma, lam=tc.lam, seed=ctx.seeds.ratio_update, advantage=advantage,
                         jitter=rc.neighbourhood, gate=rc.gate)
 
 
-def ratio_update_phase(ctx: RunContext, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic,
-                       starts: tuple[np.ndarray, np.ndarray], advantage: str = "sub", anchor=None,
-                       specs: list[Spec] | None = None):
-    """Alg. 2: π_old updated towards π_sub from ``starts`` (params, seeds; ``advantage="one"``: Policy B)."""
-    return update_policy(ctx.train_env, old, old_critic, sub, sub_critic, specs=ctx.specs if specs is None else specs,
+def ratio_update_phase(ctx: RoundContext, start: Networks, sub: Networks, starts: tuple[np.ndarray, np.ndarray],
+                       advantage: str = "sub", anchor=None, specs: list[Spec] | None = None):
+    """Alg. 2: ``start`` (π_k) updated towards π_sub from ``starts`` (params, seeds; ``advantage="one"``: Policy B)."""
+    return update_policy(ctx.train_env, *start, *sub, specs=ctx.specs if specs is None else specs,
                          params=starts[0], seeds=starts[1], settings=ratio_update_settings(ctx, advantage),
                          anchor=anchor)
 
 
-def type1_anchor(ctx: RunContext, old: Policy):
-    """Alg. 2's anchor, π_old's own safe nominal behaviour (None when ``[refine.update_ppo]
+def type1_anchor(ctx: RoundContext):
+    """Alg. 2's anchor, π_k's own safe nominal behaviour (None when ``[refine.update_ppo]
     anchor_coef`` is 0); Policy B gets the same one (rolled out once per context)."""
     rc = ctx.cfg.refine
     if rc.update_ppo.anchor_coef <= 0:
         return None
     if ctx.old_anchor is None:
-        ctx.old_anchor = safe_behaviour(ctx.anchor_env(), old, ctx.specs, rc.anchor_episodes, ctx.seeds.type1_anchor)
+        ctx.old_anchor = safe_behaviour(ctx.anchor_env(), ctx.policies["start"][0], ctx.specs, rc.anchor_episodes,
+                                        ctx.seeds.type1_anchor)
     return ctx.old_anchor
 
 
-def type1_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray) -> Type1Result:
+def type1_phase(ctx: RoundContext) -> Type1Result:
     """Alg. 1 then Alg. 2 (skipped when nothing is recoverable), then the recheck; saves π_sub and π_updated."""
+    rec = ctx.recoverable_rows
     predicted = 0
     if rec.any():
-        anchor = type1_anchor(ctx, old)
+        anchor = type1_anchor(ctx)
         params, seeds, predicted = ctx.type1_starts(rec)
         starts = (params, seeds)
-        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, old, old_critic, rec, starts))
+        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, rec, starts))
         sub, sub_critic = trainer.policy, trainer.critic
         (updated, updated_critic, stats), update_seconds = timed(lambda: ratio_update_phase(
-            ctx, old, old_critic, sub, sub_critic, starts, anchor=anchor))
+            ctx, ctx.policies["start"], (sub, sub_critic), starts, anchor=anchor))
         steps = (trainer.env_steps, stats.env_steps, stats.positive, len(trainer.history))
         seconds = {"type1_sub": sub_seconds, "type1_update": update_seconds}
     else:
-        sub, sub_critic = ctx.start_networks(old, old_critic, ctx.seeds.sub_init)
-        updated, updated_critic, steps, seconds = old, old_critic, (0, 0, 0, 0), {}
-    ctx.store.save_policy("sub", sub, sub_critic, steps=steps[0])
-    ctx.store.save_policy("updated", updated, updated_critic, steps=steps[1])
+        sub, sub_critic = ctx.start_networks(ctx.seeds.sub_init)
+        (updated, updated_critic), steps, seconds = ctx.policies["start"], (0, 0, 0, 0), {}
+    ctx.save_policy("sub", sub, sub_critic, steps=steps[0])
+    ctx.save_policy("updated", updated, updated_critic, steps=steps[1])
     return Type1Result(*steps, seconds=seconds, after=ctx.recheck(updated), region_starts=predicted)
 
 
 # --------------------------------------------------------------------------- #
 # Type-2: Alg. 3 from saddle states                                           #
 # --------------------------------------------------------------------------- #
-def type2_phase(ctx: RunContext, updated: Policy, updated_critic: Critic, after1: Replay,
-                rec: np.ndarray) -> Type2Result:
+def type2_phase(ctx: RoundContext) -> Type2Result:
     """Rounds of Alg. 3: the saddle states of what π_safe still fails, then PPO from them with the
     Type-2 reward, keeping the iterate with the fewest failures; saves π_safe."""
-    rc, cfg = ctx.cfg.refine, ctx.cfg
+    rc, cfg, rec = ctx.cfg.refine, ctx.cfg, ctx.recoverable_rows
+    after1 = ctx.records["type1"].after
+    updated, updated_critic = ctx.policies["updated"]
     safe, safe_critic = updated, updated_critic
     if rc.type2_critic == "fresh":
-        safe_critic = new_networks(ctx.store.arch, ctx.seeds.type2_critic)[1]
+        safe_critic = new_networks(ctx.run.arch, ctx.seeds.type2_critic)[1]
     anchor = saddles = None
     steps, rounds, current = 0, [], after1
     completed = ~after1.violated[rec] & after1.success[rec]
-    guard = None  # the nominal starts a Type-2 iterate must not break: drawn with the first saddles
+    # the nominal starts a Type-2 iterate must not break: drawn with the first saddles
+    guard: tuple[np.ndarray, np.ndarray] = (np.empty((0, ctx.param_space.dim)), np.empty(0, np.int64))
+    guard_drawn = False
 
     def failures(policy) -> int:  # still violated, or no longer completing what π_updated completed
         r = ctx.recheck(policy, rec)
@@ -321,26 +400,27 @@ def type2_phase(ctx: RunContext, updated: Policy, updated_critic: Critic, after1
             break
         # later rounds: the saddles that still fail make up about half of the starts
         saddles = found if saddles is None else saddles.merged(found.repeated(-(-len(saddles) // len(found))))
-        if guard is None:
-            guard = guard_starts(ctx, updated)
+        if not guard_drawn:
+            guard, guard_drawn = guard_starts(ctx, updated), True
         if anchor is None and rc.type2_ppo.anchor_coef > 0:
             anchor = safe_behaviour(ctx.anchor_env(), updated, ctx.specs, rc.anchor_episodes, ctx.seeds.type2_anchor,
                                     ctx.params[rec], ctx.seeds_of_cex[rec])
         train_cfg = rc.train_config(rc.type2_iterations, cfg.train, rc.type2_ppo, rc.type2_epsilon)
         train_cfg = replace(train_cfg, seed=ctx.seeds.type2_round(k), checkpoint_every=rc.type2_check_every)
+        log = ctx.dir.path / "logs" / ("type2.csv" if k == 0 else f"type2_round{k + 1}.csv")
         safe, safe_critic, trainer, kept = train_type2(
             ctx.train_env, safe, safe_critic, saddles=saddles, specs=ctx.specs, train=train_cfg, shaping=rc.shaping,
-            progress=ctx.progress, log_path=ctx.store.path / "logs" / ("type2.csv" if k == 0 else f"type2_round{k + 1}.csv"),
-            label=f"type-2 safe policy (round {k + 1})", anchor=anchor, failures=failures)
+            progress=ctx.progress, log_path=log, label=f"type-2 safe policy (round {k + 1})", anchor=anchor,
+            failures=failures)
         steps += trainer.env_steps
         current = ctx.recheck(safe)
         rounds.append(Type2Round(int(len(found)), int((current.violated & rec).sum()), kept))
     seconds = time.perf_counter() - t0
-    ctx.store.save_policy("safe", safe, safe_critic, steps=steps)
+    ctx.save_policy("safe", safe, safe_critic, steps=steps)
     return Type2Result(steps, rounds, seconds, [] if saddles is None else saddles.times.tolist(), ctx.recheck(safe))
 
 
-def guard_starts(ctx: RunContext, updated: Policy) -> tuple[np.ndarray, np.ndarray]:
+def guard_starts(ctx: RoundContext, updated: Policy) -> tuple[np.ndarray, np.ndarray]:
     """``[refine] guard_episodes`` nominal starts (params, seeds) from which ``updated`` violates
     no spec and succeeds: what a Type-2 iterate must not break (empty when off)."""
     n = ctx.cfg.refine.guard_episodes
@@ -355,27 +435,22 @@ def guard_starts(ctx: RunContext, updated: Policy) -> tuple[np.ndarray, np.ndarr
 # --------------------------------------------------------------------------- #
 # Classes and baselines                                                       #
 # --------------------------------------------------------------------------- #
-def classify_phase(ctx: RunContext, initial: Replay, after1: Replay, after2: Replay) -> list[Counterexample]:
-    """Each counterexample's class and the phase that corrected it (paper §4), written back to
-    ``counterexamples.json``."""
-    classes = classify(initial, after2)
-    fixed_by = corrected_by(after1, after2)
-    out = [replace(c, cls=str(k), corrected_by=f, violated_after_type1=bool(a1), violated_after_type2=bool(a2))
-           for c, k, f, a1, a2 in zip(ctx.counterexamples, classes, fixed_by, after1.violated, after2.violated,
-                                      strict=True)]
-    write_counterexamples(ctx.store.path / "counterexamples.json", out)
-    return out
+def classify_phase(ctx: RoundContext) -> Classes:
+    """Each counterexample's class and the phase that corrected it (paper §4)."""
+    initial, after1, after2 = ctx.records["initial"], ctx.records["type1"].after, ctx.records["type2"].after
+    return Classes([str(k) for k in classify(initial, after2)], corrected_by(after1, after2),
+                   [bool(v) for v in after1.violated], [bool(v) for v in after2.violated])
 
 
-def baseline_a(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray, c_steps: int) -> BaselineResult:
+def baseline_a(ctx: RoundContext, c_steps: int) -> BaselineResult:
     """Policy A (Fig. 5): MAPPO from fresh networks (``baseline_a_init``) on half nominal, half
     counterexample starts with the penalty without β (β = 1), until it has taken at least C's
     ``c_steps`` env steps (and ``baseline_a_iterations`` iterations)."""
-    rc, cfg = ctx.cfg.refine, ctx.cfg
+    rc, cfg, rec = ctx.cfg.refine, ctx.cfg, ctx.recoverable_rows
     if rc.baseline_a_init == "old":
-        pol_a, crit_a = copy.deepcopy(old), copy.deepcopy(old_critic)
+        pol_a, crit_a = copy.deepcopy(ctx.old[0]), copy.deepcopy(ctx.old[1])
     else:
-        pol_a, crit_a = new_networks(ctx.store.arch, ctx.seeds.baseline_a_init)
+        pol_a, crit_a = new_networks(ctx.run.arch, ctx.seeds.baseline_a_init)
     t0 = time.perf_counter()
     steps = 0
     if rec.any():
@@ -385,34 +460,35 @@ def baseline_a(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray
         train = replace(rc.train_config(cap, cfg.train), checkpoint_every=1)
         tr = MAPPOTrainer(ctx.train_env, pol_a, crit_a, train, MixedStarts(ctx.params[rec], ctx.seeds_of_cex[rec], 0.5),
                           ctx.specs, type1_reward(rc.shaping, use_beta=False))
-        tr.train(ctx.store.path / "logs" / "baseline_a.csv", progress=ctx.progress,
+        tr.train(ctx.dir.path / "logs" / "baseline_a.csv", progress=ctx.progress,
                  label="baseline A (penalty without β)",
                  on_checkpoint=lambda t: t.env_steps >= c_steps and len(t.history) >= rc.baseline_a_iterations)
         steps = tr.env_steps
-    ctx.store.save_policy("A", pol_a, crit_a, steps=steps)
+    ctx.save_policy("A", pol_a, crit_a, steps=steps)
     return BaselineResult(steps, time.perf_counter() - t0, ctx.recheck(pol_a),
                           {"init": rc.baseline_a_init, "steps_of_c": int(c_steps)})
 
 
-def baseline_b(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray) -> BaselineResult:
+def baseline_b(ctx: RoundContext) -> BaselineResult:
     """Policy B (Fig. 5, the single-agent method): for each violated spec in turn, its own π_sub
     (Alg. 1 with that spec's penalty, from that spec's recoverable counterexamples), then Alg. 2
     towards it with the advantage fixed to 1; no Type-2. Anchored as C's Alg. 2 is."""
     t0 = time.perf_counter()
-    pol_b, crit_b, steps, subs = old, old_critic, 0, 0
-    anchor = type1_anchor(ctx, old) if rec.any() else None
+    rec = ctx.recoverable_rows
+    pol_b, steps, subs = ctx.policies["start"], 0, 0
+    anchor = type1_anchor(ctx) if rec.any() else None
     for spec in ctx.specs:
         rows = rec & np.array([c.spec == spec.name for c in ctx.counterexamples], dtype=bool)
         if not rows.any():
             continue
         starts = (ctx.params[rows], ctx.seeds_of_cex[rows])
-        trainer = sub_policy_phase(ctx, old, old_critic, rows, starts, specs=[spec], log=f"baseline_b_{spec.name}.csv")
-        pol_b, crit_b, stats = ratio_update_phase(ctx, pol_b, crit_b, trainer.policy, trainer.critic, starts,
-                                                  advantage="one", anchor=anchor, specs=[spec])
+        trainer = sub_policy_phase(ctx, rows, starts, specs=[spec], log=f"baseline_b_{spec.name}.csv")
+        *pol_b, stats = ratio_update_phase(ctx, pol_b, (trainer.policy, trainer.critic), starts,
+                                           advantage="one", anchor=anchor, specs=[spec])
         steps += trainer.env_steps + stats.env_steps
         subs += 1
-    ctx.store.save_policy("B", pol_b, crit_b, steps=steps)
-    return BaselineResult(steps, time.perf_counter() - t0, ctx.recheck(pol_b),
+    ctx.save_policy("B", *pol_b, steps=steps)
+    return BaselineResult(steps, time.perf_counter() - t0, ctx.recheck(pol_b[0]),
                           {"anchor": anchor is not None, "sub_policies": subs})
 
 
@@ -426,56 +502,143 @@ class Baselines:
         return {k: v.to_json() for k, v in self.results.items()}
 
     @classmethod
-    def from_json(cls, d: dict) -> "Baselines":
+    def from_json(cls, d: dict) -> Baselines:
         return cls({k: BaselineResult.from_json(v) for k, v in d.items()})
 
 
-def baselines_phase(ctx: RunContext, old: Policy, old_critic: Critic, rec: np.ndarray, type1: Type1Result,
-                    type2: Type2Result) -> Baselines:
+def baselines_phase(ctx: RoundContext) -> Baselines:
+    type1, type2 = ctx.records["type1"], ctx.records["type2"]
     c = BaselineResult(type1.steps_sub + type1.steps_update + type2.steps, sum(type1.seconds.values()) + type2.seconds,
                        type2.after)
-    a = baseline_a(ctx, old, old_critic, rec, c.steps)
-    b = baseline_b(ctx, old, old_critic, rec)
+    a = baseline_a(ctx, c.steps)
+    b = baseline_b(ctx)
     return Baselines({"A": a, "B": b, "C": c})
 
 
 # --------------------------------------------------------------------------- #
-# Measurement and replays                                                     #
+# Measurement, the loop, replays and the certificate                          #
 # --------------------------------------------------------------------------- #
-def measure_phase(cfg: Config, old: Policy, safe: Policy, counterexamples: list[Counterexample],
-                  seeds: SeedStreams) -> Measurement:
-    """D_v(π_old || π_safe) (Eq. 7) over nominal starts plus the counterexamples, and both policies'
-    mean returns on the nominal starts."""
+def measure_phase(ctx: RoundContext) -> Measurement:
+    """D_v(π_old || π_{k+1}) (Eq. 7) over nominal starts plus the round's counterexamples, and both
+    policies' mean returns on the nominal starts."""
     t0 = time.perf_counter()
+    cfg, old, safe = ctx.cfg, ctx.old[0], ctx.policies["safe"][0]
     env = env_from(cfg, min(cfg.refine.num_envs * 4, 256))
-    rng = np.random.default_rng(seeds.measure)
+    rng = np.random.default_rng(ctx.seeds.measure)
     nominal, nominal_seeds = nominal_draws(env.param_space, cfg.refine.distance_episodes, rng)
-    cp, cs = params_array(counterexamples, env.param_space.names)
-    dist = policy_distance(env, old, safe, np.concatenate([nominal, cp]), np.concatenate([nominal_seeds, cs]),
-                           n_nominal=len(nominal))
+    dist = policy_distance(env, old, safe, np.concatenate([nominal, ctx.params]),
+                           np.concatenate([nominal_seeds, ctx.seeds_of_cex]), n_nominal=len(nominal))
     r_old = mean_return(env, old, nominal, nominal_seeds)
     r_new = mean_return(env, safe, nominal, nominal_seeds)
     return Measurement({"mean": dist.mean, "std": dist.std, "n": dist.n, "normalised": dist.normalised}, r_old, r_new,
                        time.perf_counter() - t0)
 
 
-def certify_phase(cfg: Config, out: Path, old: Policy, final: Policy, final_campaign: Path, progress: bool) -> dict:
-    """The violation probability of π_old and π_final over the parameter box (``[certify]``), each
-    a resumable certification under ``out/certify/<old|final>/``. Importance sampling starts from
-    the lowest points of the campaigns on each policy (π_final's: ``final_campaign``) and π_old's."""
-    from marlrefine.certify.campaign import certify_policy, falsification_hints
-
-    names = env_from(cfg, 1).param_space.names
-    hints = {"old": falsification_hints(out, names=names), "final": falsification_hints(final_campaign, out, names=names)}
-    return {name: certify_policy(cfg, policy, out / "certify" / name, progress=progress, hints=hints[name])
-            for name, policy in (("old", old), ("final", final))}
+def refine_round(ctx: RoundContext) -> None:
+    """Refinement round ``ctx.k``: the same phases for every k (:data:`ROUND_PHASES`), π_k in
+    ``ctx.policies["start"]`` to π_{k+1} in ``ctx.policies["safe"]``."""
+    for phase in ROUND_PHASES:
+        if phase.name == "baselines" and not (ctx.cfg.refine.baselines or ctx.dir.done("baselines") is not None):
+            continue
+        run_phase(ctx, phase)
 
 
-def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy, counterexamples: list[Counterexample],
-                  unresolved: list[Counterexample] = (), max_unresolved: int = 3) -> list[dict]:
-    """One GIF per spec: a counterexample under π_old (left) and the refined policy (right: π_final
-    of the loop), paper Fig. 3 e-h; then up to ``max_unresolved`` of the loop's unresolved
-    counterexamples the same way (``figures/unresolved_<k>.gif``)."""
+def loop_phase(ctx: RoundContext) -> PlainRecord:
+    """The counterexample-guided loop (:mod:`marlrefine.loop`) after round 0 (``ctx``, refined).
+
+    Round k+1's campaign (the ``retest`` phase of round k) falsifies π_{k+1}; its recoverable
+    counterexamples (none: a confirmation campaign with ``[loop] confirm_method``) decide whether
+    round k+1 refines it, on the union of every counterexample found so far. The loop stops clean,
+    or after ``[loop] max_rounds`` refinement rounds; π_final is chosen by
+    :func:`marlrefine.loop.choose_final` and copied to ``policies/final``.
+    """
+    t0 = time.perf_counter()
+    root, run, cfg, lc = ctx, ctx.run, ctx.cfg, ctx.cfg.loop
+    nominal_return = ctx.records["measure"].return_old
+    union_so_far = list(ctx.counterexamples)
+    trained_rounds = {c.key: 1 for c in union_so_far}  # refinement rounds each was trained in
+    rounds: list[Round] = []
+    policy_dirs: list[Path] = []
+    clean = False
+    # one pass without its retest ([refine] retest = false) asks for no further campaign
+    for k in range(1, lc.max_rounds + 1 if (cfg.refine.retest or lc.max_rounds > 1) else 1):
+        policy = ctx.policies["safe"]
+        run_phase(ctx, RETEST)
+        found_dir = ctx.dir.path / "retest"
+        new = recoverable(cfg, policy[0], ctx.specs, read_counterexamples(found_dir / "counterexamples.json"))
+        row = Round(k, found_dir.relative_to(run.path).as_posix(), _found(found_dir, cfg), len(new))
+        rounds.append(row)
+        policy_dirs.append(ctx.dir.path / "policies" / "safe")
+        if not new:
+            confirm_dir = ctx.dir.path / "confirm"
+            confirmed = campaign(cfg, policy[0], confirm_dir, lc.confirm_method, cfg.falsify.seed + k, ctx.progress)
+            new = recoverable(cfg, policy[0], ctx.specs, confirmed)
+            row.confirm = {"campaign": confirm_dir.relative_to(run.path).as_posix(), "method": lc.confirm_method,
+                           "found": _found(confirm_dir, cfg), "recoverable": len(new)}
+            if not new:
+                clean = True
+                break
+        if k == lc.max_rounds:
+            break
+        union_so_far = union(union_so_far, new)
+        ctx = next_round(ctx, union_so_far, found_dir)
+        refine_round(ctx)
+        for c in union_so_far:
+            trained_rounds[c.key] = trained_rounds.get(c.key, 0) + 1
+        m, after2 = ctx.records["measure"], ctx.records["type2"].after
+        row.refined_on = len(union_so_far)
+        row.still_failing = int((after2.violated & ~ctx.records["initial"].irrecoverable).sum())
+        row.distance = m.distance
+        row.return_kept = (m.return_new / nominal_return) if nominal_return else None
+    best = choose_final(rounds)
+    source = policy_dirs[best] if best is not None else run.path / "policies" / "safe"
+    final = run.path / "policies" / "final"
+    if final.exists():
+        shutil.rmtree(final)
+    shutil.copytree(source, final)
+    root.policies["final"] = run.load_policy("final")
+    unresolved = recoverable(cfg, root.policies["final"][0], ctx.specs,
+                             trained_twice(union_so_far, trained_rounds))
+    return PlainRecord(
+        rounds=[r.to_json() for r in rounds], clean=clean if rounds else None, max_rounds=lc.max_rounds,
+        refinement_rounds=1 + sum(r.refined_on is not None for r in rounds),
+        final=final.relative_to(run.path).as_posix(), final_round=None if best is None else rounds[best].round,
+        unresolved=[c.to_json() for c in unresolved], seconds=time.perf_counter() - t0)
+
+
+def next_round(ctx: RoundContext, counterexamples: list[Counterexample], campaign_dir: Path) -> RoundContext:
+    """Round k+1's context: π_{k+1} refined on ``counterexamples`` (the union, written once to the
+    round's ``counterexamples.json``, read back when resuming), π_old the same."""
+    nxt = RoundContext(ctx.run, ctx.k + 1, counterexamples,
+                       {"old": ctx.old, "start": ctx.policies["safe"]}, campaign=campaign_dir)
+    cex_file = nxt.dir.path / "counterexamples.json"
+    if cex_file.exists():
+        nxt.set_counterexamples(read_counterexamples(cex_file))
+    else:
+        (nxt.dir.path / "phases").mkdir(parents=True, exist_ok=True)
+        write_counterexamples(cex_file, counterexamples)
+    return nxt
+
+
+def _found(campaign_dir: Path, cfg: Config) -> dict[str, int]:
+    """Per spec: the campaign's evaluations that violated it."""
+    return {spec.name: store_counts(campaign_dir / "falsify" / f"{spec.name}.jsonl").violated for spec in cfg.specs}
+
+
+def replays_phase(ctx: RoundContext) -> PlainRecord:
+    """One GIF per spec: a counterexample under π_old (left) and π_final (right), paper Fig. 3
+    e-h; then up to 3 of the loop's unresolved counterexamples the same way
+    (``figures/unresolved_<k>.gif``)."""
+    t0 = time.perf_counter()
+    counterexamples = ctx.records["classify"].applied(ctx.counterexamples)
+    unresolved = [Counterexample.from_json(c) for c in ctx.records["loop"].get("unresolved", [])]
+    shown = render_replays(ctx.cfg, ctx.dir.path, ctx.old[0], ctx.policies["final"][0], counterexamples, unresolved)
+    return PlainRecord(replays=shown, seconds=time.perf_counter() - t0)
+
+
+def render_replays(cfg: Config, out: Path, old: Policy, safe: Policy, counterexamples: list[Counterexample],
+                   unresolved: Sequence[Counterexample] = (), max_unresolved: int = 3) -> list[dict]:
+    """The GIFs of :func:`replays_phase` under ``out/figures/`` (none for an env that cannot render)."""
     from marlrefine.envs import EnvError
     from marlrefine.report.replays import can_render, episode_frames, pick_counterexample, side_by_side, write_gif
 
@@ -507,3 +670,53 @@ def replays_phase(cfg: Config, out: Path, old: Policy, safe: Policy, counterexam
         replays.append({"spec": c["spec"], "path": rel.as_posix(), "class": c.get("class"), "params": c["params"],
                         "seed": int(seed), "frames": len(frames), **({"unresolved": True} if is_unresolved else {})})
     return replays
+
+
+def certify_phase(ctx: RoundContext) -> PlainRecord:
+    """The violation probability of π_old and π_final over the parameter box (``[certify]``), each
+    a resumable certification under ``certify/<old|final>/``. Importance sampling starts from the
+    lowest points of the campaigns on each policy (π_final's: the campaign of its round) and π_old's."""
+    from marlrefine.certify.campaign import certify_policy, falsification_hints
+
+    t0 = time.perf_counter()
+    out, loop = ctx.dir.path, ctx.records["loop"]
+    rows = {r["round"]: r for r in loop.get("rounds", [])}
+    final_campaign = out / (rows[loop["final_round"]]["campaign"] if loop.get("final_round") in rows else "retest")
+    names = ctx.param_space.names
+    hints = {"old": falsification_hints(out, names=names), "final": falsification_hints(final_campaign, out, names=names)}
+    certificates = {name: certify_policy(ctx.cfg, policy, out / "certify" / name, progress=ctx.progress,
+                                         hints=hints[name])
+                    for name, policy in (("old", ctx.old[0]), ("final", ctx.policies["final"][0]))}
+    return PlainRecord(**certificates, seconds=time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------- #
+# The declarations: every phase of a run, in order                            #
+# --------------------------------------------------------------------------- #
+TRAIN = Phase("train", PlainRecord, ("policies/old", "phases/train.json"), inputs=("training",), compute=train_phase,
+              policies=("old",))
+FALSIFY = Phase("falsify", PlainRecord, ("falsify", "counterexamples.json", "figures/falsify_*.png",
+                                         "phases/falsify.json"),
+                inputs=("π_old", "env", "specs", "source"), compute=falsify_phase)
+INITIAL = Phase("initial", Replay, ("phases/initial.json",), reads=("falsify",), compute=initial_phase)
+TYPE1 = Phase("type1", Type1Result, ("policies/sub", "policies/updated", "logs/sub.csv", "phases/type1.json"),
+              reads=("falsify",), inputs=("refine",), compute=type1_phase, policies=("sub", "updated"))
+TYPE2 = Phase("type2", Type2Result, ("policies/safe", "logs/type2*.csv", "phases/type2.json"), reads=("type1",),
+              compute=type2_phase, policies=("safe",))
+CLASSIFY = Phase("classify", Classes, ("phases/classify.json",), reads=("type2",), compute=classify_phase)
+BASELINES = Phase("baselines", Baselines, ("policies/A", "policies/B", "logs/baseline_a.csv", "logs/baseline_b_*.csv",
+                                           "phases/baselines.json"),
+                  reads=("type1",), inputs=("refine baselines",), compute=baselines_phase, policies=("A", "B"))
+RETEST = Phase("retest", PlainRecord, ("retest", "phases/retest.json"), reads=("type1",),
+               inputs=("refine retest", "falsify"), compute=retest_phase)
+MEASURE = Phase("measure", Measurement, ("phases/measure.json",), reads=("type1",), inputs=("refine measure",),
+                compute=measure_phase)
+LOOP = Phase("loop", PlainRecord, ("rounds", "confirm", "policies/final", "phases/loop.json"),
+             reads=("retest", "measure"), inputs=("loop",), compute=loop_phase, policies=("final",))
+REPLAYS = Phase("replays", PlainRecord, ("figures/replay_*.gif", "figures/unresolved_*.gif", "phases/replays.json"),
+                reads=("type1",), inputs=("replays", "loop"), compute=replays_phase, silent=True)
+CERTIFY = Phase("certify", PlainRecord, ("certify", "phases/certify.json"), reads=("loop",), inputs=("certify",),
+                compute=certify_phase, silent=True)
+
+PHASES = (TRAIN, FALSIFY, INITIAL, TYPE1, TYPE2, CLASSIFY, BASELINES, RETEST, MEASURE, LOOP, REPLAYS, CERTIFY)
+ROUND_PHASES = (INITIAL, TYPE1, TYPE2, CLASSIFY, BASELINES, MEASURE)  # a refinement round, for every k

@@ -18,9 +18,10 @@ the fields.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -53,8 +54,13 @@ class Counterexample:
     violated_after_type1: bool | None = None
     violated_after_type2: bool | None = None
 
+    @property
+    def key(self) -> tuple[Any, ...]:
+        """What makes two counterexamples the same one: spec, params and episode seed."""
+        return (self.spec, tuple(sorted(self.params.items())), self.seed)
+
     @classmethod
-    def from_evaluation(cls, spec: str, record: Mapping[str, Any]) -> "Counterexample":
+    def from_evaluation(cls, spec: str, record: Mapping[str, Any]) -> Counterexample:
         """From a falsification store record (:mod:`marlrefine.falsify.store`) that violated ``spec``."""
         return cls(spec, dict(record["params"]), int(record["seed"]), record["robustness"], record["conjuncts"],
                    record["violation_step"], record["agents"], record["method"], record["index"])
@@ -68,7 +74,7 @@ class Counterexample:
         return out
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> "Counterexample":
+    def from_json(cls, d: Mapping[str, Any]) -> Counterexample:
         return cls(d["spec"], dict(d["params"]), int(d["seed"]), d["robustness"], d["conjuncts"], d["violation_step"],
                    d["agents"], d["method"], d["index"], d.get("class"), d.get("corrected_by"),
                    d.get("violated_after_type1"), d.get("violated_after_type2"))
@@ -90,6 +96,13 @@ def read_counterexamples(path: str | Path) -> list[Counterexample]:
     return [Counterexample.from_json(d) for d in json.loads(Path(path).read_text())]
 
 
+def read_classified(run: str | Path) -> list[Counterexample]:
+    """``run/counterexamples.json`` with the classes of ``run/phases/classify.json`` (when it ran)."""
+    cex = read_counterexamples(Path(run) / "counterexamples.json")
+    f = Path(run) / "phases" / "classify.json"
+    return Classes.from_json(json.loads(f.read_text())).applied(cex) if f.exists() else cex
+
+
 def write_counterexamples(path: str | Path, items: Sequence[Counterexample]) -> Path:
     return write_json(path, [c.to_json() for c in items])
 
@@ -108,14 +121,59 @@ class Replay:
         """A spec already fails at the initial state: no policy can help (paper §4)."""
         return self.first_violation == 0
 
+    @property
+    def recoverable(self) -> np.ndarray:
+        """(n,) violated (any spec), but not already at the initial state: what refinement can fix.
+        The one rule for "recoverable" (the loop's campaigns use it through this replay too)."""
+        return self.violated & ~self.irrecoverable
+
     def to_json(self) -> dict:
         return {"violated": self.violated.tolist(), "first_violation": self.first_violation.tolist(),
                 "success": self.success.tolist(), "returns": self.returns.tolist()}
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> "Replay":
+    def from_json(cls, d: Mapping[str, Any]) -> Replay:
         return cls(np.array(d["violated"], bool), np.array(d["first_violation"], int), np.array(d["success"], bool),
                    np.array(d["returns"], float))
+
+
+class PlainRecord(dict):
+    """A phase record kept as its JSON object (train, falsify, retest, loop, replays, certify)."""
+
+    def to_json(self) -> dict:
+        return dict(self)
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> PlainRecord:
+        return cls(d)
+
+
+@dataclass
+class Classes:
+    """``phases/classify.json``: each counterexample's class (paper §4), the refinement type that
+    corrected it, and whether it still failed after each type (in the order of counterexamples.json)."""
+
+    classes: list[str]  # type1 | type2 | irrecoverable | uncorrected
+    corrected_by: list[str | None]  # type1 | type2 | None
+    violated_after_type1: list[bool]
+    violated_after_type2: list[bool]
+
+    def applied(self, counterexamples: Sequence[Counterexample]) -> list[Counterexample]:
+        """The counterexamples with these fields filled in."""
+        return [replace(c, cls=k, corrected_by=f, violated_after_type1=a1, violated_after_type2=a2)
+                for c, k, f, a1, a2 in zip(counterexamples, self.classes, self.corrected_by,
+                                           self.violated_after_type1, self.violated_after_type2, strict=True)]
+
+    def count(self) -> dict[str, int]:
+        return {k: self.classes.count(k) for k in ("type1", "type2", "irrecoverable", "uncorrected")}
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> Classes:
+        return cls(list(d["classes"]), list(d["corrected_by"]), list(d["violated_after_type1"]),
+                   list(d["violated_after_type2"]))
 
 
 @dataclass
@@ -139,7 +197,7 @@ class Type1Result:
         return out
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> "Type1Result":
+    def from_json(cls, d: Mapping[str, Any]) -> Type1Result:
         return cls(d["steps_sub"], d["steps_update"], d["positive_samples"], d["sub_iterations"], dict(d["seconds"]),
                    Replay.from_json(d["after"]), int(d.get("region_starts", 0)))
 
@@ -169,7 +227,7 @@ class Type2Result:
                 "saddle_times": list(self.saddle_times), "after": self.after.to_json()}
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> "Type2Result":
+    def from_json(cls, d: Mapping[str, Any]) -> Type2Result:
         return cls(d["steps"], [Type2Round(**r) for r in d["rounds"]], d["seconds"], list(d["saddle_times"]),
                    Replay.from_json(d["after"]))
 
@@ -189,7 +247,7 @@ class BaselineResult:
         return {"steps": self.steps, "seconds": self.seconds, "after": self.after.to_json(), **self.details}
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> "BaselineResult":
+    def from_json(cls, d: Mapping[str, Any]) -> BaselineResult:
         details = {k: v for k, v in d.items() if k not in ("steps", "seconds", "after")}
         return cls(d["steps"], d["seconds"], Replay.from_json(d["after"]), details)
 
@@ -198,7 +256,7 @@ class BaselineResult:
 class Measurement:
     """``phases/measure.json``: D_v (Eq. 7) between π_old and π_safe and both mean returns."""
 
-    distance: dict[str, float]  # mean, std, n
+    distance: dict[str, Any]  # mean, std, n, normalised (mean, std, n)
     return_old: float
     return_new: float
     seconds: float
@@ -208,7 +266,7 @@ class Measurement:
                 "seconds": self.seconds}
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> "Measurement":
+    def from_json(cls, d: Mapping[str, Any]) -> Measurement:
         return cls(dict(d["distance"]), d["return_old"], d["return_new"], d["seconds"])
 
 

@@ -19,14 +19,13 @@ import json
 import os
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, TextIO
+
+from marlrefine.errors import RunDirError
 
 NAME_PATTERN = re.compile(r"[A-Za-z_][A-Za-z0-9_-]{0,63}")
-
-
-class RunDirError(ValueError):
-    """A run directory or store that cannot be used as asked (locked, stale, not writable)."""
 
 
 def check_name(value: Any, what: str) -> str:
@@ -43,7 +42,7 @@ def digest(value: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
+def write_atomic(path: str | os.PathLike[str], write: Callable[[Path], Any]) -> Path:
     """Replace ``path`` atomically: ``write(tmp)`` fills ``PATH.tmp``, which is then renamed over
     ``path`` (a reader, or a run that is killed, sees the old file or the new one)."""
     path = Path(path)
@@ -53,7 +52,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
     return path
 
 
-def write_text(path: str | os.PathLike, text: str) -> Path:
+def write_text(path: str | os.PathLike[str], text: str) -> Path:
     """Replace ``path`` by ``text`` atomically, fsync'd before the rename."""
     def write(tmp: Path) -> None:
         with open(tmp, "w") as fh:
@@ -64,12 +63,12 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     return write_atomic(path, write)
 
 
-def write_json(path: str | os.PathLike, data: Any, sort_keys: bool = False) -> Path:
+def write_json(path: str | os.PathLike[str], data: Any, sort_keys: bool = False) -> Path:
     """Write ``data`` as indented JSON, atomically; non-finite floats are refused (not valid JSON)."""
     return write_text(path, json.dumps(data, indent=2, allow_nan=False, sort_keys=sort_keys) + "\n")
 
 
-def prepare_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+def prepare_dir(path: str | os.PathLike[str], flag: str = "--out") -> Path:
     """Create ``path`` (and parents) for writing, or say in one line why it cannot be used."""
     path = Path(path)
     if path.exists() and not path.is_dir():
@@ -83,7 +82,7 @@ def prepare_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
     return path
 
 
-def prepare_parent(path: str | os.PathLike, flag: str) -> Path:
+def prepare_parent(path: str | os.PathLike[str], flag: str) -> Path:
     """Make sure the file ``path`` can be written: its folder is created, a folder at it refused."""
     path = Path(path)
     if path.is_dir():
@@ -99,11 +98,11 @@ class DirectoryLock:
     left in place on exit, but the lock itself dies with the process.
     """
 
-    def __init__(self, directory: str | os.PathLike, what: str = "run directory"):
+    def __init__(self, directory: str | os.PathLike[str], what: str = "run directory"):
         self.directory, self.what = Path(directory), what
-        self._fh = None
+        self._fh: TextIO | None = None
 
-    def __enter__(self) -> "DirectoryLock":
+    def __enter__(self) -> DirectoryLock:
         import fcntl
 
         prepare_dir(self.directory)
@@ -125,7 +124,7 @@ class DirectoryLock:
         self._fh = fh
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         if self._fh is not None:
             self._fh.close()  # closing the descriptor releases the flock
             self._fh = None

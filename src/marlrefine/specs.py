@@ -29,10 +29,12 @@ agents.
 from __future__ import annotations
 
 import ast
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, is_dataclass
-from typing import Callable, Mapping, Sequence, Union
 
 import numpy as np
+
+from marlrefine.errors import SpecError
 
 SCOPES = ("local", "mutual", "global")
 _CMP = {ast.Gt: ">", ast.GtE: ">=", ast.Lt: "<", ast.LtE: "<="}
@@ -45,10 +47,6 @@ MAX_FORMULA_CHARS = 10_000  # longer formulas are refused before parsing
 MAX_FORMULA_DEPTH = 200  # nesting of the syntax tree (operators, calls, parentheses)
 
 
-class SpecError(ValueError):
-    """A malformed formula, an unknown signal or misused index."""
-
-
 # --------------------------------------------------------------------------- #
 # Expression tree                                                             #
 # --------------------------------------------------------------------------- #
@@ -58,7 +56,7 @@ class _Ctx:
 
     signals: Mapping[str, np.ndarray]
     scope: str
-    spec: "Spec"
+    spec: Spec
 
 
 @dataclass(frozen=True)
@@ -386,7 +384,8 @@ class _Parser:
             if fn in ("min", "max") and node.args:
                 args = tuple(self.expr(a) for a in node.args)
                 return args[0] if len(args) == 1 else Extremum(fn, args)
-            raise self.fail(node, f"unknown function or wrong arity '{fn}'; expressions may use abs(e), min(e, ...), max(e, ...)")
+            raise self.fail(node, f"unknown function or wrong arity '{fn}'; expressions may use abs(e), "
+                                  f"min(e, ...), max(e, ...)")
         if isinstance(node, (ast.Compare, ast.BoolOp)) or (
             isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.Not)
         ):
@@ -446,7 +445,7 @@ def _signals_in(node: object) -> set[str]:
 # --------------------------------------------------------------------------- #
 # A composition tree over the columns of conjunct_robustness: a column index, or
 # ("min" | "max", (children, ...)). min composes a conjunction, max a disjunction.
-GPTree = Union[int, tuple]
+GPTree = int | tuple
 
 
 def boolean_split(state: object, negated: bool = False) -> tuple[GPTree, list[object]]:
@@ -533,7 +532,7 @@ class Spec:
         leaves, trees = [], []
         for c in self.terms:
             tree, states = boolean_split(c.state)
-            trees.append(_shifted(tree, lambda k, base=len(leaves): base + k))
+            trees.append(_shifted(tree, lambda k, base=len(leaves): base + k))  # noqa: B008 (bound now)
             leaves += [Conjunct(st, c.start, c.stop) for st in states]
         self.leaves: tuple[Conjunct, ...] = tuple(leaves)
         self._trees = tuple(trees)

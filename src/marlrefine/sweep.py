@@ -22,15 +22,14 @@ import json
 import os
 import shutil
 import statistics
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Sequence
 
 from marlrefine.builders import spec_from
 from marlrefine.config import Config, ConfigError, LoopConfig, ParallelConfig, parse_config
+from marlrefine.falsify.base import METHODS
 from marlrefine.rundir import DirectoryLock, RunDirError, digest, prepare_dir, write_json
-
-METHODS = ("bo", "random", "sobol")
 
 
 def _task_config(config: dict, **falsify) -> Config:
@@ -110,7 +109,7 @@ def plan_tasks(cfg: Config, policy: str, seeds: int, methods: Sequence[str], spe
     else:
         planned = [(f"falsify/{m}/{s}/seed{k}", campaign_task, {"method": m, "spec": s, "seed": k})
                    for m in methods for s in specs for k in range(seeds)]
-    for key, fn, kw in planned:
+    for key, _fn, kw in planned:
         result = out / key / "result.json"
         inputs = digest({"config": stable, "policy": policy_identity, "task": kw})
         if result.exists():
@@ -245,9 +244,9 @@ def _sweep_locked(cfg: Config, policy: str, out: Path, seeds: int, methods: Sequ
                   specs: Sequence[str] | None, refine: bool, parallel: ParallelConfig | None, progress: bool,
                   force: bool) -> dict:
     from marlrefine.experiment import check_trained_on, load_policy
-    from marlrefine.rl.checkpoint import policy_fingerprint
     from marlrefine.parallel import TaskFailure, map_tasks
     from marlrefine.progress import progress_bar
+    from marlrefine.rl.checkpoint import policy_fingerprint
 
     if seeds < 1:
         raise ConfigError(f"--seeds must be >= 1, got {seeds}")

@@ -23,8 +23,15 @@ from typing import Any
 import numpy as np
 
 from marlrefine.builders import env_from, specs_from
-from marlrefine.certify.estimate import (DEFENSIVE, SIGMA_FLOOR, WIDEN, Proposal, clopper_pearson, cross_entropy_fit,
-                                         weighted_interval)
+from marlrefine.certify.estimate import (
+    DEFENSIVE,
+    SIGMA_FLOOR,
+    WIDEN,
+    Proposal,
+    clopper_pearson,
+    cross_entropy_fit,
+    weighted_interval,
+)
 from marlrefine.config import CertifyConfig, Config
 from marlrefine.envs.base import ParamSpace
 from marlrefine.errors import ConfigError

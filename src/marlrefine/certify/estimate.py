@@ -10,7 +10,8 @@ space: uniform over its valid points). Three estimators:
   ``q = alpha * uniform + (1 - alpha) * prod_j TN(mu_j, sigma_j; [0, 1])``. Stage 0 draws from the
   uniform prior; each later stage refits (mu, sigma) to the likelihood-ratio-weighted elite (the
   ``elite`` fraction of lowest robustness, or every violation once there are enough; sigma
-  widened by ``WIDEN``), one chain per spec, started from the falsifier's lowest points if given. The final stage draws from every chain's last proposal; its estimate uses the
+  widened by ``WIDEN``), one chain per spec, started from the falsifier's lowest points if given.
+  The final stage draws from every chain's last proposal; its estimate uses the
   balance-heuristic weight ``w = p(x) / sum_c (n_c / n) q_c(x)`` (multiple importance sampling),
   unbiased under the prior for every spec and for "any". The interval is the normal one on the
   weighted indicators; with no violation in the final stage it is [0, -ln(0.05) / (alpha n)]

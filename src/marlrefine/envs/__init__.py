@@ -10,7 +10,8 @@ import importlib.metadata
 import os
 import re
 import sys
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from marlrefine.envs.base import EnvError, ParamSpace, VecEnv, check_options
 

@@ -8,14 +8,13 @@ import inspect
 import itertools
 import math
 from abc import ABC, abstractmethod
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
-
-class EnvError(ValueError):
-    """Bad env input: parameters out of bounds, wrong action shapes, bad options."""
+from marlrefine.errors import EnvError
 
 
 def check_options(env_class: type, env_id: str, options: dict[str, Any]) -> dict[str, Any]:
@@ -62,7 +61,8 @@ class ParamSpace:
         self.high = np.asarray(high, dtype=np.float64).reshape(-1)
         P = len(self.names)
         if self.low.shape != (P,) or self.high.shape != (P,):
-            raise EnvError(f"ParamSpace: {P} names but {self.low.size} low and {self.high.size} high bounds; give one bound per name")
+            raise EnvError(f"ParamSpace: {P} names but {self.low.size} low and {self.high.size} high bounds; "
+                           f"give one bound per name")
         if len(set(self.names)) != P:
             raise EnvError(f"ParamSpace: duplicate parameter names in {self.names}")
         bad = [n for n, lo, hi in zip(self.names, self.low, self.high) if not lo <= hi]
@@ -77,7 +77,8 @@ class ParamSpace:
         return len(self.names)
 
     def __repr__(self) -> str:
-        parts = [f"{n}∈[{lo:g},{hi:g}]{'ℤ' if z else ''}" for n, lo, hi, z in zip(self.names, self.low, self.high, self.integer)]
+        parts = [f"{n}∈[{lo:g},{hi:g}]{'ℤ' if z else ''}"
+                 for n, lo, hi, z in zip(self.names, self.low, self.high, self.integer)]
         return "ParamSpace(" + ", ".join(parts) + ")"
 
     def check_shape(self, params: np.ndarray) -> np.ndarray:
@@ -186,7 +187,7 @@ class VecEnv(ABC):
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Advance every live copy; finished copies stay frozen with zero reward."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (a no-op by default, not abstract: numpy envs hold nothing)
         """Release what the copies hold (worker processes, simulators); nothing for numpy envs."""
 
     @abstractmethod

@@ -24,8 +24,8 @@ are invalid starts (an agent on the goal has already finished).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from gymnasium import spaces
@@ -48,7 +48,7 @@ class GridLayout:
     flame: np.ndarray
 
     @classmethod
-    def parse(cls, layout: Sequence[str]) -> "GridLayout":
+    def parse(cls, layout: Sequence[str]) -> GridLayout:
         if isinstance(layout, str) or not all(isinstance(r, str) for r in layout):
             raise EnvError(f"gridworld layout must be a list of row strings, e.g. [\"....G\", \".....\"], "
                            f"got {layout!r}")
@@ -183,7 +183,7 @@ class GridWorld(VecEnv):
         flat = self._onehot().reshape(self.num_envs, -1)
         return np.concatenate([flat, (self._t / self.horizon)[:, None]], axis=1).astype(np.float32)
 
-    def exact_solution(self, specs) -> "GridSolution":
+    def exact_solution(self, specs) -> GridSolution:
         """Ground truth for every valid start pair (see :func:`solve_gridworld`)."""
         return solve_gridworld(specs, self.layout_text, self.horizon)
 
@@ -235,8 +235,8 @@ class GridSolution:
 def solve_gridworld(specs, layout: Sequence[str] = DEFAULT_LAYOUT, horizon: int = 10) -> GridSolution:
     """Backward induction over (joint state, time) with all 9 joint actions.
 
-    A joint state is safe when every spec holds on its signals (the signals of a state as at the start of an episode: the flame
-    cell reads -3, sharing a cell reads distance 0).
+    A joint state is safe when every spec holds on its signals (the signals of a state as at the
+    start of an episode: the flame cell reads -3, sharing a cell reads distance 0).
     """
     env = GridWorld(1, layout, horizon)
     lay = env.layout

@@ -22,8 +22,8 @@ carry the edit. ``n_workers`` shards the copies over processes (same results for
 Signals: ``hull_angle[i]`` (rad), ``gap[i,j]`` (horizontal clearance between the
 hull polygons, |x_i - x_j| - 64/30 m; ≤ 0 means the hulls overlap, i.e. collide),
 ``package_angle`` (rad), ``package_height`` (m above the start height, negative
-when it sinks), ``package_x`` (m carried forward since the start) and ``fallen`` (1 once a walker touched the ground with its hull or
-the package the ground, PettingZoo's own failure test). ``info["success"]``: no
+when it sinks), ``package_x`` (m carried forward since the start) and ``fallen`` (1 once a
+walker touched the ground with its hull or the package the ground, PettingZoo's own failure test). ``info["success"]``: no
 fall and the package moved at least ``success_distance`` (default 3 m) forward.
 """
 

@@ -7,8 +7,9 @@ wrappers, other trainers) can drive marlrefine's native envs.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from pettingzoo import ParallelEnv

@@ -14,6 +14,8 @@ import numpy as np
 
 from marlrefine.envs.base import ParamSpace
 
+METHODS = ("bo", "random", "sobol")  # the falsifiers of make_falsifier, the one list of their names
+
 
 class Falsifier(ABC):
     """Base class: history, de-duplication and validity filtering."""

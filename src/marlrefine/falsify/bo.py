@@ -22,7 +22,7 @@ numpy); the q-batch is picked greedily, each pick removing the candidates within
 from __future__ import annotations
 
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -31,7 +31,6 @@ from marlrefine.envs.base import ParamSpace
 from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.sobol import sobol_points
 from marlrefine.specs import GPTree, compose
-
 
 ACQUISITIONS = ("qlogei", "fast")
 FAST_FIT_ITERATIONS = 50  # L-BFGS iterations of a warm-started fit (acquisition="fast")

@@ -5,19 +5,20 @@ a batch evaluator (one vectorised rollout in this process, or split over Ray act
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 
+from marlrefine import records
 from marlrefine.envs.base import ParamSpace, VecEnv
 from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.store import EvaluationStore
+from marlrefine.records import Counterexample, params_array
 from marlrefine.rl.evaluate import SpecOutcome, rollout_outcomes
 from marlrefine.rl.networks import Policy
-from marlrefine import records
-from marlrefine.records import Counterexample, params_array
 from marlrefine.specs import Spec
 
 

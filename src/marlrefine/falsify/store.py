@@ -18,17 +18,16 @@ import json
 import logging
 import math
 import os
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
+from marlrefine.errors import StoreError
 from marlrefine.rundir import write_text
 
 FORMAT = "marlrefine-evaluations/1"
 log = logging.getLogger("marlrefine")
-
-
-class StoreError(ValueError):
-    """The store on disk does not belong to this campaign, or is damaged."""
 
 
 def _is_int(x: Any) -> bool:
@@ -110,7 +109,7 @@ class EvaluationStore:
         self._check_identity(header.get("identity"))
         body = lines[1:]
         torn = body.pop() if body and not body[-1].endswith(b"\n") else b""
-        records = []
+        records: list[dict[str, Any]] = []
         for k, line in enumerate(body):
             try:
                 rec = json.loads(line)
@@ -149,3 +148,19 @@ def read_records(path: str | os.PathLike) -> list[dict]:
     """The evaluation records of a finished store (header skipped), for reports and metrics."""
     lines = Path(path).read_text().splitlines()
     return [json.loads(line) for line in lines[1:] if line.strip()]
+
+
+@dataclass(frozen=True)
+class StoreCounts:
+    """What a finished store's evaluations add up to (per spec: the store is one spec's)."""
+
+    evaluations: int
+    violated: int  # evaluations that violated the spec
+    recoverable: int  # of those, violated after the initial state (the spec's own violation step > 0)
+
+
+def store_counts(path: str | os.PathLike) -> StoreCounts:
+    """The one count of a store's evaluations (all zero when it does not exist)."""
+    records = read_records(path) if Path(path).exists() else []
+    return StoreCounts(len(records), sum(bool(r["violated"]) for r in records),
+                       sum(bool(r["violated"]) and r["violation_step"] > 0 for r in records))

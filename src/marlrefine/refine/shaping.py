@@ -22,8 +22,8 @@ agent itself; mutual, both agents of the pair; global, every agent.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -31,6 +31,11 @@ from marlrefine.rl.networks import Critic, Policy
 from marlrefine.rl.ppo import PPOConfig, make_optimizer, ppo_update
 from marlrefine.rl.rollout import Episodes, ParamStarts, collect_episodes, gae
 from marlrefine.specs import Spec
+
+# Alg. 2's gates, the default first: "trajectory" (an agent's whole trajectory whose return from s_0
+# beats V_sub(s_0), the paper's wording; by measurement on CACC, docs/departures.md) or "sample"
+# (every sample with a positive advantage from V_sub, earlier releases)
+GATES = ("trajectory", "sample")
 
 
 @dataclass
@@ -83,13 +88,13 @@ class PolicyUpdate:
     seed: int
     advantage: str = "sub"
     jitter: float = 0.0
-    gate: str = "sample"  # with advantage "sub": keep positive samples, or whole positive trajectories
+    gate: str = GATES[0]  # with advantage "sub": keep whole positive trajectories, or positive samples
 
     def __post_init__(self):
         if self.advantage not in ("sub", "one"):
             raise ValueError("advantage must be 'sub' (from V_sub, positive only) or 'one' (Policy B)")
-        if self.gate not in ("sample", "trajectory"):
-            raise ValueError(f"gate must be 'sample' or 'trajectory', got '{self.gate}'")
+        if self.gate not in GATES:
+            raise ValueError(f"gate must be {' or '.join(map(repr, GATES))}, got '{self.gate}'")
 
 
 def trajectory_advantage(ep: Episodes, gamma: float) -> np.ndarray:

@@ -6,8 +6,8 @@ reward (δ near the boundary, β_t (φ_X(s') - t') when violated)."""
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -34,12 +34,12 @@ class SaddleStates:
     def __len__(self) -> int:
         return len(self.rows)
 
-    def repeated(self, k: int) -> "SaddleStates":
+    def repeated(self, k: int) -> SaddleStates:
         idx = np.tile(np.arange(len(self)), max(1, k))
         return SaddleStates(self.rows[idx], self.times[idx], {key: v[idx] for key, v in self.snapshot.items()},
                             self.params[idx], self.seeds[idx])
 
-    def merged(self, other: "SaddleStates") -> "SaddleStates":
+    def merged(self, other: SaddleStates) -> SaddleStates:
         if not len(self):
             return other
         if not len(other):
@@ -107,7 +107,8 @@ def train_type2(env: VecEnv, updated: Policy, critic: Critic, *, saddles: Saddle
     own actions where it was safe.
 
     ``failures(policy)`` (how many counterexamples a policy still fails, replayed
-    deterministically, plus how many it no longer completes that π_updated completed) is checked every ``train.checkpoint_every`` iterations; the first
+    deterministically, plus how many it no longer completes that π_updated completed) is checked
+    every ``train.checkpoint_every`` iterations; the first
     iterate with the fewest failures is returned (stochastic training wobbles), with its
     iteration (0: the start; None without ``failures``, when the last iterate is returned).
     """

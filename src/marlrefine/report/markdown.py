@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from marlrefine.builders import env_from
+from marlrefine.records import read_classified
 from marlrefine.report.plots import save_figure  # noqa: E402
 from marlrefine.rl.mappo import read_log  # noqa: E402
 
@@ -31,7 +32,8 @@ PAPER = {
 def baseline_how(key: str, b: dict) -> str:
     """How a baseline policy was made, in words (from its recorded details)."""
     if key == "A":
-        return f"MAPPO from {b.get('init', 'old')} networks, penalty without β, {b['steps']} steps (C: {b.get('steps_of_c', '?')})"
+        return (f"MAPPO from {b.get('init', 'old')} networks, penalty without β, {b['steps']} steps "
+                f"(C: {b.get('steps_of_c', '?')})")
     if key == "B":
         anchor = "anchored as C" if b.get("anchor") else "no anchor (as C)"
         return f"{b.get('sub_policies', 1)} sub-policies (one per violated spec), advantage 1, no Type-2, {anchor}"
@@ -96,7 +98,7 @@ def plot_grid_counterexamples(run: Path, path: Path) -> Path | None:
     cfg = load_config(run / "config.toml")
     if cfg.env.id != "gridworld":
         return None
-    cex = json.loads((run / "counterexamples.json").read_text())
+    cex = [c.to_json() for c in read_classified(run)]
     metrics = json.loads((run / "metrics.json").read_text())
     picks = [next((c for c in cex if c["class"] == k and c["violation_step"] > 0), None) for k in ("type1", "type2")]
     picks = [(k, c) for k, c in zip(("type1", "type2"), picks) if c is not None]
@@ -243,12 +245,13 @@ def write_report(run: str | Path) -> Path:
               "|---|---|---|---|---|---|---|"]
     for name, s in metrics["specs"].items():
         lines.append(f"| {name} | {s['found']} | {s['distinct']} | {s['after_type1']} | {s['after_type2']} | "
-                     f"{s['irrecoverable']} | {s['retest_found']} ({s['retest_recoverable']}) of {s['retest_evaluations']} |")
-    d = metrics["distance"]
+                     f"{s['irrecoverable']} | {s['retest_found']} ({s['retest_recoverable']}) of "
+                     f"{s['retest_evaluations']} |")
+    d, kept = metrics["distance"], metrics["return_kept"]
     norm = d.get("normalised")
     norm_text = "" if not norm else f", normalised {norm['mean']:.4f} ± {norm['std']:.4f}"
     lines += ["", f"D_v(π_old ‖ π_safe) = {d['mean']:.3f} ± {d['std']:.3f} (Eq. 7{norm_text}; n = {d['n']}); "
-                  f"nominal return kept {metrics['return_kept'] if metrics['return_kept'] is None else round(metrics['return_kept'], 3)} "
+                  f"nominal return kept {kept if kept is None else round(kept, 3)} "
                   f"({metrics['return_new']:.3f} / {metrics['return_old']:.3f}); refinement steps: "
                   f"sub {metrics['steps']['sub']}, update {metrics['steps']['update']}, type-2 {metrics['steps']['type2']}.",
               "", "Classes under π_safe: " + ", ".join(f"{k} {v}" for k, v in metrics["classes"].items()) + "."]

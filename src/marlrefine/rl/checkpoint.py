@@ -13,14 +13,11 @@ from typing import Any
 import torch
 
 from marlrefine import __version__
+from marlrefine.errors import CheckpointError
 from marlrefine.rl.networks import Architecture, Critic, Policy
 from marlrefine.rundir import write_atomic, write_json
 
 FILES = ("actor.pt", "critic.pt", "meta.json")
-
-
-class CheckpointError(ValueError):
-    """Missing, incomplete or mismatched checkpoint."""
 
 
 def save_checkpoint(directory: str | os.PathLike, policy: Policy, critic: Critic, meta: dict[str, Any]) -> Path:

@@ -4,8 +4,8 @@ involved. Shared by ``marlrefine evaluate``, falsification and refinement."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import torch

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import csv
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -172,7 +172,7 @@ class MAPPOTrainer:
         return row
 
     def train(self, log_path: str | Path | None = None, progress: bool = True, label: str = "MAPPO",
-              on_checkpoint: Callable[["MAPPOTrainer"], bool | None] | None = None) -> list[dict]:
+              on_checkpoint: Callable[[MAPPOTrainer], bool | None] | None = None) -> list[dict]:
         """Run ``cfg.iterations`` iterations; ``on_checkpoint`` is called every ``checkpoint_every``
         and at the end, and training stops early when it returns ``True`` (e.g. converged; any other
         value, a saved path say, does not stop it)."""

@@ -32,7 +32,7 @@ class ActionSpec:
     high: tuple = ()
 
     @classmethod
-    def from_space(cls, space: spaces.Space) -> "ActionSpec":
+    def from_space(cls, space: spaces.Space) -> ActionSpec:
         if isinstance(space, spaces.Discrete):
             return cls("discrete", n=int(space.n))
         if isinstance(space, spaces.Box) and len(space.shape) == 1:
@@ -63,13 +63,14 @@ class Architecture:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["hidden"], d["action"]["low"], d["action"]["high"] = list(self.hidden), list(self.action.low), list(self.action.high)
+        d["hidden"] = list(self.hidden)
+        d["action"]["low"], d["action"]["high"] = list(self.action.low), list(self.action.high)
         if self.action_squash == "tanh":  # the default: checkpoints stay as they were written before the option
             del d["action_squash"]
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Architecture":
+    def from_dict(cls, d: dict) -> Architecture:
         d = dict(d)
         a = dict(d.pop("action"))
         action = ActionSpec(a["kind"], int(a.get("n", 0)), tuple(a.get("low", ())), tuple(a.get("high", ())))

@@ -68,7 +68,7 @@ class Samples:
     def __len__(self) -> int:
         return int(self.features.shape[0])
 
-    def select(self, mask: torch.Tensor) -> "Samples":
+    def select(self, mask: torch.Tensor) -> Samples:
         return Samples(*(None if (v := getattr(self, f)) is None else v[mask] for f in self.__dataclass_fields__))
 
 
