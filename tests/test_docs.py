@@ -1,6 +1,7 @@
 """The README and docs/ stay true to the code: links resolve, every `marlrefine ...` command
 shown parses with the CLI's own parser, and the configs, policies and examples it names exist."""
 
+import argparse
 import re
 import shlex
 from pathlib import Path
@@ -10,7 +11,8 @@ import pytest
 from marlrefine.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
-SUBCOMMAND = r"(\.venv/bin/)?marlrefine (train|evaluate|falsify|run|refine|report|sweep) "
+SUBCOMMANDS = sorted(next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices)
+SUBCOMMAND = rf"(\.venv/bin/)?marlrefine ({'|'.join(SUBCOMMANDS)}) "
 PAGES = [ROOT / "README.md", ROOT / "BENCHMARKS.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 
@@ -64,4 +66,7 @@ def test_the_pages_show_commands_at_all():
     """The extraction finds what it should (so the test above cannot pass by finding nothing)."""
     readme = shown_commands((ROOT / "README.md").read_text())
     assert ".venv/bin/marlrefine run configs/gridworld.toml --out runs/gw" in readme
-    assert len([c for p in PAGES for c in shown_commands(p.read_text())]) >= 20
+    shown = [c for p in PAGES for c in shown_commands(p.read_text())]
+    assert len(shown) >= 20
+    # every subcommand of the CLI is shown, and so parsed, somewhere in the docs
+    assert {shlex.split(c)[1] for c in shown} == set(SUBCOMMANDS) >= {"certify", "check-env", "import", "export"}

@@ -4,7 +4,6 @@ confirmation campaign, the union of counterexamples, resume mid-round."""
 import json
 import shutil
 
-import numpy as np
 import pytest
 
 from conftest import POLICY, grid_config, grid_data, without_seconds
@@ -81,7 +80,7 @@ def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
     round0 = json.loads((path / "counterexamples.json").read_text())
     round1 = json.loads((path / "rounds" / "1" / "counterexamples.json").read_text())
     assert round1[:len(round0)] == round0  # the union starts with round 0's, as falsify wrote them
-    assert all(c["class"] is None for c in round0 + round1)  # classes are in phases/classify.json
+    assert round0 and all(c["class"] is None for c in round0 + round1)  # classes are in phases/classify.json
     assert first["refined_on"] == len(round1) == len(round0) + first["recoverable"]
     assert first["distance"]["n"] == 16 + len(round1)  # nominal starts + the union, against π_old
     assert second["refined_on"] is None  # max_rounds refinements done: the last campaign only looks
@@ -132,7 +131,7 @@ def test_max_rounds_is_validated():
         parse_config(grid_data(loop={"max_rounds": 0}), "t.toml")
     with pytest.raises(ValueError, match="loop.confirm_method must be"):
         parse_config(grid_data(loop={"confirm_method": "grid"}), "t.toml")
-    assert np.isscalar(grid_config().loop.max_rounds)
+    assert grid_config(loop={"max_rounds": 3}).loop.max_rounds == 3  # a valid value is kept as given
 
 
 def test_guard_starts_are_nominal_starts_the_policy_passes(tmp_path):

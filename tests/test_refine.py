@@ -140,7 +140,8 @@ def test_grid_loop_end_to_end_seeded(tmp_path):
     for name, s in metrics["specs"].items():
         assert s["after_type2"] == s["irrecoverable"], name
     assert {c["corrected_by"] for c in cex if c["class"] == "type1"} <= {"type1", "type2"}
-    assert all(c["corrected_by"] is None for c in cex if c["class"] == "irrecoverable")
+    irrecoverable = [c for c in cex if c["class"] == "irrecoverable"]
+    assert irrecoverable and all(c["corrected_by"] is None for c in irrecoverable)
     assert (tmp_path / "run" / "report.md").exists() and metrics["distance"]["n"] == 100 + len(cex)
     # a re-run continues from the saved phases and reproduces the metrics
     again = run_pipeline(cfg, tmp_path / "run", progress=False)

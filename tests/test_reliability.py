@@ -386,7 +386,7 @@ def test_help_texts_say_where_defaults_come_from():
     helps = {(name, a.dest): a.help for name, p in sub.items() for a in p._actions}
     assert "the config's falsify.budget" in helps[("falsify", "budget")]
     assert helps[("evaluate", "seed")] and helps[("refine", "quiet")]
-    assert all(h for (name, dest), h in helps.items() if dest != "help"), \
+    assert len(helps) > 50 and all(h for (name, dest), h in helps.items() if dest != "help"), \
         [k for k, h in helps.items() if not h and k[1] != "help"]
 
 

@@ -4,7 +4,9 @@
     marlrefine evaluate --policy DIR [--episodes N] [--seed N] [--exhaustive] [--stochastic] [--json FILE]
     marlrefine falsify --policy DIR [--config CONFIG] [--spec NAME|all] [--method bo|random|sobol]
                        [--budget 200] [--batch 8] [--seed 0] [--backend local|ray] --out RUN
-    marlrefine run CONFIG [--out RUN] [--backend local|ray]
+    marlrefine certify --policy DIR [--config CONFIG] [--method auto|exact|mc|is] [--samples N]
+                       [--hints RUN] --out DIR
+    marlrefine run CONFIG [--out RUN] [--backend local|ray] [--force]
     marlrefine sweep CONFIG --seeds 10 [--methods bo,random,sobol] [--specs A,B] [--refine]
                      [--backend local|ray] [--address auto|HOST:PORT] [--workers N] --out DIR
     marlrefine refine --run RUN [--policy DIR] [--config CONFIG]

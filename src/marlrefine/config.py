@@ -1,7 +1,10 @@
 """Experiment configuration: TOML -> frozen dataclasses, validated at load time.
 
-Sections: ``[env]`` (``id`` plus the env's options), ``[[specs]]`` (name,
-scope, formula), ``[policy]`` (architecture), ``[train]`` with ``[train.ppo]``.
+Sections: ``[env]`` (``id`` or ``factory``, plus the env's options), ``[[specs]]`` (name, scope,
+formula), ``[policy]`` (architecture), ``[train]`` with ``[train.ppo]``, ``[falsify]``,
+``[refine]`` with ``[refine.ppo]``, ``[refine.update_ppo]``, ``[refine.type2_ppo]`` and
+``[refine.shaping]``, ``[run]``, ``[parallel]``, ``[loop]`` and ``[certify]``
+(docs/configuration.md has every key).
 Unknown keys, wrong types, bad formulas and signals the env does not have
 are reported with the key path and the fix. ``to_toml`` writes the resolved
 config that every run stores beside its results.
