@@ -88,3 +88,12 @@ def test_bad_thread_count_is_a_one_line_error(monkeypatch, capsys):
     assert main(["evaluate", "--policy", "policies/gridworld", "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "MARLREFINE_THREADS must be a positive integer" in err
+
+
+def test_top_level_help_prints(capsys):
+    """`marlrefine --help` formats every subcommand's help (a bare '%' in one used to crash it)."""
+    from marlrefine.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0 and "certify" in capsys.readouterr().out

@@ -405,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     _parallel_flags(f)
     f.set_defaults(func=cmd_falsify)
 
-    c = sub.add_parser("certify", help="violation probability over the whole parameter box, with 95 % intervals")
+    c = sub.add_parser("certify", help="violation probability over the whole parameter box, with 95 %% intervals")
     c.add_argument("--policy", required=True, help="checkpoint directory")
     c.add_argument("--config", help="config with the specs and [certify] options (default: the policy's own)")
     c.add_argument("--samples", type=int, help="rollouts (default: the config's certify.samples, 1000)")
