@@ -149,7 +149,7 @@ class RoundContext:
         self.policies: dict[str, Networks] = dict(policies)
         self.records: dict[str, Any] = {}
         self.set_counterexamples(counterexamples)
-        self.old_anchor: Any = None  # type1_anchor's rollouts of π_k, shared by Alg. 2 and Policy B
+        self.start_anchor: Any = None  # type1_anchor's rollouts of π_k, shared by Alg. 2 and Policy B
 
     def set_counterexamples(self, counterexamples: list[Counterexample]) -> None:
         self.counterexamples = counterexamples
@@ -231,7 +231,10 @@ class RoundContext:
 
 def run_phase(ctx: RoundContext, phase: Phase) -> Any:
     """The one resumable runner: ``phase``'s record read back from ``ctx.dir`` (its checkpoints
-    loaded) when it finished, else computed and saved; kept in ``ctx.records``."""
+    loaded) when it finished, else computed and saved; kept in ``ctx.records``. None, and nothing
+    run, when the phase's ``when(ctx)`` says the run has no such phase."""
+    if phase.when is not None and not phase.when(ctx):
+        return None
     if (done := ctx.dir.done(phase.name)) is not None:
         record = phase.record.from_json(done)
         for name in phase.policies:
@@ -265,16 +268,15 @@ def train_phase(ctx: RoundContext) -> PlainRecord:
 def falsify_phase(ctx: RoundContext) -> PlainRecord:
     """A resumable campaign per spec on π_old into the run (``falsify/``, ``counterexamples.json``);
     none when the counterexamples were given (``marlrefine refine``)."""
-    given = ctx.records.get("given", False)
+    given = ctx.dir.counterexamples_given
     spent = 0.0 if given else timed(lambda: falsify_policy(ctx.cfg, ctx.old[0], ctx.dir.path,
                                                            progress=ctx.progress))[1]
     return PlainRecord(seconds=spent, given=given)
 
 
-def campaign(cfg: Config, policy: Policy, out: Path, method: str, seed: int, progress: bool) -> list[Counterexample]:
-    """A (resumable) campaign on every spec into ``out``; its distinct counterexamples."""
+def campaign(cfg: Config, policy: Policy, out: Path, method: str, seed: int, progress: bool) -> None:
+    """A (resumable) campaign on every spec into ``out`` (``out/counterexamples.json``: its distinct ones)."""
     falsify_policy(replace(cfg, falsify=replace(cfg.falsify, method=method, seed=seed)), policy, out, progress=progress)
-    return read_counterexamples(out / "counterexamples.json")
 
 
 def retest_phase(ctx: RoundContext) -> PlainRecord:
@@ -335,10 +337,10 @@ def type1_anchor(ctx: RoundContext):
     rc = ctx.cfg.refine
     if rc.update_ppo.anchor_coef <= 0:
         return None
-    if ctx.old_anchor is None:
-        ctx.old_anchor = safe_behaviour(ctx.anchor_env(), ctx.policies["start"][0], ctx.specs, rc.anchor_episodes,
+    if ctx.start_anchor is None:
+        ctx.start_anchor = safe_behaviour(ctx.anchor_env(), ctx.policies["start"][0], ctx.specs, rc.anchor_episodes,
                                         ctx.seeds.type1_anchor)
-    return ctx.old_anchor
+    return ctx.start_anchor
 
 
 def type1_phase(ctx: RoundContext) -> Type1Result:
@@ -378,13 +380,13 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
     anchor = saddles = None
     steps, rounds, current = 0, [], after1
     completed = ~after1.violated[rec] & after1.success[rec]
-    # the nominal starts a Type-2 iterate must not break: drawn with the first saddles
-    guard: tuple[np.ndarray, np.ndarray] = (np.empty((0, ctx.param_space.dim)), np.empty(0, np.int64))
-    guard_drawn = False
+    guard: tuple[np.ndarray, np.ndarray] | None = None  # the nominal starts a Type-2 iterate must not
+    # break: drawn with the first saddles
 
     def failures(policy) -> int:  # still violated, or no longer completing what π_updated completed
         r = ctx.recheck(policy, rec)
         broken = 0
+        assert guard is not None  # drawn before the first training that calls this
         if len(guard[0]):  # nominal starts π_updated was safe on and succeeded from
             g = replay(ctx.guard_env, policy, ctx.specs, *guard)
             broken = int((g.violated | ~g.success).sum())
@@ -400,8 +402,8 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
             break
         # later rounds: the saddles that still fail make up about half of the starts
         saddles = found if saddles is None else saddles.merged(found.repeated(-(-len(saddles) // len(found))))
-        if not guard_drawn:
-            guard, guard_drawn = guard_starts(ctx, updated), True
+        if guard is None:
+            guard = guard_starts(ctx, updated)
         if anchor is None and rc.type2_ppo.anchor_coef > 0:
             anchor = safe_behaviour(ctx.anchor_env(), updated, ctx.specs, rc.anchor_episodes, ctx.seeds.type2_anchor,
                                     ctx.params[rec], ctx.seeds_of_cex[rec])
@@ -538,8 +540,6 @@ def refine_round(ctx: RoundContext) -> None:
     """Refinement round ``ctx.k``: the same phases for every k (:data:`ROUND_PHASES`), π_k in
     ``ctx.policies["start"]`` to π_{k+1} in ``ctx.policies["safe"]``."""
     for phase in ROUND_PHASES:
-        if phase.name == "baselines" and not (ctx.cfg.refine.baselines or ctx.dir.done("baselines") is not None):
-            continue
         run_phase(ctx, phase)
 
 
@@ -558,7 +558,6 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
     union_so_far = list(ctx.counterexamples)
     trained_rounds = {c.key: 1 for c in union_so_far}  # refinement rounds each was trained in
     rounds: list[Round] = []
-    policy_dirs: list[Path] = []
     clean = False
     # one pass without its retest ([refine] retest = false) asks for no further campaign
     for k in range(1, lc.max_rounds + 1 if (cfg.refine.retest or lc.max_rounds > 1) else 1):
@@ -568,11 +567,10 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         new = recoverable(cfg, policy[0], ctx.specs, read_counterexamples(found_dir / "counterexamples.json"))
         row = Round(k, found_dir.relative_to(run.path).as_posix(), _found(found_dir, cfg), len(new))
         rounds.append(row)
-        policy_dirs.append(ctx.dir.path / "policies" / "safe")
         if not new:
             confirm_dir = ctx.dir.path / "confirm"
-            confirmed = campaign(cfg, policy[0], confirm_dir, lc.confirm_method, cfg.falsify.seed + k, ctx.progress)
-            new = recoverable(cfg, policy[0], ctx.specs, confirmed)
+            campaign(cfg, policy[0], confirm_dir, lc.confirm_method, cfg.falsify.seed + k, ctx.progress)
+            new = recoverable(cfg, policy[0], ctx.specs, read_counterexamples(confirm_dir / "counterexamples.json"))
             row.confirm = {"campaign": confirm_dir.relative_to(run.path).as_posix(), "method": lc.confirm_method,
                            "found": _found(confirm_dir, cfg), "recoverable": len(new)}
             if not new:
@@ -591,7 +589,9 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         row.distance = m.distance
         row.return_kept = (m.return_new / nominal_return) if nominal_return else None
     best = choose_final(rounds)
-    source = policy_dirs[best] if best is not None else run.path / "policies" / "safe"
+    # π_k is the π_safe of the round whose retest/ falsified it (the run's own for k = 1)
+    source = (run.path / rounds[best].campaign).parent if best is not None else run.path
+    source = source / "policies" / "safe"
     final = run.path / "policies" / "final"
     if final.exists():
         shutil.rmtree(final)
@@ -694,19 +694,20 @@ def certify_phase(ctx: RoundContext) -> PlainRecord:
 # The declarations: every phase of a run, in order                            #
 # --------------------------------------------------------------------------- #
 TRAIN = Phase("train", PlainRecord, ("policies/old", "phases/train.json"), inputs=("training",), compute=train_phase,
-              policies=("old",))
+              policies=("old",), when=lambda ctx: not ctx.cfg.run.policy)
 FALSIFY = Phase("falsify", PlainRecord, ("falsify", "counterexamples.json", "figures/falsify_*.png",
                                          "phases/falsify.json"),
                 inputs=("π_old", "env", "specs", "source"), compute=falsify_phase)
 INITIAL = Phase("initial", Replay, ("phases/initial.json",), reads=("falsify",), compute=initial_phase)
 TYPE1 = Phase("type1", Type1Result, ("policies/sub", "policies/updated", "logs/sub.csv", "phases/type1.json"),
-              reads=("falsify",), inputs=("refine",), compute=type1_phase, policies=("sub", "updated"))
+              reads=("falsify",), inputs=("refine",), compute=type1_phase, policies=("updated",))
 TYPE2 = Phase("type2", Type2Result, ("policies/safe", "logs/type2*.csv", "phases/type2.json"), reads=("type1",),
               compute=type2_phase, policies=("safe",))
 CLASSIFY = Phase("classify", Classes, ("phases/classify.json",), reads=("type2",), compute=classify_phase)
 BASELINES = Phase("baselines", Baselines, ("policies/A", "policies/B", "logs/baseline_a.csv", "logs/baseline_b_*.csv",
                                            "phases/baselines.json"),
-                  reads=("type1",), inputs=("refine baselines",), compute=baselines_phase, policies=("A", "B"))
+                  reads=("type1",), inputs=("refine baselines",), compute=baselines_phase,
+                  when=lambda ctx: ctx.cfg.refine.baselines or ctx.dir.done("baselines") is not None)
 RETEST = Phase("retest", PlainRecord, ("retest", "phases/retest.json"), reads=("type1",),
                inputs=("refine retest", "falsify"), compute=retest_phase)
 MEASURE = Phase("measure", Measurement, ("phases/measure.json",), reads=("type1",), inputs=("refine measure",),
@@ -716,7 +717,7 @@ LOOP = Phase("loop", PlainRecord, ("rounds", "confirm", "policies/final", "phase
 REPLAYS = Phase("replays", PlainRecord, ("figures/replay_*.gif", "figures/unresolved_*.gif", "phases/replays.json"),
                 reads=("type1",), inputs=("replays", "loop"), compute=replays_phase, silent=True)
 CERTIFY = Phase("certify", PlainRecord, ("certify", "phases/certify.json"), reads=("loop",), inputs=("certify",),
-                compute=certify_phase, silent=True)
+                compute=certify_phase, when=lambda ctx: ctx.cfg.certify.enabled, silent=True)
 
 PHASES = (TRAIN, FALSIFY, INITIAL, TYPE1, TYPE2, CLASSIFY, BASELINES, RETEST, MEASURE, LOOP, REPLAYS, CERTIFY)
 ROUND_PHASES = (INITIAL, TYPE1, TYPE2, CLASSIFY, BASELINES, MEASURE)  # a refinement round, for every k

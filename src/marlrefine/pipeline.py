@@ -42,33 +42,29 @@ def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: 
     """
     require_specs(cfg)
     with DirectoryLock(prepare_dir(path)):
-        return _run_locked(RunDir(path, cfg, progress), falsify, force)
+        return _run_locked(RunDir(path, cfg, progress, counterexamples_given=not falsify), force)
 
 
-def _run_locked(run: RunDir, falsify: bool, force: bool) -> dict:
+def _run_locked(run: RunDir, force: bool) -> dict:
     cfg = run.cfg
     given = None
     if cfg.run.policy:
         check_trained_on(cfg, cfg.run.policy)
         given = load_checkpoint(cfg.run.policy, expect=run.arch)[:2]
     cex_given = None
-    if not falsify:
+    if run.counterexamples_given:
         cex_given = counterexample_digest(json.loads(require_counterexamples(run.path).read_text()))
-    run.reconcile(PHASES, phase_inputs(cfg, PHASES, policy_fingerprint(given[0]) if given else None, cex_given),
-                  force, given=not falsify)
+    run.reconcile(PHASES, phase_inputs(cfg, PHASES, policy_fingerprint(given[0]) if given else None, cex_given), force)
     (run.path / "config.toml").write_text(cfg.to_toml())
     ctx = RoundContext(run, 0, [], {"old": given} if given else {})
-    if given is None:
-        run_phase(ctx, TRAIN)
+    run_phase(ctx, TRAIN)  # π_old, unless [run] policy gave it
     ctx.policies["start"] = ctx.old
-    ctx.records["given"] = not falsify
     run_phase(ctx, FALSIFY)
     ctx.set_counterexamples(read_counterexamples(run.path / "counterexamples.json"))
     refine_round(ctx)  # round 0: π_old -> π_1 on the counterexamples of the first campaign
     loop = run_phase(ctx, LOOP)  # round 1's campaign on π_1, then rounds 1.. (rounds/<k>/), π_final
     run_phase(ctx, REPLAYS)
-    if cfg.certify.enabled:
-        run_phase(ctx, CERTIFY)
+    run_phase(ctx, CERTIFY)
     metrics = build_metrics(ctx, Path(cfg.run.policy) if given else run.path / "policies" / "old")
     metrics.loop = {k: v for k, v in loop.items() if k != "seconds"}
     write_json(run.path / "metrics.json", metrics.to_json())

@@ -137,6 +137,9 @@ class Replay:
                    np.array(d["returns"], float))
 
 
+CLASSES = ("type1", "type2", "irrecoverable", "uncorrected")  # of a counterexample after refinement (§4)
+
+
 class PlainRecord(dict):
     """A phase record kept as its JSON object (train, falsify, retest, loop, replays, certify)."""
 
@@ -165,7 +168,7 @@ class Classes:
                                            self.violated_after_type1, self.violated_after_type2, strict=True)]
 
     def count(self) -> dict[str, int]:
-        return {k: self.classes.count(k) for k in ("type1", "type2", "irrecoverable", "uncorrected")}
+        return {k: self.classes.count(k) for k in CLASSES}
 
     def to_json(self) -> dict:
         return dict(self.__dict__)

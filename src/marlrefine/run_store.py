@@ -64,7 +64,8 @@ class Phase:
     glob patterns of what it leaves in a run directory (deleted when it is stale); ``reads``: the
     earlier phases whose inputs it shares (it read their results); ``inputs``: the groups of
     :func:`input_groups` it reads itself; ``compute(ctx)``: the record, from a typed context;
-    ``policies``: the checkpoints it saves, read back when it is resumed; ``silent``: redone without
+    ``policies``: the checkpoints it saves that later phases read, loaded when it is resumed;
+    ``when(ctx)``: whether the run has the phase at all (None: always); ``silent``: redone without
     ``--force`` when stale.
     """
 
@@ -76,6 +77,7 @@ class Phase:
     reads: tuple[str, ...] = ()
     inputs: tuple[str, ...] = ()
     policies: tuple[str, ...] = ()
+    when: Callable[[Any], bool] | None = None
     silent: bool = False
 
 
@@ -163,28 +165,33 @@ def given_architecture(cfg: Config) -> Architecture | None:
 class RunDir:
     """A run directory (or one round's directory inside it): phase records, checkpoints, staleness.
 
-    ``param_space`` and ``arch`` are read once per directory (one probe env); a round's directory
-    shares its run's (:meth:`round_dir`).
+    ``counterexamples_given``: the run refines a ``counterexamples.json`` it did not falsify
+    (``marlrefine refine``), which is then an input, not the falsify phase's output.
+    ``param_space`` and ``arch`` are read once per run (one probe env each); a round's directory
+    (:meth:`round_dir`) reads its run's (``root``).
     """
 
-    def __init__(self, path: str | Path, cfg: Config, progress: bool = True, parent: RunDir | None = None):
+    def __init__(self, path: str | Path, cfg: Config, progress: bool = True, counterexamples_given: bool = False,
+                 root: RunDir | None = None):
         self.path, self.cfg, self.progress = Path(path), cfg, progress
-        if parent is not None:  # a round of the same run: the same env, so the same space and networks
-            self.__dict__["param_space"], self.__dict__["arch"] = parent.param_space, parent.arch
+        self.counterexamples_given = counterexamples_given
+        self.root = self if root is None else root
 
     @cached_property
     def param_space(self) -> ParamSpace:
-        return env_from(self.cfg, 1).param_space
+        return env_from(self.cfg, 1).param_space if self.root is self else self.root.param_space
 
     @cached_property
     def arch(self) -> Architecture:
+        if self.root is not self:
+            return self.root.arch
         return given_architecture(self.cfg) or architecture_for(env_from(self.cfg, 1), self.cfg)
 
     def round_dir(self, k: int, cfg: Config) -> RunDir:
         """Round ``k``'s directory (``RUN/rounds/<k>``; round 0 is the run directory itself)."""
         if k == 0:
             return self
-        return RunDir(self.path / "rounds" / str(k), cfg, self.progress, parent=self)
+        return RunDir(self.path / "rounds" / str(k), cfg, self.progress, root=self)
 
     # -- phase records ---------------------------------------------------------- #
     def phase_file(self, name: str) -> Path:
@@ -214,16 +221,16 @@ class RunDir:
         return policy, critic
 
     # -- inputs and staleness ---------------------------------------------------- #
-    def artifacts(self, phase: Phase, given: bool = False, changed: list[str] | None = None) -> list[Path]:
+    def artifacts(self, phase: Phase, changed: list[str] | None = None) -> list[Path]:
         """What ``phase`` has left on disk (a given counterexamples.json is input, not output); with
         ``changed`` = only max_rounds, of the loop only its record and π_final."""
-        patterns = ("phases/falsify.json",) if phase.name == "falsify" and given else phase.artifacts
+        given = phase.name == "falsify" and self.counterexamples_given
+        patterns = ("phases/falsify.json",) if given else phase.artifacts
         if _loop_record_only(phase.name, changed or []):
             patterns = _LOOP_RECORD
         return [p for pattern in patterns for p in sorted(self.path.glob(pattern))]
 
-    def stale_phases(self, phases: Sequence[Phase], current: dict[str, dict[str, str]],
-                     given: bool = False) -> dict[str, list[str]]:
+    def stale_phases(self, phases: Sequence[Phase], current: dict[str, dict[str, str]]) -> dict[str, list[str]]:
         """Started phases whose recorded inputs differ from ``current``: phase -> what changed."""
         f = self.path / "inputs.json"
         try:
@@ -232,7 +239,7 @@ class RunDir:
             raise RunDirError(f"'{f}' is damaged; rerun with --force to recompute the run, or use another --out") from None
         stale = {}
         for phase in phases:
-            if not self.artifacts(phase, given):
+            if not self.artifacts(phase):
                 continue
             if recorded is None:
                 stale[phase.name] = ["the run was made without input records (an older marlrefine)"]
@@ -244,10 +251,9 @@ class RunDir:
                 stale[phase.name] = changed
         return stale
 
-    def reconcile(self, phases: Sequence[Phase], current: dict[str, dict[str, str]], force: bool,
-                  given: bool = False) -> None:
+    def reconcile(self, phases: Sequence[Phase], current: dict[str, dict[str, str]], force: bool) -> None:
         """Refuse, or (``force``, or only silent phases stale) delete the stale phases; record ``current``."""
-        stale = self.stale_phases(phases, current, given)
+        stale = self.stale_phases(phases, current)
         by_name = {p.name: p for p in phases}
         first = next((p.name for p in phases if p.name in stale), None)
         silent = [p for p, changed in stale.items() if by_name[p].silent or _loop_record_only(p, changed)]
@@ -258,7 +264,7 @@ class RunDir:
                               f"{changed[0]}{more} changed since phase '{first}' ran; rerun with --force to "
                               f"recompute '{first}' and what depends on it, or use another --out")
         for name, changed in stale.items():
-            for p in self.artifacts(by_name[name], given, changed):
+            for p in self.artifacts(by_name[name], changed):
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
         if first is not None:
             for name in ("metrics.json", "report.md"):

@@ -17,8 +17,6 @@ from marlrefine.rl.evaluate import rollout_outcomes
 from marlrefine.rl.networks import Policy
 from marlrefine.specs import Spec, earliest_violation
 
-CLASSES = ("type1", "type2", "irrecoverable", "uncorrected")
-
 
 def replay(env: VecEnv, policy: Policy, specs: list[Spec], params: np.ndarray, seeds: np.ndarray) -> Replay:
     """Deterministic replay of every counterexample (exact: same params, same seed)."""
