@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.cli import main
@@ -71,13 +72,55 @@ def test_bo_fit_failure_warns_and_falls_back(monkeypatch):
     x = f.ask(2)
     f.tell(x, toy(x))
 
-    def broken():
-        raise RuntimeError("NotPSDError: matrix not positive definite")
+    from linear_operator.utils.errors import NotPSDError
 
-    monkeypatch.setattr(f, "fit_model", broken)
+    def not_psd():
+        raise NotPSDError("matrix not positive definite")
+
+    monkeypatch.setattr(f, "fit_model", not_psd)
     with pytest.warns(BOFitWarning, match="space-filling"):
         y = f.ask(4)
     assert len(y) == 4 and f.fallbacks == 1
+
+    def bug():  # anything but a documented numerical failure is not hidden
+        raise AttributeError("a bug")
+
+    monkeypatch.setattr(f, "fit_model", bug)
+    with pytest.raises(AttributeError, match="a bug"):
+        f.ask(4)
+
+
+def test_a_fallback_batch_is_marked_in_the_store_and_counted(monkeypatch, tmp_path):
+    from marlrefine.falsify.campaign import run_campaign
+    from marlrefine.falsify.store import EvaluationStore, read_records, store_counts
+
+    space = ParamSpace(["a", "b"], [0, 0], [1, 1])
+    f = BOFalsifier(space, seed=0, initial=2)
+    calls = {"n": 0}
+    real = f.fit_model
+
+    def second_fit_fails():
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise torch.linalg.LinAlgError("cholesky failed")
+        return real()
+
+    monkeypatch.setattr(f, "fit_model", second_fit_fails)
+
+    class Toy:
+        param_space = space
+        spec = type("S", (), {"name": "toy"})()
+
+        def evaluate(self, params, seeds):
+            from marlrefine.rl.evaluate import SpecOutcome
+            y = toy(params)
+            return SpecOutcome(y.min(1), y, y.min(1) < 0, np.where(y.min(1) < 0, 1, -1), [[] for _ in params])
+
+    store = EvaluationStore(tmp_path / "toy.jsonl", {"toy": 1})
+    with pytest.warns(BOFitWarning):
+        run_campaign(Toy(), f, store, budget=8, batch=2, seed=0)
+    marked = sorted({r["batch"] for r in read_records(tmp_path / "toy.jsonl") if r.get("fallback")})
+    assert len(marked) == 1 and store_counts(tmp_path / "toy.jsonl").fallbacks == 1
 
 
 def test_bo_finds_more_failures_than_random_on_a_smooth_toy_problem():

@@ -89,6 +89,17 @@ def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
     assert loop["final_round"] == 1 + scores.index(min(scores))
     chosen = path / ("policies" if loop["final_round"] == 1 else "rounds/1/policies") / "safe" / "actor.pt"
     assert (path / "policies" / "final" / "actor.pt").read_bytes() == chosen.read_bytes()
+    # metrics.json leads with π_final: its figures are those of the round that made it
+    final, keys = m["final"], list(m)
+    assert keys[:3] == ["env", "policy", "final"] and keys.index("first_pass") > keys.index("final")
+    assert final["index"] == loop["final_round"] and final["policy"] == "policies/final"
+    made_by = m["first_pass"] if final["index"] == 1 else first
+    assert final["distance"] == made_by["distance"] and final["return_kept"] == made_by["return_kept"]
+    assert final["classes"] == made_by["classes"] and sum(final["classes"].values()) == (
+        len(round0) if final["index"] == 1 else first["refined_on"])
+    assert final["certificate"] == m["certificate"]["final"]
+    report = (path / "report.md").read_text()
+    assert report.index(f"## π_final = π_{final['index']}") < report.index("## First pass")
     # a rerun continues: nothing is recomputed, the record is the same
     again = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), path, progress=False)
     assert without_seconds(again["loop"]) == without_seconds(loop)
@@ -127,7 +138,7 @@ def test_raising_max_rounds_continues_the_loop_from_its_last_round(two_rounds, t
 
 
 def test_max_rounds_is_validated():
-    with pytest.raises(ValueError, match="loop.max_rounds must be >= 1"):
+    with pytest.raises(ValueError, match=r"loop.max_rounds must be in \[1, 100\], got 0"):
         parse_config(grid_data(loop={"max_rounds": 0}), "t.toml")
     with pytest.raises(ValueError, match="loop.confirm_method must be"):
         parse_config(grid_data(loop={"confirm_method": "grid"}), "t.toml")
@@ -160,6 +171,6 @@ def test_region_starts_join_type1_and_leave_the_default_inputs_alone(tmp_path):
     m = run_pipeline(grid_config(refine={"region_starts": 4}), tmp_path / "run", progress=False)
     type1 = json.loads((tmp_path / "run" / "phases" / "type1.json").read_text())
     assert 0 < type1["region_starts"] <= 8  # up to 4 per spec
-    assert set(m["specs"]) == {"flame", "collision"}  # the pass completed
+    assert set(m["first_pass"]["specs"]) == {"flame", "collision"}  # the pass completed
     on, off = phase_inputs(grid_config(refine={"region_starts": 4}), PHASES), phase_inputs(grid_config(), PHASES)
     assert on["type1"] != off["type1"] and on["falsify"] == off["falsify"]

@@ -17,7 +17,7 @@ from marlrefine.config import ConfigError, ParallelConfig, load_config
 from marlrefine.experiment import architecture_for, new_networks
 from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.store import read_records
-from marlrefine.parallel import PositionedPolicy, map_tasks
+from marlrefine.parallel import map_tasks
 from marlrefine.rl.checkpoint import save_checkpoint
 from marlrefine.sweep import aggregate, run_sweep
 
@@ -52,16 +52,6 @@ def fresh_policy(cfg, directory=None):
         save_checkpoint(directory, policy, critic, {"env": {"id": cfg.env.id, "options": cfg.env.options},
                                                     "config": cfg.to_dict(), "command": "test"})
     return policy
-
-
-def test_positioned_policy_computes_each_row_as_the_whole_batch_does():
-    cfg = small("cacc")
-    policy = fresh_policy(cfg)
-    obs = np.random.default_rng(0).normal(size=(7, 3, policy.arch.obs_dim)).astype(np.float32)
-    whole, _ = policy.act(obs, deterministic=True)
-    for lo, hi in ((0, 4), (4, 7), (2, 3)):
-        part, _ = PositionedPolicy(policy, lo, hi - lo, 7).act(obs[lo:hi], deterministic=True)
-        assert np.array_equal(part, whole[lo:hi])
 
 
 @pytest.mark.parametrize("env_id,method", [("gridworld", "bo"), ("cacc", "random"), ("multiwalker", "random")])
@@ -215,7 +205,7 @@ def test_cli_sweep_prints_the_table_and_bad_flags_are_one_line(tmp_path, capsys)
     out = capsys.readouterr().out
     assert "| random | flame | 2 |" in out and "| sobol | flame | 2 |" in out
     assert main(args[:-1] + ["--workers", "0", "--quiet"]) == 2
-    assert "parallel.workers must be >= 1" in capsys.readouterr().err
+    assert "parallel.workers must be in [1, 1,024], got 0" in capsys.readouterr().err
 
 
 def test_an_unreachable_cluster_address_fails_fast_in_one_line():

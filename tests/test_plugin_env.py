@@ -42,7 +42,7 @@ def test_factory_env_runs_train_falsify_and_run_from_the_cli(plugin_dir, capsys)
     metrics = json.loads((plugin_dir / "run" / "metrics.json").read_text())
     assert metrics["env"] == "carts" and metrics["baselines"]["A"]["init"] == "fresh"
     assert {"corrected_pct", "corrected_pct_all"} <= set(metrics["baselines"]["C"])
-    assert metrics["distance"]["normalised"]["n"] == metrics["distance"]["n"]
+    assert metrics["first_pass"]["distance"]["normalised"]["n"] == metrics["first_pass"]["distance"]["n"]
 
 
 def test_unknown_env_and_bad_factories_name_the_way_out(plugin_dir):

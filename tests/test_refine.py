@@ -137,15 +137,15 @@ def test_grid_loop_end_to_end_seeded(tmp_path):
     names = env_from(cfg, 1).param_space.names
     truth = [sol.of([c["params"][n] for n in names]) for c in cex]
     assert [c["class"] for c in cex] == truth
-    for name, s in metrics["specs"].items():
+    for name, s in metrics["first_pass"]["specs"].items():
         assert s["after_type2"] == s["irrecoverable"], name
     assert {c["corrected_by"] for c in cex if c["class"] == "type1"} <= {"type1", "type2"}
     irrecoverable = [c for c in cex if c["class"] == "irrecoverable"]
     assert irrecoverable and all(c["corrected_by"] is None for c in irrecoverable)
-    assert (tmp_path / "run" / "report.md").exists() and metrics["distance"]["n"] == 100 + len(cex)
+    assert (tmp_path / "run" / "report.md").exists() and metrics["first_pass"]["distance"]["n"] == 100 + len(cex)
     # a re-run continues from the saved phases and reproduces the metrics
     again = run_pipeline(cfg, tmp_path / "run", progress=False)
-    assert again["specs"] == metrics["specs"] and again["distance"] == metrics["distance"]
+    assert again["first_pass"] == metrics["first_pass"]
 
 
 @pytest.mark.slow
@@ -180,8 +180,8 @@ def test_loop_with_no_counterexample_completes(tmp_path):
     data["refine"].update(distance_episodes=50)
     data["loop"] = {"max_rounds": 1}
     m = run_pipeline(parse_config(data, "c.toml"), tmp_path / "run", progress=False)
-    assert m["specs"]["inside"]["found"] == 0 and m["specs"]["inside"]["retest_found"] == 0
-    assert m["distance"] == {"mean": 0.0, "std": 0.0, "n": 50,  # π_safe is π_old
+    assert m["first_pass"]["specs"]["inside"]["found"] == 0 and m["first_pass"]["specs"]["inside"]["retest_found"] == 0
+    assert m["first_pass"]["distance"] == {"mean": 0.0, "std": 0.0, "n": 50,  # π_safe is π_old
                              "normalised": {"mean": 0.0, "std": 0.0, "n": 50}}
     assert json.loads((tmp_path / "run" / "counterexamples.json").read_text()) == []
 

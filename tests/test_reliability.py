@@ -49,7 +49,7 @@ def copy_run(src, dst):
 
 def test_changed_spec_text_is_refused_then_recomputed_with_force(finished_run, tmp_path):
     run = copy_run(finished_run[0], tmp_path / "run")
-    assert finished_run[1]["specs"]["flame"]["found"] > 0
+    assert finished_run[1]["first_pass"]["specs"]["flame"]["found"] > 0
     specs = json.loads(json.dumps(BASE["specs"]))
     specs[0]["formula"] = "always(reward[i] + 20 >= 0)"  # flame made unfalsifiable
     cfg = grid_config(specs=specs)
@@ -58,8 +58,8 @@ def test_changed_spec_text_is_refused_then_recomputed_with_force(finished_run, t
         run_pipeline(cfg, run, progress=False)
     assert (run / "config.toml").read_text() == config_before  # a refusal writes nothing
     metrics = run_pipeline(cfg, run, progress=False, force=True)
-    assert metrics["specs"]["flame"]["found"] == 0
-    assert json.loads((run / "metrics.json").read_text())["specs"]["flame"]["found"] == 0
+    assert metrics["first_pass"]["specs"]["flame"]["found"] == 0
+    assert json.loads((run / "metrics.json").read_text())["first_pass"]["specs"]["flame"]["found"] == 0
 
 
 def test_another_policy_is_refused(finished_run, tmp_path):
@@ -88,7 +88,7 @@ def test_a_replay_change_redoes_only_the_replays(finished_run, tmp_path):
     metrics = run_pipeline(grid_config(run={"replay_every": 5}), run, progress=False)  # no --force needed
     assert {k: stored(run, *k) for k in keep} == before
     assert stored(run, "phases", "replays.json")[1] != replays  # the one phase redone
-    assert metrics["specs"] == finished_run[1]["specs"]
+    assert metrics["first_pass"]["specs"] == finished_run[1]["first_pass"]["specs"]
     assert json.loads((run / "inputs.json").read_text())["phases"]["replays"]["[run] replay_every"]
 
 
@@ -320,7 +320,7 @@ def test_episode_and_iteration_counts(tmp_path, capsys):
     for n in ("0", "-3"):
         one_line_error(capsys, ["evaluate", "--policy", POLICY, "--episodes", n], "--episodes must be >= 1")
     one_line_error(capsys, ["train", "configs/gridworld.toml", "--iterations", "-2", "--out", str(tmp_path / "n"),
-                            "--quiet"], "train.iterations must be >= 0, got -2")
+                            "--quiet"], "train.iterations must be in [0, 10,000,000], got -2")
     assert main(["train", "configs/gridworld.toml", "--iterations", "0", "--out", str(tmp_path / "p"),
                  "--quiet"]) == 0
     assert "no iterations trained" in capsys.readouterr().out

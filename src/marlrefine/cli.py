@@ -230,20 +230,21 @@ def _print_summary(metrics: dict, run: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"{metrics['env']}: counterexamples before and after refinement")
-    for col in ("spec", "found", "distinct", "after T1", "after T2", "irrecoverable", "retest (recoverable)"):
+    from marlrefine.report.markdown import figures_text
+
+    first, final = metrics["first_pass"], metrics["final"]
+    table = Table(title=f"{metrics['env']}: first pass, counterexamples of π_old before and after round 0 (π_1)")
+    for col in ("spec", "found", "distinct", "after T1", "after T2", "irrecoverable", "retest of π_1 (recoverable)"):
         table.add_column(col, justify="right" if col != "spec" else "left")
-    for name, s in metrics["specs"].items():
+    for name, s in first["specs"].items():
         table.add_row(name, str(s["found"]), str(s["distinct"]), str(s["after_type1"]), str(s["after_type2"]),
                       str(s["irrecoverable"]), f"{s['retest_found']} ({s['retest_recoverable']})")
     Console().print(table)
-    d = metrics["distance"]
-    rk = metrics["return_kept"]
-    norm = d.get("normalised")
-    print(f"D_v = {d['mean']:.3f} ± {d['std']:.3f}" + (f" (normalised {norm['mean']:.4f})" if norm else "")
-          + f" (n = {d['n']}); return kept {'n/a' if rk is None else f'{rk:.3f}'}; corrected A/B/C (of the recoverable "
-          "/ of all): " + " / ".join(f"{k} {b['corrected_pct']:.1f}% / {b.get('corrected_pct_all', float('nan')):.1f}%"
-                                     for k, b in metrics["baselines"].items()))
+    print(f"π_1 (first pass): {figures_text(first, 'π_1')}")
+    if metrics["baselines"]:
+        print("corrected A/B/C (of the recoverable / of all): " + " / ".join(
+            f"{k} {b['corrected_pct']:.1f}% / {b.get('corrected_pct_all', float('nan')):.1f}%"
+            for k, b in metrics["baselines"].items()))
     loop = metrics.get("loop") or {}
     if loop.get("rounds"):
         per_round = "; ".join(f"π_{r['round']}: {r['recoverable']} recoverable"
@@ -253,6 +254,7 @@ def _print_summary(metrics: dict, run: Path) -> None:
               f"round(s) of at most {loop['max_rounds']} ({per_round}); final policy {run}/{loop['final']} "
               f"(π_{loop.get('final_round')})"
               + (f"; {len(loop['unresolved'])} unresolved" if loop.get("unresolved") else ""))
+    print(f"π_final = π_{final['index']} ({run}/{final['policy']}): {figures_text(final, 'π_final')}")
     print(f"report: {run}/report.md  metrics: {run}/metrics.json  counterexamples: {run}/counterexamples.json")
 
 
@@ -494,6 +496,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"MARLREFINE_THREADS must be a positive integer, got '{threads}'")
         import torch
         torch.set_num_threads(int(threads))
+        torch.use_deterministic_algorithms(True)  # docs/numerics.md
         return args.func(args)
     except MarlrefineError as e:  # every user-facing error: one line
         print(f"marlrefine: error: {e}", file=sys.stderr)

@@ -21,14 +21,15 @@ from pathlib import Path
 from typing import Any
 
 from marlrefine.builders import env_from, specs_from
-from marlrefine.errors import ConfigError
+from marlrefine.errors import ConfigError, RunDirError
 from marlrefine.falsify.base import METHODS
+from marlrefine.ranges import COUNT, COUNT0, FRACTION, MAX_COPIES, PROBABILITY, SIZE, Range, check_ranges
 from marlrefine.refine.shaping import ShapingConfig
 from marlrefine.refine.type1 import GATES
 from marlrefine.rl.mappo import TrainConfig
 from marlrefine.rl.networks import ACTIVATIONS
 from marlrefine.rl.ppo import PPOConfig
-from marlrefine.rundir import RunDirError, check_name
+from marlrefine.rundir import check_name
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,7 @@ class PolicyConfig:
         if not hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096 for h in hidden):
             raise ValueError(f"hidden must be a non-empty list of layer widths in 1..4096, e.g. [64, 64], "
                              f"got {list(hidden)!r}")
+        check_ranges(self, {"log_std_init": Range(-20, 5)})
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got '{self.activation}'")
 
@@ -86,13 +88,13 @@ class FalsifyConfig:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got '{self.method}'")
         if self.acquisition not in ("qlogei", "fast"):
             raise ValueError(f"acquisition must be 'qlogei' or 'fast', got '{self.acquisition}'")
-        if self.budget < 1 or self.batch < 1 or self.initial < 1 or self.candidates < 1 or self.exclusion_radius < 0:
-            raise ValueError("budget, batch, initial and candidates must be >= 1 and exclusion_radius >= 0")
+        check_ranges(self, {"budget": Range(1, 1_000_000), "batch": SIZE, "initial": Range(1, 100_000),
+                            "candidates": Range(1, 1_000_000), "exclusion_radius": FRACTION, "mc_samples": SIZE})
 
     def bo_options(self) -> dict:
         """The BO falsifier's options (part of a store's identity; the default acquisition is left
         out so that stores made before the option existed still resume)."""
-        opts = {"initial": self.initial, "candidates": self.candidates,
+        opts: dict[str, Any] = {"initial": self.initial, "candidates": self.candidates,
                 "exclusion_radius": self.exclusion_radius, "mc_samples": self.mc_samples}
         if self.acquisition != "qlogei":
             opts["acquisition"] = self.acquisition
@@ -171,18 +173,15 @@ class RefineConfig:
     distance_episodes: int = 1000  # n of D_v and the return kept
 
     def __post_init__(self):
-        if not 0 <= self.neighbourhood <= 1:
-            raise ValueError(f"neighbourhood is a fraction of each parameter's range in [0, 1], got {self.neighbourhood}")
-        if self.guard_episodes < 0:
-            raise ValueError(f"guard_episodes must be >= 0 (0 = off), got {self.guard_episodes}")
-        if self.region_starts < 0:
-            raise ValueError(f"region_starts must be >= 0 (0 = off), got {self.region_starts}")
-        if not 0 < self.region_probability <= 1:
-            raise ValueError(f"region_probability is a probability in (0, 1], got {self.region_probability}")
-        if self.sub_check_every < 0:
-            raise ValueError(f"sub_check_every must be >= 0 (0 = no early stop), got {self.sub_check_every}")
-        if self.refine_horizon < 0:
-            raise ValueError(f"refine_horizon must be >= 0 (0 = the env's horizon), got {self.refine_horizon}")
+        # 0 means off (or "the env's horizon") where COUNT0 allows it
+        check_ranges(self, {"num_envs": SIZE, "sub_iterations": COUNT0, "sub_check_every": COUNT0,
+                            "neighbourhood": FRACTION, "refine_horizon": COUNT0, "region_starts": Range(0, MAX_COPIES),
+                            "region_probability": PROBABILITY, "update_rounds": Range(1, 10_000),
+                            "update_rollouts": Range(1, 10_000), "type2_iterations": COUNT0,
+                            "type2_epsilon": Range(0, 1, high_open=True), "type2_rounds": Range(1, 10_000),
+                            "type2_check_every": COUNT, "guard_episodes": Range(0, MAX_COPIES * 16),
+                            "anchor_episodes": Range(0, MAX_COPIES * 16), "baseline_a_iterations": COUNT0,
+                            "distance_episodes": Range(1, MAX_COPIES * 16)})
         if self.sub_init not in ("fresh", "old"):
             raise ValueError(f"sub_init must be 'fresh' or 'old', got '{self.sub_init}'")
         for key, allowed in (("baseline_a_init", ("fresh", "old")), ("gate", GATES),
@@ -210,10 +209,12 @@ class LoopConfig:
     confirm_method: str = "sobol"  # the confirmation campaign's method (same budget as [falsify])
 
     def __post_init__(self):
-        if self.max_rounds < 1:
-            raise ValueError(f"max_rounds must be >= 1 (1 = one pass), got {self.max_rounds}")
+        check_ranges(self, {"max_rounds": Range(1, 100)})
         if self.confirm_method not in METHODS:
             raise ValueError(f"confirm_method must be bo, random or sobol, got '{self.confirm_method}'")
+
+
+MAX_CERTIFY_SAMPLES = 1_000_000  # rollouts per policy (their parameters and outcomes are held in memory)
 
 
 @dataclass(frozen=True)
@@ -230,14 +231,16 @@ class CertifyConfig:
     def __post_init__(self):
         if self.method not in ("auto", "exact", "mc", "is"):
             raise ValueError(f"method must be auto, exact, mc or is, got '{self.method}'")
-        if self.samples < 1 or self.batch < 1:
-            raise ValueError(f"samples and batch must be >= 1, got {self.samples} and {self.batch}")
+        check_ranges(self, {"samples": Range(1, MAX_CERTIFY_SAMPLES), "batch": SIZE})
 
 
 @dataclass(frozen=True)
 class RunConfig:
     policy: str = ""  # load π_old from this checkpoint instead of training it
     replay_every: int = 4  # GIF replays (envs that render): a frame every k steps; 0 = no replays
+
+    def __post_init__(self):
+        check_ranges(self, {"replay_every": Range(0, 10_000)})
 
 
 @dataclass(frozen=True)
@@ -251,8 +254,7 @@ class ParallelConfig:
     def __post_init__(self):
         if self.backend not in ("local", "ray"):
             raise ValueError(f"backend must be 'local' or 'ray', got '{self.backend}'")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        check_ranges(self, {"workers": Range(1, 1024)})
 
 
 @dataclass(frozen=True)
@@ -389,7 +391,9 @@ def load_config(path: str | Path) -> Config:
     if not p.is_file():
         raise ConfigError(f"config file '{p}' not found; see configs/ for examples")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {e.start}); save the config as UTF-8") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: invalid TOML: {e}") from None
     return parse_config(data, str(p))

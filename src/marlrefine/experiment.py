@@ -28,7 +28,7 @@ from marlrefine.specs import Spec
 
 def architecture_for(env: VecEnv, cfg: Config) -> Architecture:
     p = cfg.policy
-    return Architecture(obs_dim=int(env.observation_space.shape[0]), state_dim=int(env.state_dim),
+    return Architecture(obs_dim=int((env.observation_space.shape or (0,))[0]), state_dim=int(env.state_dim),
                         n_agents=env.n_agents, action=ActionSpec.from_space(env.action_space),
                         hidden=tuple(p.hidden), activation=p.activation, agent_id=p.agent_id,
                         critic=p.critic, log_std_init=p.log_std_init)

@@ -15,9 +15,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from marlrefine.errors import RunDirError
 from marlrefine.rl.checkpoint import load_checkpoint
 from marlrefine.rl.networks import Policy
-from marlrefine.rundir import RunDirError
 
 
 class DeterministicActor(nn.Module):
@@ -26,6 +26,7 @@ class DeterministicActor(nn.Module):
     def __init__(self, policy: Policy):
         super().__init__()
         self.policy = policy
+        self.agent_ids: torch.Tensor
         self.register_buffer("agent_ids", torch.eye(policy.arch.n_agents))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

@@ -73,6 +73,8 @@ class Round:
     still_failing: int | None = None  # of those (not irrecoverable), violated by π_{k+1}
     distance: dict[str, Any] | None = None  # D_v(π_old || π_{k+1}), Eq. 7
     return_kept: float | None = None  # of π_{k+1}, against π_old's nominal return
+    return_new: float | None = None  # π_{k+1}'s nominal return
+    classes: dict[str, int] | None = None  # the classes of the union under π_{k+1}
 
     @property
     def score(self) -> int:

@@ -41,22 +41,24 @@ def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, s
     """
     n = len(params)
     n_nominal = n if n_nominal is None else n_nominal
-    per, sq_per_dim, steps = [], [], []
-    moments, offset = None, 0  # (count, Σ s, Σ s²) of π_old's visited nominal states; rows done
+    per_l, sq_l, steps_l = list[np.ndarray](), list[np.ndarray](), list[np.ndarray]()
+    moments: np.ndarray | None = None
+    offset = 0  # (count, Σ s, Σ s²) of π_old's visited nominal states; rows done
     for (ea, keep), (eb, _) in zip(rollout_batches(env, old, params, seeds), rollout_batches(env, new, params, seeds)):
         T = int(max(ea.lengths.max(), eb.lengths.max())) + 1
         d = (_padded_states(ea, T) - _padded_states(eb, T)).astype(np.float64)
-        per.append(np.sqrt((d ** 2).sum(axis=(1, 2)))[keep])
-        sq_per_dim.append((d ** 2).sum(axis=1)[keep])
-        steps.append(np.full(len(per[-1]), T))
+        per_l.append(np.sqrt((d ** 2).sum(axis=(1, 2)))[keep])
+        sq_l.append((d ** 2).sum(axis=1)[keep])
+        steps_l.append(np.full(len(per_l[-1]), T))
         rows = np.arange(len(ea.lengths))[keep]
         rows = rows[offset + rows < n_nominal]
-        offset += len(per[-1])
+        offset += len(per_l[-1])
         visited = np.arange(ea.states.shape[1])[None, :] <= ea.lengths[rows, None]  # s_0 .. s_len of π_old
         states = ea.states[rows][visited].astype(np.float64)
         part = np.stack([np.full(states.shape[1], len(states), float), states.sum(0), (states ** 2).sum(0)])
         moments = part if moments is None else moments + part
-    per, sq_per_dim, steps = np.concatenate(per), np.concatenate(sq_per_dim), np.concatenate(steps)
+    per, sq_per_dim, steps = np.concatenate(per_l), np.concatenate(sq_l), np.concatenate(steps_l)
+    assert moments is not None  # at least one batch
     count, total, total_sq = moments
     var = total_sq / np.maximum(count, 1) - (total / np.maximum(count, 1)) ** 2
     sigma = np.sqrt(np.maximum(var, 0.0))

@@ -10,10 +10,9 @@ Two backends behind one small interface:
 
 **Results do not depend on the backend or the number of workers.** Every env copy is its own
 simulator, and an evaluation's episode seed is fixed by its index. The policy forward pass is the
-one shared computation: a CPU matmul can round a row differently when the batch has another
-shape. So an actor evaluates its chunk inside a q-row input at the rows the chunk has in the
-whole batch (the other rows are zeros). Each row then goes through the same arithmetic as in
-the local rollout, and the stores are byte-identical (a test). Stochastic actions would draw
+one shared computation, and it is batch-invariant (``Policy.act``: a row's action does not depend
+on the batch it comes in). So an actor evaluates its chunk alone, each row goes through the same
+arithmetic as in the local rollout, and the stores are byte-identical (a test). Stochastic actions would draw
 from one generator over the whole batch, so the ray backend needs deterministic falsification.
 
 What travels to a worker: the config as a plain dict, the actor's weights as numpy arrays and
@@ -57,40 +56,10 @@ def single_process_env(cfg: Config, num_envs: int):
     return env_from(cfg, num_envs, **({"n_workers": 1} if "n_workers" in cfg.env.options else {}))
 
 
-class PositionedPolicy:
-    """A policy whose forward pass for ``chunk`` rows runs inside a ``total``-row input at rows
-    ``offset ..``: the arithmetic a row sees is that of the whole-batch rollout (see the module
-    docstring). Copies beyond the chunk (padding) act like its first row."""
-
-    def __init__(self, policy: Policy, offset: int, chunk: int, total: int):
-        self.policy, self.offset, self.chunk, self.total = policy, int(offset), int(chunk), int(total)
-
-    @property
-    def n_agents(self) -> int:
-        return self.policy.n_agents
-
-    @property
-    def action_kind(self) -> str:
-        return self.policy.action_kind
-
-    def features(self, obs):
-        return self.policy.features(obs)
-
-    def act(self, obs, deterministic=False, generator=None, epsilon=0.0):
-        B = obs.shape[0]
-        lo, n = self.offset, min(self.chunk, B)
-        full = np.zeros((max(self.total, lo + n),) + obs.shape[1:], dtype=obs.dtype)
-        full[lo:lo + n] = obs[:n]
-        a, logp = self.policy.act(full, deterministic=deterministic, generator=generator, epsilon=epsilon)
-        rows = np.concatenate([np.arange(lo, lo + n), np.full(B - n, lo)])
-        return a[rows], logp[rows]
-
-
-def evaluate_chunk(env, policy: Policy, spec: Spec, params: np.ndarray, seeds: np.ndarray, offset: int,
-                   total: int, deterministic: bool) -> dict:
-    """One chunk of a falsification batch (rows ``offset ..`` of ``total``) as plain arrays."""
-    positioned = PositionedPolicy(policy, offset, len(params), total)
-    out = rollout_outcomes(env, positioned, [spec], params, seeds, deterministic).specs[spec.name]
+def evaluate_chunk(env, policy: Policy, spec: Spec, params: np.ndarray, seeds: np.ndarray,
+                   deterministic: bool) -> dict:
+    """One chunk of a falsification batch as plain arrays."""
+    out = rollout_outcomes(env, policy, [spec], params, seeds, deterministic).specs[spec.name]
     return {"robustness": out.robustness, "conjuncts": out.conjuncts, "violated": out.violated,
             "first_violation": out.first_violation, "agents": out.agents}
 
@@ -138,9 +107,9 @@ class _RolloutWorker:
     def pid(self) -> int:
         return os.getpid()
 
-    def evaluate(self, spec: dict, params, seeds, offset: int, total: int, deterministic: bool) -> dict:
+    def evaluate(self, spec: dict, params, seeds, deterministic: bool) -> dict:
         return evaluate_chunk(self.env, self.policy, Spec(spec["name"], spec["scope"], spec["formula"]),
-                              np.asarray(params), np.asarray(seeds), offset, total, deterministic)
+                              np.asarray(params), np.asarray(seeds), deterministic)
 
 
 class RayEvaluator:
@@ -182,8 +151,7 @@ class RayEvaluator:
         for actor, rows in zip(self.actors, self.chunks):
             rows = rows[rows < len(params)]
             if len(rows):
-                futures.append(actor.evaluate.remote(spec, params[rows], seeds[rows], int(rows[0]), self.batch,
-                                                     self.deterministic))
+                futures.append(actor.evaluate.remote(spec, params[rows], seeds[rows], self.deterministic))
         try:
             parts = self._ray.get(futures)
         except Exception as e:  # noqa: BLE001 - one line for the user

@@ -36,6 +36,7 @@ import numpy as np
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import Config
+from marlrefine.errors import RunDirError
 from marlrefine.experiment import new_networks, train_policy
 from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.regions import predicted_violations
@@ -46,6 +47,7 @@ from marlrefine.records import (
     BaselineResult,
     Classes,
     Counterexample,
+    LoopRecord,
     Measurement,
     PlainRecord,
     Replay,
@@ -63,7 +65,7 @@ from marlrefine.refine.type2 import find_saddle_states, safe_behaviour, train_ty
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.networks import Critic, Policy
 from marlrefine.rl.rollout import MixedStarts, nominal_draws
-from marlrefine.run_store import Phase, RunDir
+from marlrefine.run_store import Phase, RunDir, counterexample_digest
 from marlrefine.specs import Spec
 
 R = TypeVar("R")
@@ -236,7 +238,11 @@ def run_phase(ctx: RoundContext, phase: Phase) -> Any:
     if phase.when is not None and not phase.when(ctx):
         return None
     if (done := ctx.dir.done(phase.name)) is not None:
-        record = phase.record.from_json(done)
+        try:
+            record = phase.record.from_json(done)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError):
+            raise RunDirError(f"'{ctx.dir.phase_file(phase.name)}' is damaged (not a {phase.name} record); delete "
+                              f"it to recompute phase '{phase.name}', or rerun with --force") from None
         for name in phase.policies:
             ctx.policies[name] = ctx.dir.load_policy(name)
     else:
@@ -271,7 +277,9 @@ def falsify_phase(ctx: RoundContext) -> PlainRecord:
     given = ctx.dir.counterexamples_given
     spent = 0.0 if given else timed(lambda: falsify_policy(ctx.cfg, ctx.old[0], ctx.dir.path,
                                                            progress=ctx.progress))[1]
-    return PlainRecord(seconds=spent, given=given)
+    written = read_counterexamples(ctx.dir.path / "counterexamples.json")
+    # the digest of what it wrote: `refine --run` on this run then knows the file is its own
+    return PlainRecord(seconds=spent, given=given, counterexamples=counterexample_digest([c.to_json() for c in written]))
 
 
 def campaign(cfg: Config, policy: Policy, out: Path, method: str, seed: int, progress: bool) -> None:
@@ -588,6 +596,8 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         row.still_failing = int((after2.violated & ~ctx.records["initial"].irrecoverable).sum())
         row.distance = m.distance
         row.return_kept = (m.return_new / nominal_return) if nominal_return else None
+        row.return_new = m.return_new
+        row.classes = ctx.records["classify"].count()
     best = choose_final(rounds)
     # π_k is the π_safe of the round whose retest/ falsified it (the run's own for k = 1)
     source = (run.path / rounds[best].campaign).parent if best is not None else run.path
@@ -599,7 +609,7 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
     root.policies["final"] = run.load_policy("final")
     unresolved = recoverable(cfg, root.policies["final"][0], ctx.specs,
                              trained_twice(union_so_far, trained_rounds))
-    return PlainRecord(
+    return LoopRecord(
         rounds=[r.to_json() for r in rounds], clean=clean if rounds else None, max_rounds=lc.max_rounds,
         refinement_rounds=1 + sum(r.refined_on is not None for r in rounds),
         final=final.relative_to(run.path).as_posix(), final_round=None if best is None else rounds[best].round,
@@ -712,7 +722,7 @@ RETEST = Phase("retest", PlainRecord, ("retest", "phases/retest.json"), reads=("
                inputs=("refine retest", "falsify"), compute=retest_phase)
 MEASURE = Phase("measure", Measurement, ("phases/measure.json",), reads=("type1",), inputs=("refine measure",),
                 compute=measure_phase)
-LOOP = Phase("loop", PlainRecord, ("rounds", "confirm", "policies/final", "phases/loop.json"),
+LOOP = Phase("loop", LoopRecord, ("rounds", "confirm", "policies/final", "phases/loop.json"),
              reads=("retest", "measure"), inputs=("loop",), compute=loop_phase, policies=("final",))
 REPLAYS = Phase("replays", PlainRecord, ("figures/replay_*.gif", "figures/unresolved_*.gif", "phases/replays.json"),
                 reads=("type1",), inputs=("replays", "loop"), compute=replays_phase, silent=True)

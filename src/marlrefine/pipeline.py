@@ -9,19 +9,22 @@ phase is read back, the one in flight is recomputed, and a re-run with other inp
 
 from __future__ import annotations
 
-import json
+from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from marlrefine.builders import specs_from
 from marlrefine.config import Config, ConfigError
 from marlrefine.experiment import check_trained_on, require_specs
 from marlrefine.falsify.store import store_counts
 from marlrefine.metrics import corrected_pct, corrected_pct_all
+from marlrefine.numerics import numerics_report
 from marlrefine.phases import CERTIFY, FALSIFY, LOOP, PHASES, REPLAYS, TRAIN, RoundContext, refine_round, run_phase
-from marlrefine.records import RunMetrics, SpecCounts, read_counterexamples
+from marlrefine.records import PolicyFigures, RunMetrics, SpecCounts, read_counterexamples
 from marlrefine.rl.checkpoint import load_checkpoint, policy_fingerprint
 from marlrefine.run_store import RunDir, counterexample_digest, phase_inputs
-from marlrefine.rundir import DirectoryLock, prepare_dir, write_json
+from marlrefine.rundir import DirectoryLock, prepare_dir, read_json, write_json
 
 
 def require_counterexamples(run: Path) -> Path:
@@ -42,7 +45,21 @@ def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: 
     """
     require_specs(cfg)
     with DirectoryLock(prepare_dir(path)):
-        return _run_locked(RunDir(path, cfg, progress, counterexamples_given=not falsify), force)
+        given = not falsify and not falsified_here(Path(path))
+        return _run_locked(RunDir(path, cfg, progress, counterexamples_given=given), force)
+
+
+def falsified_here(run: Path) -> bool:
+    """Whether ``run/counterexamples.json`` is the one the run's own falsify phase wrote, unchanged
+    (``refine --run`` on a finished ``run`` then continues it instead of refining a given file)."""
+    record = run / "phases" / "falsify.json"
+    if not record.exists() or not (run / "counterexamples.json").exists():
+        return False
+    done = read_json(record, "delete it to recompute phase 'falsify', or rerun with --force")
+    if not isinstance(done, dict) or done.get("given", True) or "counterexamples" not in done:
+        return False
+    current = [c.to_json() for c in read_counterexamples(run / "counterexamples.json")]
+    return bool(done["counterexamples"] == counterexample_digest(current))
 
 
 def _run_locked(run: RunDir, force: bool) -> dict:
@@ -53,7 +70,7 @@ def _run_locked(run: RunDir, force: bool) -> dict:
         given = load_checkpoint(cfg.run.policy, expect=run.arch)[:2]
     cex_given = None
     if run.counterexamples_given:
-        cex_given = counterexample_digest(json.loads(require_counterexamples(run.path).read_text()))
+        cex_given = counterexample_digest([c.to_json() for c in read_counterexamples(require_counterexamples(run.path))])
     run.reconcile(PHASES, phase_inputs(cfg, PHASES, policy_fingerprint(given[0]) if given else None, cex_given), force)
     (run.path / "config.toml").write_text(cfg.to_toml())
     ctx = RoundContext(run, 0, [], {"old": given} if given else {})
@@ -62,11 +79,11 @@ def _run_locked(run: RunDir, force: bool) -> dict:
     run_phase(ctx, FALSIFY)
     ctx.set_counterexamples(read_counterexamples(run.path / "counterexamples.json"))
     refine_round(ctx)  # round 0: π_old -> π_1 on the counterexamples of the first campaign
-    loop = run_phase(ctx, LOOP)  # round 1's campaign on π_1, then rounds 1.. (rounds/<k>/), π_final
+    run_phase(ctx, LOOP)  # round 1's campaign on π_1, then rounds 1.. (rounds/<k>/), π_final
     run_phase(ctx, REPLAYS)
     run_phase(ctx, CERTIFY)
     metrics = build_metrics(ctx, Path(cfg.run.policy) if given else run.path / "policies" / "old")
-    metrics.loop = {k: v for k, v in loop.items() if k != "seconds"}
+    run.refresh_policy_meta()
     write_json(run.path / "metrics.json", metrics.to_json())
     from marlrefine.report.markdown import write_report
     write_report(run.path)
@@ -87,7 +104,7 @@ def build_metrics(ctx: RoundContext, old_dir: Path) -> RunMetrics:
             found=found.violated, distinct=len(mine), after_type1=sum(c.violated_after_type1 for c in mine),
             after_type2=sum(c.violated_after_type2 for c in mine),
             irrecoverable=sum(c.cls == "irrecoverable" for c in mine), retest_found=retest.violated,
-            retest_recoverable=retest.recoverable, retest_evaluations=retest.evaluations)
+            retest_recoverable=retest.recoverable, retest_evaluations=retest.evaluations, bo_fallbacks=found.fallbacks)
     t1, t2, measured = r["type1"], r["type2"], r["measure"]
     seconds = {"train": r["train"]["seconds"] if "train" in r else 0.0, "falsify": r["falsify"]["seconds"],
                "type1_sub": t1.seconds.get("type1_sub", 0.0), "type1_update": t1.seconds.get("type1_update", 0.0),
@@ -96,16 +113,29 @@ def build_metrics(ctx: RoundContext, old_dir: Path) -> RunMetrics:
     if "certify" in r:
         seconds["certify"] = r["certify"]["seconds"]
     rec = r["initial"].recoverable
+    r_old, r_new = measured.return_old, measured.return_new
+    first_pass = PolicyFigures("policies/safe", 1, measured.distance, (r_new / r_old) if r_old != 0 else None, r_old,
+                               r_new, r["classify"].count())
     baselines = {}
     for key, b in (r["baselines"].results if "baselines" in r else {}).items():
         baselines[key] = {"corrected_pct": corrected_pct(b.after.violated, rec),
                           "corrected_pct_all": corrected_pct_all(b.after.violated), "steps": int(b.steps),
                           "seconds": float(b.seconds), **b.details}
-    r_old, r_new = measured.return_old, measured.return_new
     return RunMetrics(
-        env=run.cfg.env.id, policy=str(old_dir), specs=specs, distance=measured.distance,
-        return_kept=(r_new / r_old) if r_old != 0 else None, return_old=r_old, return_new=r_new,
-        steps={"sub": t1.steps_sub, "update": t1.steps_update, "type2": t2.steps},
-        seconds={k: round(v, 3) for k, v in seconds.items()}, baselines=baselines, classes=r["classify"].count(),
-        replays=r["replays"]["replays"],
-        certificate={k: v for k, v in r["certify"].items() if k != "seconds"} if "certify" in r else None)
+        env=run.cfg.env.id, policy=str(old_dir), final=final_figures(r["loop"], first_pass), first_pass=first_pass,
+        specs=specs, steps={"sub": t1.steps_sub, "update": t1.steps_update, "type2": t2.steps},
+        seconds={k: round(v, 3) for k, v in seconds.items()}, baselines=baselines, replays=r["replays"]["replays"],
+        loop={k: v for k, v in r["loop"].items() if k != "seconds"},
+        certificate={k: v for k, v in r["certify"].items() if k != "seconds"} if "certify" in r else None,
+        numerics=numerics_report())
+
+
+def final_figures(loop: Mapping[str, Any], first_pass: PolicyFigures) -> PolicyFigures:
+    """π_final's figures: π_k is round 0's π_safe for k = 1, else the policy that the loop's row
+    k-1 refined (its D_v, return kept and classes)."""
+    k = loop.get("final_round") or 1
+    if k == 1:
+        return replace(first_pass, policy=loop.get("final", "policies/final"))
+    row = next(row for row in loop["rounds"] if row["round"] == k - 1)
+    return PolicyFigures(loop["final"], k, row["distance"], row["return_kept"], first_pass.return_old,
+                         row.get("return_new"), row.get("classes"))

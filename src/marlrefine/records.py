@@ -17,7 +17,6 @@ the fields.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -25,7 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from marlrefine.rundir import write_json
+from marlrefine.errors import RunDirError
+from marlrefine.rundir import read_json, write_json
+
+PHASE_FIX = "delete it to recompute its phase, or rerun with --force"
 
 
 @dataclass
@@ -93,14 +95,24 @@ def params_array(records: Sequence, names: Sequence[str]) -> tuple[np.ndarray, n
 
 
 def read_counterexamples(path: str | Path) -> list[Counterexample]:
-    return [Counterexample.from_json(d) for d in json.loads(Path(path).read_text())]
+    data = read_json(path, "rerun the command that wrote it with --force, or restore it")
+    try:
+        return [Counterexample.from_json(d) for d in data]
+    except (KeyError, TypeError, ValueError, AttributeError):
+        raise RunDirError(f"'{path}' is damaged (not a list of counterexamples); rerun the command that wrote it "
+                          f"with --force, or restore it") from None
 
 
 def read_classified(run: str | Path) -> list[Counterexample]:
     """``run/counterexamples.json`` with the classes of ``run/phases/classify.json`` (when it ran)."""
     cex = read_counterexamples(Path(run) / "counterexamples.json")
     f = Path(run) / "phases" / "classify.json"
-    return Classes.from_json(json.loads(f.read_text())).applied(cex) if f.exists() else cex
+    if not f.exists():
+        return cex
+    try:
+        return Classes.from_json(read_json(f, PHASE_FIX)).applied(cex)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError):
+        raise RunDirError(f"'{f}' is damaged; {PHASE_FIX}") from None
 
 
 def write_counterexamples(path: str | Path, items: Sequence[Counterexample]) -> Path:
@@ -141,14 +153,24 @@ CLASSES = ("type1", "type2", "irrecoverable", "uncorrected")  # of a counterexam
 
 
 class PlainRecord(dict):
-    """A phase record kept as its JSON object (train, falsify, retest, loop, replays, certify)."""
+    """A phase record kept as its JSON object (train, falsify, retest, replays, certify)."""
+
+    required: tuple[str, ...] = ("seconds",)  # the keys every record of the kind has
 
     def to_json(self) -> dict:
         return dict(self)
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> PlainRecord:
+        if not isinstance(d, dict) or any(k not in d for k in cls.required):
+            raise ValueError(f"a record needs the keys {', '.join(cls.required)}")
         return cls(d)
+
+
+class LoopRecord(PlainRecord):
+    """``phases/loop.json``: the loop's rounds (:class:`marlrefine.loop.Round` rows), π_final."""
+
+    required = ("rounds", "clean", "max_rounds", "refinement_rounds", "final", "final_round", "unresolved", "seconds")
 
 
 @dataclass
@@ -286,6 +308,24 @@ class SpecCounts:
     retest_found: int
     retest_recoverable: int
     retest_evaluations: int
+    bo_fallbacks: int = 0  # batches of the first campaign that BO proposed space-filling (a failed GP fit)
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class PolicyFigures:
+    """What one refined policy is against π_old: D_v (Eq. 7), the return kept and the classes of
+    the counterexamples it was refined on (``metrics.json``'s ``final`` and ``first_pass``)."""
+
+    policy: str  # its directory in the run
+    index: int  # π_k: made by k refinement rounds (1: round 0's π_safe)
+    distance: dict[str, Any]
+    return_kept: float | None
+    return_old: float
+    return_new: float | None
+    classes: dict[str, int] | None
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -293,30 +333,33 @@ class SpecCounts:
 
 @dataclass
 class RunMetrics:
-    """``metrics.json`` of a run (the report reads it; fields in docs/ARCHITECTURE.md)."""
+    """``metrics.json`` of a run (the report reads it; fields in docs/run-directories.md).
+
+    It leads with π_final (``final``: D_v, return kept, classes, certificate); round 0's figures,
+    π_1's, are under ``first_pass`` with the per-spec counts of the first campaign."""
 
     env: str
-    policy: str
-    specs: dict[str, SpecCounts]
-    distance: dict[str, float]
-    return_kept: float | None
-    return_old: float
-    return_new: float
-    steps: dict[str, int]  # sub, update, type2
+    policy: str  # π_old's directory
+    final: PolicyFigures
+    first_pass: PolicyFigures
+    specs: dict[str, SpecCounts]  # the first campaign and round 0 (π_1)
+    steps: dict[str, int]  # round 0: sub, update, type2
     seconds: dict[str, float]
     baselines: dict[str, dict]  # A, B, C -> corrected_pct, steps, seconds
-    classes: dict[str, int]
     replays: list[dict] = field(default_factory=list)
     loop: dict | None = None  # the rounds of the loop (marlrefine.loop), π_final, clean or not
     certificate: dict | None = None  # {"old"|"final": {spec|"any": {p, low, high, rollouts, method}}}
+    numerics: dict | None = None  # what computed it (marlrefine.numerics.numerics_report)
 
     def to_json(self) -> dict:
-        out = {"env": self.env, "policy": self.policy, "specs": {k: v.to_json() for k, v in self.specs.items()},
-               "distance": self.distance, "return_kept": self.return_kept, "return_old": self.return_old,
-               "return_new": self.return_new, "steps": self.steps, "seconds": self.seconds,
-               "baselines": self.baselines, "classes": self.classes, "replays": self.replays}
+        final = self.final.to_json()
+        final["certificate"] = (self.certificate or {}).get("final")
+        out: dict[str, Any] = {"env": self.env, "policy": self.policy, "final": final}
         if self.loop is not None:
             out["loop"] = self.loop
         if self.certificate is not None:
             out["certificate"] = self.certificate
+        out["first_pass"] = {**self.first_pass.to_json(), "specs": {k: v.to_json() for k, v in self.specs.items()},
+                             "steps": self.steps}
+        out.update(baselines=self.baselines, seconds=self.seconds, replays=self.replays, numerics=self.numerics)
         return out

@@ -41,7 +41,7 @@ from marlrefine.errors import RunDirError
 from marlrefine.experiment import architecture_for
 from marlrefine.rl.checkpoint import CheckpointError, load_checkpoint, read_meta, save_checkpoint
 from marlrefine.rl.networks import Architecture, Critic, Policy
-from marlrefine.rundir import digest, write_json
+from marlrefine.rundir import digest, read_json, write_json
 
 INPUTS_FORMAT = "marlrefine-run-inputs/1"
 # a loop whose only changed input is max_rounds keeps its rounds (each depends on the rounds before
@@ -201,11 +201,7 @@ class RunDir:
         f = self.phase_file(name)
         if not f.exists():
             return None
-        try:
-            return json.loads(f.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise RunDirError(f"'{f}' is damaged ({e}); delete it to recompute phase '{name}', or rerun with "
-                              f"--force") from None
+        return read_json(f, f"delete it to recompute phase '{name}', or rerun with --force")
 
     def finish(self, name: str, result: dict[str, Any]) -> dict:
         write_json(self.phase_file(name), result)
@@ -215,6 +211,16 @@ class RunDir:
         return save_checkpoint(self.path / "policies" / name, policy, critic,
                                {"env": {"id": self.cfg.env.id, "options": self.cfg.env.options},
                                 "config": self.cfg.to_dict(), "phase": name, **meta})
+
+    def refresh_policy_meta(self) -> None:
+        """Every checkpoint of the run names the run's current config in its meta.json: a resume
+        with another [loop] or [certify] keeps the policies whose inputs did not change, and their
+        meta.json must not show the config they were first saved under."""
+        current = self.cfg.to_dict()
+        for path in [*self.path.glob("policies/*/meta.json"), *self.path.glob("rounds/*/policies/*/meta.json")]:
+            meta = read_json(path, "delete the checkpoint to recompute it, or rerun with --force")
+            if isinstance(meta, dict) and meta.get("config") != current:
+                write_json(path, {**meta, "config": current}, sort_keys=True)
 
     def load_policy(self, name: str) -> tuple[Policy, Critic]:
         policy, critic, _ = load_checkpoint(self.path / "policies" / name, expect=self.arch)

@@ -47,7 +47,11 @@ def write_atomic(path: str | os.PathLike[str], write: Callable[[Path], Any]) -> 
     ``path`` (a reader, or a run that is killed, sees the old file or the new one)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
+    try:
+        write(tmp)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a failed write (a full disk) leaves no partial file behind
+        raise
     os.replace(tmp, path)
     return path
 
@@ -66,6 +70,14 @@ def write_text(path: str | os.PathLike[str], text: str) -> Path:
 def write_json(path: str | os.PathLike[str], data: Any, sort_keys: bool = False) -> Path:
     """Write ``data`` as indented JSON, atomically; non-finite floats are refused (not valid JSON)."""
     return write_text(path, json.dumps(data, indent=2, allow_nan=False, sort_keys=sort_keys) + "\n")
+
+
+def read_json(path: str | os.PathLike[str], fix: str) -> Any:
+    """``path``'s JSON, or a one-line RunDirError saying it is damaged and ``fix``."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RunDirError(f"'{path}' is damaged (not JSON: {e}); {fix}") from None
 
 
 def prepare_dir(path: str | os.PathLike[str], flag: str = "--out") -> Path:

@@ -44,10 +44,24 @@ def _read(model: Path) -> tuple[dict[str, torch.Tensor], dict]:
             names = set(z.namelist())
             if "policy.pth" not in names:
                 raise SB3ImportError(f"'{model}' has no policy.pth; is it a Stable-Baselines3 model.save() zip?")
-            state = torch.load(io.BytesIO(z.read("policy.pth")), weights_only=True, map_location="cpu")
-            data = json.loads(z.read("data")) if "data" in names else {}
+            raw_state, raw_data = z.read("policy.pth"), (z.read("data") if "data" in names else b"{}")
     except zipfile.BadZipFile:
         raise SB3ImportError(f"'{model}' is not a zip file; pass the .zip that model.save() wrote") from None
+    try:  # weights only: a pickle of anything else is refused, never run
+        state = torch.load(io.BytesIO(raw_state), weights_only=True, map_location="cpu")
+    except Exception as e:  # noqa: BLE001 - torch raises RuntimeError, UnpicklingError, EOFError, ... here
+        raise SB3ImportError(f"'{model}': its policy.pth is not a weights-only torch state dict "
+                             f"({type(e).__name__}); pass the .zip that model.save() wrote") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise SB3ImportError(f"'{model}': its policy.pth holds no state dict of tensors; pass the .zip that "
+                             f"model.save() wrote")
+    try:
+        data = json.loads(raw_data)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise SB3ImportError(f"'{model}': its 'data' entry is not JSON; pass the .zip that model.save() wrote") from None
+    if not isinstance(data, dict):
+        raise SB3ImportError(f"'{model}': its 'data' entry is a JSON {type(data).__name__}, not an object; pass the "
+                             f".zip that model.save() wrote")
     return state, data
 
 
@@ -81,7 +95,7 @@ def architecture_from_sb3(state: dict, data: dict, cfg: Config) -> Architecture:
         raise SB3ImportError(f"unsupported SB3 policy: the value net's widths {[int(w.shape[0]) for w, _ in vf]} differ "
                            f"from the policy net's {list(hidden)}; train with the same net_arch for pi and vf")
     env = env_from(cfg, 1)
-    obs_dim = int(np.prod(env.observation_space.shape))
+    obs_dim = int(np.prod(env.observation_space.shape or ()))
     if int(pi[0][0].shape[1]) != obs_dim:
         raise SB3ImportError(f"the SB3 policy takes {int(pi[0][0].shape[1])} inputs but {cfg.env.id}'s agents observe "
                            f"{obs_dim}; train it on this config's env (marlrefine.envs.as_parallel_env)")

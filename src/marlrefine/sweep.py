@@ -28,8 +28,9 @@ from pathlib import Path
 
 from marlrefine.builders import spec_from
 from marlrefine.config import Config, ConfigError, LoopConfig, ParallelConfig, parse_config
+from marlrefine.errors import RunDirError
 from marlrefine.falsify.base import METHODS
-from marlrefine.rundir import DirectoryLock, RunDirError, digest, prepare_dir, write_json
+from marlrefine.rundir import DirectoryLock, digest, prepare_dir, write_json
 
 
 def _task_config(config: dict, **falsify) -> Config:
@@ -78,9 +79,14 @@ def refine_task(config: dict, policy: str, seed: int, out: str, inputs: str = ""
     cfg = replace(cfg, refine=replace(cfg.refine, seed=int(seed)), run=replace(cfg.run, policy=policy))
     m = run_pipeline(cfg, out_dir, progress=False, force=force)
     loop = m.get("loop") or {}
-    summary = {"kind": "refine", "seed": int(seed), "specs": m["specs"],
-               "distance": m["distance"]["mean"], "return_kept": m["return_kept"],
-               "distance_normalised": (m["distance"].get("normalised") or {}).get("mean"),
+    final = m["final"]
+    any_final = (final.get("certificate") or {}).get("any") or {}
+    any_old = ((m.get("certificate") or {}).get("old") or {}).get("any") or {}
+    summary = {"kind": "refine", "seed": int(seed), "specs": m["first_pass"]["specs"],
+               "distance": final["distance"]["mean"], "return_kept": final["return_kept"],
+               "distance_normalised": (final["distance"].get("normalised") or {}).get("mean"),
+               "certified_any": {"old": any_old.get("p"), "final": any_final.get("p"),
+                                 "separate": bool(any_old and any_final and any_final["high"] < any_old["low"])},
                "corrected": {k: v["corrected_pct"] for k, v in m.get("baselines", {}).items()},
                "corrected_all": {k: v.get("corrected_pct_all") for k, v in m.get("baselines", {}).items()},
                "steps": {k: v["steps"] for k, v in m.get("baselines", {}).items()},
@@ -170,6 +176,12 @@ def aggregate(results: dict[str, dict]) -> dict:
             # the loop: refinement rounds of the runs that came back clean, and how many did
             "rounds_to_clean": _stats([r["refinement_rounds"] for r in runs if r.get("clean")]),
             "clean": sum(bool(r.get("clean")) for r in runs),
+            "refinement_rounds_per_seed": [r.get("refinement_rounds") for r in sorted(runs, key=lambda r: r["seed"])],
+            "clean_per_seed": [r.get("clean") for r in sorted(runs, key=lambda r: r["seed"])],
+            # π_final's certified P(any spec fails), and in how many seeds its interval lies below π_old's
+            "certified_any_final": _stats([r["certified_any"]["final"] for r in runs
+                                           if (r.get("certified_any") or {}).get("final") is not None]),
+            "certified_separate": sum(bool((r.get("certified_any") or {}).get("separate")) for r in runs),
         }
     return out
 
@@ -191,20 +203,24 @@ def markdown_table(agg: dict, failures: dict[str, str]) -> str:
                              f"{a['falsification_rate']:.0%} | {_pm(a['evaluations_to_first'])} |")
     if agg["refine"]:
         r = agg["refine"]
-        lines += ["", f"Refinement over {r['seeds']} seeds (mean ± std):", "",
+        lines += ["", f"Refinement over {r['seeds']} seeds (mean ± std); the table is the first pass (π_old → π_1):", "",
                   "| spec | found | after T1 | after T2 | irrecoverable | retest |", "|---|---|---|---|---|---|"]
         for spec, cols in r["specs"].items():
             lines.append(f"| {spec} | " + " | ".join(_pm(cols[c]) for c in
                                                    ("found", "after_type1", "after_type2", "irrecoverable",
                                                     "retest_found")) + " |")
-        lines += ["", f"D_v {_pm(r['distance'], 2)} (normalised {_pm(r.get('distance_normalised'), 3)}); return kept "
-                      f"{_pm(r['return_kept'], 3)}; corrected % of the recoverable " +
+        lines += ["", f"π_final: D_v {_pm(r['distance'], 2)} (normalised {_pm(r.get('distance_normalised'), 3)}); "
+                      f"return kept {_pm(r['return_kept'], 3)}; corrected % of the recoverable " +
                   ", ".join(f"{k} {_pm(v)}" for k, v in r["corrected"].items()) + "; of all (the paper's basis) " +
                   ", ".join(f"{k} {_pm(v)}" for k, v in r.get("corrected_all", {}).items()) + "; env steps " +
                   ", ".join(f"{k} {_pm(v, 0)}" for k, v in r.get("steps", {}).items())]
         if "clean" in r:
-            lines += ["", f"The loop came back clean in {r['clean']} of {r['seeds']} seeds; refinement rounds "
-                          f"to clean {_pm(r['rounds_to_clean'])}."]
+            lines += ["", f"The loop came back clean in {r['clean']} of {r['seeds']} seeds (per seed: "
+                          f"{r.get('clean_per_seed')}, refinement rounds {r.get('refinement_rounds_per_seed')}); "
+                          f"refinement rounds to clean {_pm(r['rounds_to_clean'])}."]
+        if r.get("certified_any_final", {}).get("n"):
+            lines += ["", f"π_final's certified P(any spec fails) {_pm(r['certified_any_final'], 5)}; its interval "
+                          f"lies below π_old's in {r['certified_separate']} of {r['seeds']} seeds."]
     if failures:
         lines += ["", "Failed tasks:", ""] + [f"- `{k}`: {v}" for k, v in sorted(failures.items())]
     return "\n".join(lines) + "\n"

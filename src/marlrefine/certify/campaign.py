@@ -34,7 +34,7 @@ from marlrefine.certify.estimate import (
 )
 from marlrefine.config import CertifyConfig, Config
 from marlrefine.envs.base import ParamSpace
-from marlrefine.errors import ConfigError
+from marlrefine.errors import ConfigError, RunDirError
 from marlrefine.experiment import check_policy_fits, require_specs
 from marlrefine.falsify.campaign import evaluation_seed
 from marlrefine.falsify.store import EvaluationStore, StoreError, is_finite_number, read_records
@@ -254,7 +254,10 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
                 "env": {"id": cfg.env.id, **cfg.env.options}, "specs": [[x.name, x.scope, x.formula] for x in specs],
                 **({"sampler": SAMPLER_SETTINGS} if method == "is" else {}),
                 **({"hints": {k: v.tolist() for k, v in sorted(hints.items())}} if hints else {})}
-    with DirectoryLock(out / "certify", "certification store"):
+    if (out / "phases").is_dir() or (out / "inputs.json").exists():
+        raise RunDirError(f"certify --out '{out}' is a run directory (a run writes its own certificate into "
+                          f"certify/); pass another directory")
+    with DirectoryLock(out, "certify directory"):  # the whole directory: it writes config.toml too
         (out / "config.toml").write_text(cfg.to_toml())
         store = EvaluationStore(out / "certify" / "rollouts.jsonl", identity, FORMAT, rollout_problem)
         try:

@@ -59,6 +59,9 @@ def load_factory(target: str) -> Callable[..., VecEnv]:
     except ImportError as e:
         raise EnvError(f"[env] factory '{target}': cannot import '{module_name}' ({e}); put {module_name}.py in "
                        f"the working directory or install its package") from None
+    except SyntaxError as e:
+        raise EnvError(f"[env] factory '{target}': {e.filename or module_name} line {e.lineno}: syntax error "
+                       f"({e.msg}); fix the module") from None
     finally:
         if added:
             sys.path.remove(os.getcwd())
@@ -79,6 +82,7 @@ def make_env(env_id: str, num_envs: int = 1, **options: Any) -> VecEnv:
     """Build ``num_envs`` copies of an env with its options: ``options["factory"]`` (the config's
     ``[env] factory``) if given, else a built-in env, else an entry point of ``marlrefine.envs``."""
     target = options.pop("factory", None)
+    factory: Callable[..., VecEnv] | None
     if target is not None:
         factory, where = load_factory(target), f"factory '{target}'"
     elif env_id in REGISTRY:

@@ -124,7 +124,7 @@ def side_geoms(model, data) -> tuple[np.ndarray, np.ndarray]:
     import mujoco
 
     torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso")
-    left, right = [], []
+    left, right = list[int](), list[int]()
     for g in range(model.ngeom):
         body = int(model.geom_bodyid[g])
         if body == 0 or body == torso:
@@ -180,7 +180,7 @@ class WalledAnt(ParallelEnv):
         mamujoco_v1 = _mamujoco()
         self.half_width, self.load_window, self.render_mode = float(half_width), int(load_window), render_mode
         own = xml_file is None
-        xml_file = _write_xml(half_width) if own else xml_file
+        xml_file = _write_xml(half_width) if xml_file is None else xml_file
         try:
             # a camera behind and above the torso (render() points it at the torso): the corridor's
             # walls are in view on both sides

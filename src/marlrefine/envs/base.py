@@ -21,7 +21,7 @@ def check_options(env_class: type, env_id: str, options: dict[str, Any]) -> dict
     """``options`` if each has the type of its default in ``env_class.__init__`` (an int option
     takes an int, a float one a finite number, a list one a list); else a one-line EnvError.
     Unknown option names are left to the constructor call (``make_env`` reports them)."""
-    params = inspect.signature(env_class.__init__).parameters
+    params = inspect.signature(env_class).parameters
     for name, value in options.items():
         default = params[name].default if name in params else None
         if default is None or default is inspect.Parameter.empty:
@@ -92,7 +92,7 @@ class ParamSpace:
     def in_bounds(self, params: np.ndarray) -> np.ndarray:
         p = self.check_shape(params)
         ok = ((p >= self.low) & (p <= self.high)).all(axis=1)
-        return ok & (np.where(self.integer, p == np.round(p), True)).all(axis=1)
+        return np.asarray(ok & (np.where(self.integer, p == np.round(p), True)).all(axis=1))
 
     def valid(self, params: np.ndarray) -> np.ndarray:
         """(n,) bool: in bounds, integral where required, and the env's constraint holds."""
@@ -257,7 +257,7 @@ class VecEnv(ABC):
     def resolve_params(self, seed, params) -> np.ndarray:
         """Checked (B,P) params: given ones validated, else sampled from the seed."""
         if params is None:
-            rng = np.random.default_rng(seed if np.isscalar(seed) or seed is None else list(seed))
+            rng = np.random.default_rng(seed if seed is None or isinstance(seed, int | np.integer) else list(seed))
             return self.param_space.sample(self.num_envs, rng)
         return self.checked_params(params, self.num_envs)
 

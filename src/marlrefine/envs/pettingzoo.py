@@ -90,7 +90,10 @@ class _Copies:
         self.envs, self.buf, self.agent_names, self.horizon, self.act_dtype = envs, buffers, agent_names, horizon, act_dtype
         self.signals_fn, self.signal_names = callbacks.signals, list(callbacks.signal_names)
         self.set_params, self.success_fn, self.state_fn = callbacks.set_params, callbacks.success, callbacks.state
-        self.get_sim, self.set_sim = callbacks.sim_state if callbacks.sim_state is not None else (None, None)
+        self.get_sim: Callable | None = None
+        self.set_sim: Callable | None = None
+        if callbacks.sim_state is not None:
+            self.get_sim, self.set_sim = callbacks.sim_state
 
     def _write_obs(self, b: int, obs: dict) -> None:
         self.buf["obs"][b] = 0.0
@@ -150,23 +153,23 @@ class _Copies:
     # step costs one round trip to the workers
     def reset(self) -> None:
         for b in range(len(self.envs)):
-            self.reset_one(b)
+            self.reset_one(int(b))
         self.state()
 
     def reset_marked(self) -> None:
         """Reset only the copies whose "refill" flag is set (a refill of finished copies)."""
         for b in np.flatnonzero(self.buf["refill"]):
-            self.reset_one(b)
+            self.reset_one(int(b))
         self.state()
 
     def step(self) -> None:
         for b in np.flatnonzero(~self.buf["done"]):
-            self.step_one(b, self.buf["actions"][b])
+            self.step_one(int(b), self.buf["actions"][b])
         self.state()
 
     def restore(self) -> None:
         for b in range(len(self.envs)):
-            self.reset_one(b)
+            self.reset_one(int(b))
             for k in range(int(self.buf["restore_t"][b])):
                 if self.buf["done"][b]:
                     break
@@ -175,6 +178,7 @@ class _Copies:
 
     def load_sim(self) -> None:
         """Set every copy to its row of the "sim" buffer (exact state restore, no replay)."""
+        assert self.set_sim is not None, "load_sim needs sim_state callbacks"
         for b in range(len(self.envs)):
             obs = self.set_sim(self.envs[b], self.buf["sim"][b].copy())
             self._write_obs(b, obs)
@@ -283,7 +287,7 @@ class ParallelEnvVec(VecEnv):
                                f"'{a}' differs from '{self.agent_names[0]}'")
         act_shape = tuple(self.action_space.shape or ())
         act_dtype = self.action_space.dtype if act_shape else np.int64
-        obs_dim = int(np.prod(self.observation_space.shape))
+        obs_dim = int(np.prod(self.observation_space.shape or ()))
         probe.reset(seed=0)
         state_dim = M * obs_dim if state is None else int(np.asarray(state(probe)).size)
         self.state_dim = state_dim

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -38,6 +39,16 @@ FAST_FIT_ITERATIONS = 50  # L-BFGS iterations of a warm-started fit (acquisition
 
 class BOFitWarning(RuntimeWarning):
     """The GP could not be fitted; a space-filling proposal was used instead."""
+
+
+def numerical_failures() -> tuple[type[BaseException], ...]:
+    """The GP fit's and acquisition's documented numerical failures, the only errors BO falls back
+    on: BoTorch's ModelFittingError, linear_operator's NotPSDError and NanError (a Cholesky of a
+    non-positive-definite or NaN kernel matrix) and torch's LinAlgError. Anything else is a bug."""
+    from botorch.exceptions.errors import ModelFittingError
+    from linear_operator.utils.errors import NanError, NotPSDError
+
+    return (ModelFittingError, NotPSDError, NanError, torch.linalg.LinAlgError)
 
 
 class BOFalsifier(Falsifier):
@@ -123,7 +134,7 @@ class BOFalsifier(Falsifier):
         try:
             with torch.random.fork_rng():  # the fit seeds torch's global generator: restore it after
                 return self._log_ei(cand, n) if self.acquisition == "qlogei" else self._fast(cand, n)
-        except Exception as e:  # numerical trouble in fitting or acquisition: never crash a campaign
+        except numerical_failures() as e:  # counted: the store marks the batch (``fallback``)
             self.fallbacks += 1
             warnings.warn(f"bo: GP fit/acquisition failed at {len(self.X)} observations ({type(e).__name__}: "
                           f"{str(e).splitlines()[0][:120]}); using a space-filling proposal", BOFitWarning, stacklevel=3)
@@ -220,7 +231,7 @@ def fit_conjunct_gps(unit_x: np.ndarray, Y: np.ndarray, warm: list[dict] | None 
         warnings.simplefilter("ignore")
         for k in range(Y.shape[1]):
             gp = SingleTaskGP(X, torch.as_tensor(Y[:, k:k + 1], dtype=torch.float64), outcome_transform=Standardize(m=1))
-            options = {}
+            options: dict[str, Any] = {}
             if warm is not None:
                 gp.load_state_dict(warm[k], strict=False)
                 options = {"optimizer_kwargs": {"options": {"maxiter": FAST_FIT_ITERATIONS}}}

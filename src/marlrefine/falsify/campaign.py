@@ -78,7 +78,9 @@ def run_campaign(evaluator: BatchEvaluator, falsifier: Falsifier, store: Evaluat
         on_batch(result)
     while len(result.records) < budget:
         n = min(batch, budget - len(result.records))
+        fallbacks = getattr(falsifier, "fallbacks", 0)
         params = falsifier.ask(n)
+        fell_back = getattr(falsifier, "fallbacks", 0) > fallbacks  # BO proposed this batch space-filling
         if len(params) == 0:
             break  # the whole (integer) space has been evaluated
         start = len(result.records)
@@ -92,6 +94,7 @@ def run_campaign(evaluator: BatchEvaluator, falsifier: Falsifier, store: Evaluat
                 "params": row, "seed": int(seeds[k]), "robustness": float(out.robustness[k]),
                 "conjuncts": [float(v) for v in out.conjuncts[k]], "violated": bool(out.violated[k]),
                 "violation_step": int(out.first_violation[k]), "agents": out.agents[k],
+                **({"fallback": True} if fell_back else {}),
             })
         store.append(recs)
         falsifier.tell(params, out.conjuncts, out.violated)
@@ -110,7 +113,7 @@ def _batches(records: list[dict]) -> list[list[dict]]:
 
 def distinct_counterexamples(records: Sequence[dict], space: ParamSpace, radius: float) -> list[dict]:
     """Greedy de-duplication by unit-cube distance: keep a counterexample farther than ``radius`` from all kept."""
-    kept, units = [], []
+    kept, units = list[dict](), list[np.ndarray]()
     for r in records:
         if not r["violated"]:
             continue

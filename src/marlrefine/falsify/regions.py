@@ -63,7 +63,7 @@ def predicted_violations(space: ParamSpace, params: np.ndarray, conjuncts: np.nd
         return np.empty((0, space.dim))
     p = violation_probability(space, params, conjuncts, cand, seed, tree)
     order = [k for k in np.argsort(-p, kind="stable") if p[k] >= threshold]
-    u, chosen = space.to_unit(cand), []
+    u, chosen = space.to_unit(cand), list[int]()
     for k in order:
         if len(chosen) == n:
             break

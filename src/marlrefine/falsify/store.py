@@ -145,9 +145,26 @@ class EvaluationStore:
 
 
 def read_records(path: str | os.PathLike) -> list[dict]:
-    """The evaluation records of a finished store (header skipped), for reports and metrics."""
-    lines = Path(path).read_text().splitlines()
-    return [json.loads(line) for line in lines[1:] if line.strip()]
+    """The evaluation records of a finished store (header skipped), for reports and metrics; a line
+    that is not one is a one-line StoreError."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except UnicodeDecodeError:
+        raise StoreError(f"'{path}' is not a text file; move it away and rerun to recompute the campaign") from None
+    records: list[dict] = []
+    for k, line in enumerate(lines[1:]):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            rec = None
+        problem = "not valid JSON" if rec is None else record_problem(rec, len(records))
+        if problem:
+            raise StoreError(f"'{path}' line {k + 2} is not an evaluation record ({problem}); delete that line "
+                             f"(or the store, to recompute its campaign) and rerun")
+        records.append(rec)
+    return records
 
 
 @dataclass(frozen=True)
@@ -157,10 +174,12 @@ class StoreCounts:
     evaluations: int
     violated: int  # evaluations that violated the spec
     recoverable: int  # of those, violated after the initial state (the spec's own violation step > 0)
+    fallbacks: int = 0  # batches that BO proposed space-filling because its GP fit failed numerically
 
 
 def store_counts(path: str | os.PathLike) -> StoreCounts:
     """The one count of a store's evaluations (all zero when it does not exist)."""
     records = read_records(path) if Path(path).exists() else []
     return StoreCounts(len(records), sum(bool(r["violated"]) for r in records),
-                       sum(bool(r["violated"]) and r["violation_step"] > 0 for r in records))
+                       sum(bool(r["violated"]) and r["violation_step"] > 0 for r in records),
+                       len({r["batch"] for r in records if r.get("fallback")}))

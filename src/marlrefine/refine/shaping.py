@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from marlrefine.ranges import WEIGHT, Range, check_ranges
 from marlrefine.rl.rollout import Episodes
 
 
@@ -43,6 +44,8 @@ class ShapingConfig:
     time_weight: float = 0.0
 
     def __post_init__(self):
+        check_ranges(self, {"safety_factor": Range(1, 1e6, low_open=True), "beta_floor": Range(0, 1e6, low_open=True),
+                            "beta_cap": Range(0, 1e6, low_open=True), "delta": WEIGHT, "time_weight": Range(0, 1e3)})
         if self.beta not in ("episode", "step"):
             raise ValueError(f"beta must be 'episode' (one β per episode, the margin kept) or 'step', got '{self.beta}'")
         if self.safety_factor <= 1 or not 0 < self.beta_floor <= self.beta_cap:

@@ -4,7 +4,6 @@ pictures of counterexamples before and after refinement."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -14,9 +13,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from marlrefine.builders import env_from
+from marlrefine.errors import RunDirError
 from marlrefine.records import read_classified
 from marlrefine.report.plots import save_figure  # noqa: E402
 from marlrefine.rl.mappo import read_log  # noqa: E402
+from marlrefine.rundir import read_json  # noqa: E402
 
 # Paper Table 1 and Fig. 5 (walker / CACC / ant).
 PAPER = {
@@ -99,7 +100,7 @@ def plot_grid_counterexamples(run: Path, path: Path) -> Path | None:
     if cfg.env.id != "gridworld":
         return None
     cex = [c.to_json() for c in read_classified(run)]
-    metrics = json.loads((run / "metrics.json").read_text())
+    metrics = read_metrics(run)
     picks = [next((c for c in cex if c["class"] == k and c["violation_step"] > 0), None) for k in ("type1", "type2")]
     picks = [(k, c) for k, c in zip(("type1", "type2"), picks) if c is not None]
     if not picks:
@@ -233,28 +234,63 @@ def certificate_lines(certificate: dict, fig: Path) -> list[str]:
     return lines
 
 
+def figures_text(p: dict, name: str) -> str:
+    """One line of a refined policy's figures (``metrics.json``'s ``final`` or ``first_pass``)."""
+    d, kept = p["distance"], p["return_kept"]
+    norm = d.get("normalised")
+    norm_text = "" if not norm else f", normalised {norm['mean']:.4f} ± {norm['std']:.4f}"
+    new = "–" if p.get("return_new") is None else f"{p['return_new']:.3f}"
+    text = (f"D_v(π_old ‖ {name}) = {d['mean']:.3f} ± {d['std']:.3f} (Eq. 7{norm_text}; n = {d['n']}); nominal "
+            f"return kept {'–' if kept is None else f'{kept:.3f}'} ({new} / {p['return_old']:.3f})")
+    cert = (p.get("certificate") or {}).get("any")
+    if cert:
+        text += f"; certified P(any spec fails) {cert['p']:.4g} [{cert['low']:.4g}, {cert['high']:.4g}]"
+    return text + "."
+
+
+def classes_text(classes: dict | None) -> str:
+    return "–" if not classes else ", ".join(f"{k} {v}" for k, v in classes.items())
+
+
+def read_metrics(run: Path) -> dict:
+    """``run/metrics.json``, or a one-line error saying how to rewrite it."""
+    fix = f"rerun `marlrefine run` (or `refine`) on '{run}' to rewrite it"
+    path = run / "metrics.json"
+    if not path.exists():
+        raise RunDirError(f"'{run}' has no metrics.json: the run has not finished; {fix}")
+    metrics = read_json(path, fix)
+    if not isinstance(metrics, dict) or any(k not in metrics for k in ("env", "policy", "final", "first_pass")):
+        raise RunDirError(f"'{path}' is damaged or from an older marlrefine (no π_final figures); {fix}")
+    return metrics
+
+
 def write_report(run: str | Path) -> Path:
     run = Path(run)
-    metrics = json.loads((run / "metrics.json").read_text())
+    metrics = read_metrics(run)
     fig = run / "figures"
     fig.mkdir(exist_ok=True)
     env = metrics["env"]
-    lines = [f"# marlrefine report: {env}", ""]
-    lines += ["## Counterexamples (paper Table 1)", "",
-              "| spec | found | distinct | after T1 | after T2 | irrecoverable | retest found (recoverable) |",
+    final, first = metrics["final"], metrics["first_pass"]
+    lines = [f"# marlrefine report: {env}", "",
+             f"## π_final = π_{final['index']} (`{final['policy']}`, after {final['index']} refinement round(s))", "",
+             figures_text(final, "π_final"), "",
+             f"Classes of the counterexamples it was refined on: {classes_text(final['classes'])}."]
+    lines += ["", "## First pass: the first campaign and round 0, π_old → π_1 (paper Table 1)", "",
+              "| spec | found | distinct | after T1 | after T2 | irrecoverable | retest of π_1 found (recoverable) |",
               "|---|---|---|---|---|---|---|"]
-    for name, s in metrics["specs"].items():
+    for name, s in first["specs"].items():
         lines.append(f"| {name} | {s['found']} | {s['distinct']} | {s['after_type1']} | {s['after_type2']} | "
                      f"{s['irrecoverable']} | {s['retest_found']} ({s['retest_recoverable']}) of "
                      f"{s['retest_evaluations']} |")
-    d, kept = metrics["distance"], metrics["return_kept"]
-    norm = d.get("normalised")
-    norm_text = "" if not norm else f", normalised {norm['mean']:.4f} ± {norm['std']:.4f}"
-    lines += ["", f"D_v(π_old ‖ π_safe) = {d['mean']:.3f} ± {d['std']:.3f} (Eq. 7{norm_text}; n = {d['n']}); "
-                  f"nominal return kept {kept if kept is None else round(kept, 3)} "
-                  f"({metrics['return_new']:.3f} / {metrics['return_old']:.3f}); refinement steps: "
-                  f"sub {metrics['steps']['sub']}, update {metrics['steps']['update']}, type-2 {metrics['steps']['type2']}.",
-              "", "Classes under π_safe: " + ", ".join(f"{k} {v}" for k, v in metrics["classes"].items()) + "."]
+    fallbacks = {name: s["bo_fallbacks"] for name, s in first["specs"].items() if s.get("bo_fallbacks")}
+    if fallbacks:
+        lines += ["", "BO's GP fit failed numerically in " + ", ".join(f"{n} batch(es) of {k}" for k, n in
+                                                                    fallbacks.items())
+                  + " (a space-filling proposal was evaluated instead; records marked `fallback` in the store)."]
+    steps = first["steps"]
+    lines += ["", f"π_1 (`{first['policy']}`): {figures_text(first, 'π_1')[:-1]}; refinement steps: sub "
+                  f"{steps['sub']}, update {steps['update']}, type-2 {steps['type2']}.",
+              "", f"Classes under π_1: {classes_text(first['classes'])}."]
     if env in PAPER:
         p = PAPER[env]
         lines += ["", "Paper (Table 1): " + "; ".join(f"{k} {v[0]} / {v[1]} / {'–' if v[2] is None else v[2]}"
@@ -283,7 +319,7 @@ def write_report(run: str | Path) -> Path:
     if plot_training_curves(curves, fig / "training_curves.png", env):
         lines += ["", "## Training (paper Fig. 3)", "", "![training](figures/training_curves.png)"]
     lines += ["", "## Falsification before and after (paper Fig. 4)", ""]
-    for name in metrics["specs"]:
+    for name in first["specs"]:
         for label, p in (("π_old", Path("figures") / f"falsify_{name}.png"),
                          ("π_safe retest", Path("retest") / "figures" / f"falsify_{name}.png")):
             if (run / p).exists():

@@ -4,6 +4,7 @@ options, architecture, training config, steps, mean return, version)."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -27,9 +28,18 @@ def save_checkpoint(directory: str | os.PathLike, policy: Policy, critic: Critic
     full = {"format": "marlrefine-checkpoint/1", "version": __version__, **meta,
             "architecture": policy.arch.to_dict()}
     for name, obj in (("actor.pt", policy.state_dict()), ("critic.pt", critic.state_dict())):
-        write_atomic(d / name, lambda tmp, obj=obj: torch.save(obj, tmp))
+        write_atomic(d / name, functools.partial(_save_state, obj))
     write_json(d / "meta.json", full, sort_keys=True)
     return d
+
+
+def _save_state(state: dict[str, Any], path: str | os.PathLike) -> None:
+    """``torch.save``, whose write failures (a full disk) are RuntimeErrors, as one line."""
+    try:
+        torch.save(state, path)
+    except (RuntimeError, OSError) as e:
+        raise CheckpointError(f"cannot write the checkpoint file '{path}' ({str(e).splitlines()[0][:120]}); the disk "
+                              "may be full: free space, then rerun the same command to resume") from None
 
 
 def read_meta(directory: str | os.PathLike) -> dict[str, Any]:

@@ -47,10 +47,10 @@ class Outcomes:
 def spec_outcome(spec: Spec, ep: Episodes) -> SpecOutcome:
     """Spec outcome of a batch of episodes (robustness from s_0 to the final state)."""
     lengths = ep.lengths + 1
-    ok_agent = ep.satisfied[spec.name] if spec.name in ep.satisfied else \
+    ok_agent: np.ndarray = ep.satisfied[spec.name] if spec.name in ep.satisfied else \
         spec.agent_satisfied(ep.signals, lengths, n_agents=ep.active.shape[2])
-    ok_t = ok_agent.all(axis=2)
-    violated = ~ok_t.all(axis=1)
+    ok_t = np.asarray(ok_agent.all(axis=2))
+    violated = np.asarray(~ok_t.all(axis=1))
     first = np.where(violated, (~ok_t).argmax(axis=1), -1)
     agents = [np.flatnonzero(~ok_agent[b, first[b]]).tolist() if violated[b] else [] for b in range(len(first))]
     robustness, conjuncts = spec.robustness(ep.signals, lengths), spec.conjunct_robustness(ep.signals, lengths)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from marlrefine.envs.base import VecEnv
+from marlrefine.ranges import COUNT, COUNT0, FRACTION, SIZE, Range, check_ranges
 from marlrefine.rl.networks import Critic, Policy
 from marlrefine.rl.ppo import PPOConfig, Samples, make_optimizer, ppo_update
 from marlrefine.rl.rollout import Episodes, RewardShaping, StartProvider, collect_episodes, gae
@@ -47,9 +48,8 @@ class TrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self):
-        for key, least in (("num_envs", 1), ("rollouts", 1), ("iterations", 0)):
-            if getattr(self, key) < least:
-                raise ValueError(f"{key} must be >= {least}, got {getattr(self, key)}")
+        check_ranges(self, {"iterations": COUNT0, "num_envs": SIZE, "rollouts": Range(1, 10_000), "gamma": FRACTION,
+                            "lam": FRACTION, "checkpoint_every": COUNT, "epsilon": FRACTION, "epsilon_steps": COUNT0})
         if self.epsilon_log_prob not in ("mixture", "policy"):
             raise ValueError(f"epsilon_log_prob must be 'mixture' or 'policy', got '{self.epsilon_log_prob}'")
 
@@ -96,6 +96,7 @@ def tensorboard_writer(log_path: str | Path):
 def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) -> Samples:
     """Flatten the active (b, t, m) entries of a batch into PPO samples."""
     adv, ret = gae(ep, gamma, lam)
+    assert ep.values is not None  # gae checked it
     T = ep.actions.shape[1]
     mask = ep.active[:, :T]
     cf = critic.features(ep.states[:, :T], ep.obs[:, :T], ep.features[:, :T])
@@ -189,7 +190,7 @@ class MAPPOTrainer:
             with progress_bar(label, total=self.cfg.iterations, enabled=progress) as bar:
                 for k in range(1, self.cfg.iterations + 1):
                     row = self.iteration(k)
-                    if writer is not None:
+                    if writer is not None and fh is not None:
                         writer.writerow(_log_row(row))
                         fh.flush()
                     if board is not None:

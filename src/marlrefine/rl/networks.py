@@ -103,9 +103,26 @@ def agent_onehot(shape_prefix: tuple, n_agents: int) -> np.ndarray:
     return np.broadcast_to(np.eye(n_agents, dtype=np.float32), shape_prefix + (n_agents, n_agents))
 
 
+ROW_BLOCK = 64  # the acting forward pass runs on a multiple of this many rows
+
+
+def padded_rows(rows: torch.Tensor) -> torch.Tensor:
+    """``rows`` (n, …) zero-padded to a multiple of :data:`ROW_BLOCK` rows.
+
+    A CPU matmul picks its kernel by the input's shape: on 1–3 rows (a matrix-vector product) or
+    7, a row rounds differently than inside a larger batch, and an elementwise op's last
+    (n·K mod vector width) entries take a scalar path. On multiples of 64 rows every row goes
+    through the same kernel and vector lanes, which the replay tests check exactly
+    (tests/test_batch_invariance.py)."""
+    pad = (-rows.shape[0]) % ROW_BLOCK
+    if pad == 0:
+        return rows
+    return torch.cat([rows, rows.new_zeros((pad,) + tuple(rows.shape[1:]))])
+
+
 class ActingPolicy(Protocol):
     """What rollouts, evaluation and falsification need of a policy (:class:`Policy` is one; so is
-    a wrapper such as :class:`marlrefine.parallel.PositionedPolicy`)."""
+    :class:`marlrefine.falsification.CallablePolicy`)."""
 
     @property
     def n_agents(self) -> int: ...
@@ -195,22 +212,28 @@ class Policy(nn.Module):
         instead. The log-prob returned is still this policy's (the trust region's centre);
         :meth:`mixture_log_prob` gives the exploring mixture's, the importance ratio's
         denominator.
+
+        Batch-invariant: an observation's action and log-prob are bit-identical whatever the batch
+        it comes in and its row there (:func:`padded_rows`), so a counterexample replays alone.
         """
         x = torch.as_tensor(self.features(obs))
-        out = self._head(x)
+        lead, n = x.shape[:-1], math.prod(x.shape[:-1])
+        out = self._head(padded_rows(x.reshape(n, -1)))  # (N', K): rows 0..n-1 are the observations
         if self.arch.action.kind == "discrete":
             if deterministic:
-                a = out.argmax(-1)
+                a = out[:n].argmax(-1)
             else:
-                probs = torch.softmax(out, -1).reshape(-1, out.shape[-1])
-                a = torch.multinomial(probs, 1, generator=generator).reshape(out.shape[:-1])
+                probs = torch.softmax(out, -1)[:n]
+                a = torch.multinomial(probs, 1, generator=generator).reshape(n)
+            a_rows = padded_rows(a)
+            a = a.reshape(lead)
         else:
-            if deterministic:
-                u = out
-            else:
-                noise = torch.randn(out.shape, generator=generator)
-                u = out + self.log_std.exp() * noise
-            a = self._squash(u)
+            u = out
+            if not deterministic:
+                noise = torch.randn(lead + (out.shape[-1],), generator=generator)
+                u = out + self.log_std.exp() * padded_rows(noise.reshape(n, -1))
+            a_rows = self._squash(u)
+            a = a_rows[:n].reshape(lead + (out.shape[-1],))
         if epsilon > 0 and not deterministic:
             explore = torch.rand(a.shape[:2], generator=generator) < epsilon
             if self.arch.action.kind == "discrete":
@@ -218,7 +241,8 @@ class Policy(nn.Module):
             else:
                 uniform = self.low + torch.rand(a.shape, generator=generator) * (self.high - self.low)
             a = torch.where(explore.reshape(explore.shape + (1,) * (a.dim() - 2)), uniform, a)
-        logp = self._log_prob_of_head(out, a)  # the head is a function of x alone: computed once
+            a_rows = padded_rows(a.reshape((n,) + a.shape[len(lead):]))
+        logp = self._log_prob_of_head(out, a_rows)[:n].reshape(lead)  # the head is a function of x alone
         return a.numpy(), logp.numpy()
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> torch.Tensor:

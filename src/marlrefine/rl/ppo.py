@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from marlrefine.ranges import MAX_COUNT, RATE, WEIGHT, Range, check_ranges
 from marlrefine.rl.networks import Critic, Policy
 
 
@@ -43,6 +44,9 @@ class PPOConfig:
     dual_clip: float = 0.0
 
     def __post_init__(self):
+        check_ranges(self, {"lr": RATE, "epochs": Range(1, 1000), "minibatch_size": Range(1, MAX_COUNT),
+                            "clip": RATE, "vf_coef": WEIGHT, "ent_coef": WEIGHT, "max_grad_norm": Range(0, 1e6, True),
+                            "anchor_coef": WEIGHT, "dual_clip": Range(0, 1e3)})
         if self.surrogate not in ("ratio", "log"):
             raise ValueError(f"surrogate must be 'ratio' or 'log', got '{self.surrogate}'")
         if self.dual_clip and self.dual_clip <= 1:
@@ -69,7 +73,8 @@ class Samples:
         return int(self.features.shape[0])
 
     def select(self, mask: torch.Tensor) -> Samples:
-        return Samples(*(None if (v := getattr(self, f)) is None else v[mask] for f in self.__dataclass_fields__))
+        return Samples(*(None if (v := getattr(self, f)) is None else v[mask]  # type: ignore[arg-type]
+                          for f in self.__dataclass_fields__))
 
 
 def make_optimizer(policy: Policy, critic: Critic, lr: float) -> torch.optim.Optimizer:
@@ -161,8 +166,8 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
     eps = cfg.clip / n_agents if cfg.per_agent_clip else cfg.clip
     if update_critic and cfg.value_norm:
         critic.update_normalizer(samples.returns)
-    stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_frac": [], "anchor_loss": [],
-             "skipped": []}
+    stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac",
+                                                      "anchor_loss", "skipped")}
     use_anchor = anchor is not None and cfg.anchor_coef > 0 and len(anchor[0]) > 0
     mb = max(1, min(cfg.minibatch_size, N))
     for _ in range(cfg.epochs):
@@ -179,7 +184,7 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
                 entropy = policy.entropy_features(samples.features[idx]).mean()
                 policy_loss = -surrogate.mean()
                 loss = loss + policy_loss - cfg.ent_coef * entropy
-                if use_anchor:
+                if use_anchor and anchor is not None:
                     l_anchor = anchor_loss(policy, anchor, len(idx), generator)
                     loss = loss + cfg.anchor_coef * l_anchor
                     stats["anchor_loss"].append(l_anchor.item())

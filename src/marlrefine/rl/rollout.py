@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -82,7 +82,7 @@ class ParamStarts(DrawnStarts):
     """
 
     params: np.ndarray
-    seeds: np.ndarray | None = None
+    seeds: np.ndarray = None  # type: ignore[assignment]  # None: all zeros (set in __post_init__)
     order: str = "random"
     jitter: float = 0.0
     cursor: int = field(default=0, repr=False)  # the next row of a "cycle"
@@ -238,7 +238,7 @@ def _state_view(env: VecEnv, obs: np.ndarray) -> dict[str, np.ndarray]:
 
 def _with_signals(arrays: dict[str, np.ndarray]) -> dict:
     """A flat view's arrays with the signals gathered back under ``signals``."""
-    out = {k: v for k, v in arrays.items() if not k.startswith(_SIGNAL)}
+    out: dict[str, Any] = {k: v for k, v in arrays.items() if not k.startswith(_SIGNAL)}
     out["signals"] = {k[len(_SIGNAL):]: v for k, v in arrays.items() if k.startswith(_SIGNAL)}
     return out
 
@@ -254,7 +254,7 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     obs, params, seeds = start(env, rng)
     seen = [_state_view(env, obs)]
     moves = []  # per step: actions, behaviour log-probs and rewards
-    snap_l = [env.snapshot()] if snapshots else None
+    snap_l: list | None = [env.snapshot()] if snapshots else None
     lengths = np.zeros(B, dtype=np.int64)
     done = np.zeros(B, dtype=bool)
     success = np.zeros(B, dtype=bool)
@@ -271,7 +271,7 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
         done = done | step_done
         seen.append(_state_view(env, obs))
         moves.append(_move(policy, live, actions, logp, reward, 0.0 if deterministic else eps, mixture_log_prob))
-        if snapshots:
+        if snap_l is not None:
             snap_l.append(env.snapshot())
         if done.all():
             break
