@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
 export MUJOCO_GL := egl
 
-.PHONY: test test-slow demo demo-gridworld demo-ant demo-sweep egl bench clean
+.PHONY: test test-slow demo demo-gridworld demo-ant demo-sweep paper-baselines egl bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,11 +25,14 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
 # The whole loop on the shipped CACC platoon policy: falsify -> rounds of Type-1 -> Type-2 ->
-# classify -> baselines (round 0) -> D_v -> a fresh campaign, until clean -> replays -> certify
-# -> runs/demo/cacc/report.md
+# classify -> D_v -> a fresh campaign, until clean -> replays -> certify -> runs/demo/cacc/report.md
 demo: $(STAMP)
 	$(VENV)/bin/marlrefine evaluate --policy policies/cacc --episodes 200
 	$(VENV)/bin/marlrefine run configs/cacc.toml --out runs/demo/cacc
+
+# The paper's comparison (Fig. 5) on CACC: the demo's run, then baselines A and B added to it
+paper-baselines: demo
+	$(VENV)/bin/marlrefine baselines runs/demo/cacc
 
 demo-gridworld: $(STAMP)
 	$(VENV)/bin/marlrefine train configs/gridworld.toml --out runs/demo/policy

@@ -40,7 +40,11 @@ def test_factory_env_runs_train_falsify_and_run_from_the_cli(plugin_dir, capsys)
     with pytest.warns(RuntimeWarning, match="does not render"):
         assert main(["run", "run.toml", "--out", "run"]) == 0
     metrics = json.loads((plugin_dir / "run" / "metrics.json").read_text())
-    assert metrics["env"] == "carts" and metrics["baselines"]["A"]["init"] == "fresh"
+    assert metrics["env"] == "carts" and metrics["baselines"] == {}  # off by default
+    assert main(["baselines", "run", "--quiet"]) == 0  # Fig. 5 added to the finished run
+    assert "Baselines (paper Fig. 5)" in (plugin_dir / "run" / "report.md").read_text()
+    metrics = json.loads((plugin_dir / "run" / "metrics.json").read_text())
+    assert metrics["baselines"]["A"]["init"] == "fresh"
     assert {"corrected_pct", "corrected_pct_all"} <= set(metrics["baselines"]["C"])
     assert metrics["first_pass"]["distance"]["normalised"]["n"] == metrics["first_pass"]["distance"]["n"]
 

@@ -10,6 +10,7 @@
     marlrefine sweep CONFIG --seeds 10 [--methods bo,random,sobol] [--specs A,B] [--refine]
                      [--backend local|ray] [--address auto|HOST:PORT] [--workers N] --out DIR
     marlrefine refine --run RUN [--policy DIR] [--config CONFIG]
+    marlrefine baselines RUN
     marlrefine report RUN
     marlrefine check-env CONFIG [--copies 4] [--seed 0]
     marlrefine import sb3 MODEL.zip --config CONFIG --out DIR
@@ -286,6 +287,20 @@ def cmd_refine(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_baselines(args: argparse.Namespace) -> int:
+    from marlrefine.config import load_config
+    from marlrefine.pipeline import require_counterexamples, run_pipeline
+
+    run = Path(args.run)
+    require_counterexamples(run)
+    if not (run / "config.toml").is_file():
+        raise ConfigError(f"'{run}' has no config.toml; pass the directory of a `marlrefine run`")
+    cfg = _overridden(load_config(run / "config.toml"), "refine", baselines=True)
+    metrics = run_pipeline(cfg, run, progress=not args.quiet, falsify=False)
+    _print_summary(metrics, run)
+    return 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
     from marlrefine.sweep import run_sweep
@@ -470,6 +485,11 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--format", choices=["onnx"], default="onnx", help="the file format (default onnx)")
     ex.add_argument("--out", required=True, help="the file to write, e.g. policy.onnx")
     ex.set_defaults(func=cmd_export)
+
+    bl = sub.add_parser("baselines", help="add the paper's baselines A and B (Fig. 5) to a finished run")
+    bl.add_argument("run", help="run directory of a `marlrefine run` (or `refine`)")
+    bl.add_argument("--quiet", action="store_true", help="no progress bars")
+    bl.set_defaults(func=cmd_baselines)
 
     rp = sub.add_parser("report", help="rebuild RUN/report.md and its figures")
     rp.add_argument("run", help="run directory")

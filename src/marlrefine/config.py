@@ -159,7 +159,9 @@ class RefineConfig:
     update_ppo: PPOConfig = field(default_factory=_update_ppo)  # the Alg. 2 ratio update
     type2_ppo: PPOConfig = field(default_factory=_type2_ppo)  # π_safe training (Alg. 3)
     shaping: ShapingConfig = field(default_factory=ShapingConfig)
-    baselines: bool = True  # also train Policy A and B
+    # also train Policy A and B (paper Fig. 5): off by default, they cost more than C itself;
+    # `marlrefine baselines RUN` adds them to a finished run
+    baselines: bool = False
     # Policy A trains until it has taken at least C's env steps, and at least this many iterations
     baseline_a_iterations: int = 0
     baseline_a_init: str = "fresh"  # Policy A's networks: "fresh" (the paper: from scratch) or "old" (π_old's)

@@ -52,8 +52,10 @@ _LOOP_RECORD = ("policies/final", "phases/loop.json")
 _ADDED_OFF: dict[str, dict[str, tuple[Any, tuple[str, ...]]]] = {"falsify": {"acquisition": ("qlogei", ())},
               "refine": {"region_starts": (0, ("region_probability",)), "guard_episodes": (0, ())}}
 # refinement options that only one phase reads (the rest of [refine] is every refinement phase's)
-REFINE_OWN = {"baselines": ("baselines", "baseline_a_iterations", "baseline_a_init"), "retest": ("retest",),
+REFINE_OWN = {"baselines": ("baseline_a_iterations", "baseline_a_init"), "retest": ("retest",),
               "measure": ("distance_episodes",)}
+# [refine] baselines is whether a run has the baselines phase (its ``when``), not an input: turning
+# it on for a finished run (``marlrefine baselines RUN``) adds the phase, turning it off keeps it
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,7 @@ def input_groups(cfg: Config, policy_identity: str | None = None, given: str | N
     training = {**env, "[policy]": digest(asdict(cfg.policy)), "[train]": digest(asdict(cfg.train))}
     specs = {f"spec '{s.name}'": digest([s.scope, s.formula]) for s in cfg.specs}
     specs["the list of specs"] = digest([s.name for s in cfg.specs])
-    refine_all = _recorded(asdict(cfg.refine), "refine")
+    refine_all = {k: v for k, v in _recorded(asdict(cfg.refine), "refine").items() if k != "baselines"}
     own = {k for keys in REFINE_OWN.values() for k in keys}
     groups = {
         "training": {} if cfg.run.policy else training,
