@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
@@ -31,7 +32,7 @@ from marlrefine.config import Config
 from marlrefine.envs.base import EnvError, VecEnv
 from marlrefine.experiment import check_policy_fits, require_specs
 from marlrefine.falsify import make_falsifier
-from marlrefine.falsify.campaign import CampaignResult, run_campaign, write_counterexamples
+from marlrefine.falsify.campaign import BatchEvaluator, CampaignResult, run_campaign, write_counterexamples
 from marlrefine.falsify.store import EvaluationStore
 from marlrefine.parallel import LocalEvaluator, RayEvaluator, ensure_ray, single_process_env
 from marlrefine.progress import progress_bar
@@ -39,6 +40,9 @@ from marlrefine.rl.checkpoint import policy_fingerprint
 from marlrefine.rl.networks import Policy
 from marlrefine.rundir import DirectoryLock, check_name, prepare_dir, write_json
 from marlrefine.specs import Spec
+
+if TYPE_CHECKING:
+    import torch
 
 
 def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Sequence[str] | None = None,
@@ -54,7 +58,7 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
         return _falsify_locked(cfg, policy, run, specs, progress, plots)
 
 
-def spec_campaign(evaluator, run: Path, identity: dict, budget: int, bo_options: dict,
+def spec_campaign(evaluator: BatchEvaluator, run: Path, identity: dict[str, Any], budget: int, bo_options: dict[str, Any],
                   progress: bool) -> CampaignResult:
     """The resumable campaign of ``evaluator.spec`` in ``run/falsify/<spec>.jsonl``, with a progress
     bar: ``identity`` (method, seed, batch, deterministic, policy, env; in that order) names the store
@@ -68,7 +72,7 @@ def spec_campaign(evaluator, run: Path, identity: dict, budget: int, bo_options:
     with progress_bar(f"falsify {spec.name} ({method})", total=budget, enabled=progress) as bar:
         done = [0]
 
-        def on_batch(res):
+        def on_batch(res: CampaignResult) -> None:
             bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
                         n=res.evaluations - done[0])
             done[0] = res.evaluations
@@ -124,7 +128,8 @@ class CallablePolicy:
     def features(self, obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs, dtype=np.float32)
 
-    def act(self, obs, deterministic=True, generator=None, epsilon=0.0):
+    def act(self, obs: np.ndarray, deterministic: bool = True, generator: torch.Generator | None = None,
+            epsilon: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         actions = np.asarray(self.fn(np.asarray(obs)))
         want = np.shape(obs)[:2] + self._shape
         if actions.shape != want:
@@ -135,7 +140,7 @@ class CallablePolicy:
 
 def falsify(policy: Callable[[np.ndarray], np.ndarray] | Policy, env: VecEnv | Callable[[int], VecEnv],
             specs: Spec | Sequence[Spec], *, out: str | Path, method: str = "bo", budget: int = 200, batch: int = 8,
-            seed: int = 0, policy_id: str | None = None, progress: bool = True, **bo_options
+            seed: int = 0, policy_id: str | None = None, progress: bool = True, **bo_options: Any
             ) -> dict[str, CampaignResult]:
     """One resumable campaign per spec on ``env`` (a VecEnv of ``batch`` copies, or a factory
     ``make(num_envs) -> VecEnv``), stores under ``out/falsify/``, ``out/counterexamples.json``.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -18,7 +19,7 @@ class Distance:
     std: float
     n: int
     per_episode: np.ndarray
-    normalised: dict | None = None  # mean, std of the normalised form (see policy_distance)
+    normalised: dict[str, Any] | None = None  # mean, std of the normalised form (see policy_distance)
 
 
 def _padded_states(ep: Episodes, T: int) -> np.ndarray:

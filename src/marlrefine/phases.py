@@ -33,9 +33,11 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+import torch
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import Config
+from marlrefine.envs.base import ParamSpace, VecEnv
 from marlrefine.errors import RunDirError
 from marlrefine.experiment import new_networks, train_policy
 from marlrefine.falsification import falsify_policy
@@ -60,7 +62,7 @@ from marlrefine.records import (
 )
 from marlrefine.refine.classify import classify, corrected_by, replay
 from marlrefine.refine.shaping import type1_reward
-from marlrefine.refine.type1 import PolicyUpdate, train_sub_policy, update_policy
+from marlrefine.refine.type1 import PolicyUpdate, UpdateStats, train_sub_policy, update_policy
 from marlrefine.refine.type2 import find_saddle_states, safe_behaviour, train_type2
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.networks import Critic, Policy
@@ -70,6 +72,7 @@ from marlrefine.specs import Spec
 
 R = TypeVar("R")
 Networks = tuple[Policy, Critic]
+Anchor = tuple[torch.Tensor, torch.Tensor]  # (state features, actions) of a policy where it is safe
 
 
 @dataclass(frozen=True)
@@ -151,14 +154,14 @@ class RoundContext:
         self.policies: dict[str, Networks] = dict(policies)
         self.records: dict[str, Any] = {}
         self.set_counterexamples(counterexamples)
-        self.start_anchor: Any = None  # type1_anchor's rollouts of π_k, shared by Alg. 2 and Policy B
+        self.start_anchor: Anchor | None = None  # type1_anchor's rollouts of π_k, shared by Alg. 2 and Policy B
 
     def set_counterexamples(self, counterexamples: list[Counterexample]) -> None:
         self.counterexamples = counterexamples
         self.params, self.seeds_of_cex = params_array(counterexamples, self.param_space.names)
 
     @property
-    def param_space(self):
+    def param_space(self) -> ParamSpace:
         return self.run.param_space
 
     @property
@@ -168,20 +171,20 @@ class RoundContext:
     @property
     def recoverable_rows(self) -> np.ndarray:
         """(n,) the counterexamples that π_k violates after the initial state (the ``initial`` replay)."""
-        return self.records["initial"].recoverable
+        return np.asarray(self.records["initial"].recoverable)
 
     @cached_property
-    def eval_env(self):
+    def eval_env(self) -> VecEnv:
         """Replays of the counterexamples (up to 64 copies)."""
         return env_from(self.cfg, max(1, min(64, len(self.counterexamples))))
 
     @cached_property
-    def guard_env(self):
+    def guard_env(self) -> VecEnv:
         """Replays of Type-2's guard starts (up to 64 copies)."""
         return env_from(self.cfg, max(1, min(64, self.cfg.refine.guard_episodes)))
 
     @cached_property
-    def train_env(self):
+    def train_env(self) -> VecEnv:
         """Refinement training (``[refine] num_envs`` copies, ``refine_horizon`` if set)."""
         rc = self.cfg.refine
         return env_from(self.cfg, rc.num_envs, **({"horizon": rc.refine_horizon} if rc.refine_horizon else {}))
@@ -215,7 +218,7 @@ class RoundContext:
         region_seeds = np.random.default_rng(self.seeds.region).integers(0, 2**31 - 1, size=len(region))
         return np.concatenate([params, region]), np.concatenate([seeds, region_seeds]), len(region)
 
-    def anchor_env(self):
+    def anchor_env(self) -> VecEnv:
         return env_from(self.cfg, min(256, self.cfg.refine.anchor_episodes))
 
     def start_networks(self, seed: int) -> Networks:
@@ -225,7 +228,7 @@ class RoundContext:
             return copy.deepcopy(policy), copy.deepcopy(critic)
         return new_networks(self.run.arch, seed)
 
-    def save_policy(self, name: str, policy: Policy, critic: Critic, **meta) -> None:
+    def save_policy(self, name: str, policy: Policy, critic: Critic, **meta: Any) -> None:
         """Checkpoint ``name`` of this round (for resuming), and the in-memory copy later phases read."""
         self.dir.save_policy(name, policy, critic, **meta)
         self.policies[name] = (policy, critic)
@@ -315,7 +318,7 @@ def sub_policy_phase(ctx: RoundContext, rows: np.ndarray, starts: tuple[np.ndarr
     if rc.sub_check_every:
         sub_cfg = replace(sub_cfg, checkpoint_every=rc.sub_check_every)
 
-    def converged(policy) -> bool:
+    def converged(policy: Policy) -> bool:
         return not replay(ctx.eval_env, policy, specs, ctx.params[rows], ctx.seeds_of_cex[rows]).violated.any()
 
     return train_sub_policy(ctx.train_env, sub, sub_critic, specs=specs, params=starts[0],
@@ -332,14 +335,15 @@ def ratio_update_settings(ctx: RoundContext, advantage: str) -> PolicyUpdate:
 
 
 def ratio_update_phase(ctx: RoundContext, start: Networks, sub: Networks, starts: tuple[np.ndarray, np.ndarray],
-                       advantage: str = "sub", anchor=None, specs: list[Spec] | None = None):
+                       advantage: str = "sub", anchor: Anchor | None = None,
+                       specs: list[Spec] | None = None) -> tuple[Policy, Critic, UpdateStats]:
     """Alg. 2: ``start`` (π_k) updated towards π_sub from ``starts`` (params, seeds; ``advantage="one"``: Policy B)."""
     return update_policy(ctx.train_env, *start, *sub, specs=ctx.specs if specs is None else specs,
                          params=starts[0], seeds=starts[1], settings=ratio_update_settings(ctx, advantage),
                          anchor=anchor)
 
 
-def type1_anchor(ctx: RoundContext):
+def type1_anchor(ctx: RoundContext) -> Anchor | None:
     """Alg. 2's anchor, π_k's own safe nominal behaviour (None when ``[refine.update_ppo]
     anchor_coef`` is 0); Policy B gets the same one (rolled out once per context)."""
     rc = ctx.cfg.refine
@@ -391,7 +395,7 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
     guard: tuple[np.ndarray, np.ndarray] | None = None  # the nominal starts a Type-2 iterate must not
     # break: drawn with the first saddles
 
-    def failures(policy) -> int:  # still violated, or no longer completing what π_updated completed
+    def failures(policy: Policy) -> int:  # still violated, or no longer completing what π_updated completed
         r = ctx.recheck(policy, rec)
         broken = 0
         assert guard is not None  # drawn before the first training that calls this
@@ -493,8 +497,9 @@ def baseline_b(ctx: RoundContext) -> BaselineResult:
             continue
         starts = (ctx.params[rows], ctx.seeds_of_cex[rows])
         trainer = sub_policy_phase(ctx, rows, starts, specs=[spec], log=f"baseline_b_{spec.name}.csv")
-        *pol_b, stats = ratio_update_phase(ctx, pol_b, (trainer.policy, trainer.critic), starts,
-                                           advantage="one", anchor=anchor, specs=[spec])
+        policy_b, critic_b, stats = ratio_update_phase(ctx, pol_b, (trainer.policy, trainer.critic), starts,
+                                                       advantage="one", anchor=anchor, specs=[spec])
+        pol_b = (policy_b, critic_b)
         steps += trainer.env_steps + stats.env_steps
         subs += 1
     ctx.save_policy("B", *pol_b, steps=steps)
@@ -508,11 +513,11 @@ class Baselines:
 
     results: dict[str, BaselineResult]
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {k: v.to_json() for k, v in self.results.items()}
 
     @classmethod
-    def from_json(cls, d: dict) -> Baselines:
+    def from_json(cls, d: dict[str, Any]) -> Baselines:
         return cls({k: BaselineResult.from_json(v) for k, v in d.items()})
 
 
@@ -647,7 +652,7 @@ def replays_phase(ctx: RoundContext) -> PlainRecord:
 
 
 def render_replays(cfg: Config, out: Path, old: Policy, safe: Policy, counterexamples: list[Counterexample],
-                   unresolved: Sequence[Counterexample] = (), max_unresolved: int = 3) -> list[dict]:
+                   unresolved: Sequence[Counterexample] = (), max_unresolved: int = 3) -> list[dict[str, Any]]:
     """The GIFs of :func:`replays_phase` under ``out/figures/`` (none for an env that cannot render)."""
     from marlrefine.envs import EnvError
     from marlrefine.report.replays import can_render, episode_frames, pick_counterexample, side_by_side, write_gif

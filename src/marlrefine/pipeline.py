@@ -36,7 +36,7 @@ def require_counterexamples(run: Path) -> Path:
 
 
 def run_pipeline(cfg: Config, path: str | Path, progress: bool = True, falsify: bool = True,
-                 force: bool = False) -> dict:
+                 force: bool = False) -> dict[str, Any]:
     """The whole loop; returns the metrics (also written to ``metrics.json``) and writes the report.
 
     ``falsify=False`` refines the counterexamples already in ``path/counterexamples.json``.
@@ -62,7 +62,7 @@ def falsified_here(run: Path) -> bool:
     return bool(done["counterexamples"] == counterexample_digest(current))
 
 
-def _run_locked(run: RunDir, force: bool) -> dict:
+def _run_locked(run: RunDir, force: bool) -> dict[str, Any]:
     cfg = run.cfg
     given = None
     if cfg.run.policy:

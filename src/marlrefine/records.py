@@ -82,11 +82,11 @@ class Counterexample:
                    d.get("violated_after_type1"), d.get("violated_after_type2"))
 
 
-def _field(record, name: str):
+def _field(record: Any, name: str) -> Any:
     return record[name] if isinstance(record, Mapping) else getattr(record, name)
 
 
-def params_array(records: Sequence, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+def params_array(records: Sequence[Any], names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """(n, P) float parameter rows in the order ``names`` and (n,) int seeds, from store records
     (dicts) or :class:`Counterexample` objects alike."""
     params = np.array([[_field(r, "params")[n] for n in names] for r in records], dtype=np.float64)
@@ -131,15 +131,15 @@ class Replay:
     @property
     def irrecoverable(self) -> np.ndarray:
         """A spec already fails at the initial state: no policy can help (paper §4)."""
-        return self.first_violation == 0
+        return np.asarray(self.first_violation == 0)
 
     @property
     def recoverable(self) -> np.ndarray:
         """(n,) violated (any spec), but not already at the initial state: what refinement can fix.
         The one rule for "recoverable" (the loop's campaigns use it through this replay too)."""
-        return self.violated & ~self.irrecoverable
+        return np.asarray(self.violated & ~self.irrecoverable)
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"violated": self.violated.tolist(), "first_violation": self.first_violation.tolist(),
                 "success": self.success.tolist(), "returns": self.returns.tolist()}
 
@@ -152,12 +152,12 @@ class Replay:
 CLASSES = ("type1", "type2", "irrecoverable", "uncorrected")  # of a counterexample after refinement (§4)
 
 
-class PlainRecord(dict):
+class PlainRecord(dict[str, Any]):
     """A phase record kept as its JSON object (train, falsify, retest, replays, certify)."""
 
     required: tuple[str, ...] = ("seconds",)  # the keys every record of the kind has
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return dict(self)
 
     @classmethod
@@ -192,7 +192,7 @@ class Classes:
     def count(self) -> dict[str, int]:
         return {k: self.classes.count(k) for k in CLASSES}
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
     @classmethod
@@ -213,7 +213,7 @@ class Type1Result:
     after: Replay  # π_updated on every counterexample
     region_starts: int = 0  # starts predicted to violate ([refine] region_starts) trained on beside them
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         out = {"steps_sub": self.steps_sub, "steps_update": self.steps_update,
                "positive_samples": self.positive_samples, "sub_iterations": self.sub_iterations,
                "seconds": dict(self.seconds), "after": self.after.to_json()}
@@ -233,7 +233,7 @@ class Type2Round:
     still_failing: int  # recoverable counterexamples π_safe still fails after it
     kept_iteration: int | None  # the iterate kept (fewest failures); 0 = the round's start
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"saddles": self.saddles, "still_failing": self.still_failing, "kept_iteration": self.kept_iteration}
 
 
@@ -247,7 +247,7 @@ class Type2Result:
     saddle_times: list[int]  # the step of each saddle state of the last round's set
     after: Replay  # π_safe on every counterexample
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"steps": self.steps, "rounds": [r.to_json() for r in self.rounds], "seconds": self.seconds,
                 "saddle_times": list(self.saddle_times), "after": self.after.to_json()}
 
@@ -266,9 +266,9 @@ class BaselineResult:
     after: Replay
     # how the policy was made, reported beside its figures: A's "init" ("fresh" | "old"); B's
     # "anchor" (bool) and "sub_policies" (one per violated spec)
-    details: dict = field(default_factory=dict)
+    details: dict[str, Any] = field(default_factory=dict)
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"steps": self.steps, "seconds": self.seconds, "after": self.after.to_json(), **self.details}
 
     @classmethod
@@ -286,7 +286,7 @@ class Measurement:
     return_new: float
     seconds: float
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"distance": dict(self.distance), "return_old": self.return_old, "return_new": self.return_new,
                 "seconds": self.seconds}
 
@@ -310,7 +310,7 @@ class SpecCounts:
     retest_evaluations: int
     bo_fallbacks: int = 0  # batches of the first campaign that BO proposed space-filling (a failed GP fit)
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
 
@@ -327,7 +327,7 @@ class PolicyFigures:
     return_new: float | None
     classes: dict[str, int] | None
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
 
@@ -345,13 +345,13 @@ class RunMetrics:
     specs: dict[str, SpecCounts]  # the first campaign and round 0 (π_1)
     steps: dict[str, int]  # round 0: sub, update, type2
     seconds: dict[str, float]
-    baselines: dict[str, dict]  # A, B, C -> corrected_pct, steps, seconds
-    replays: list[dict] = field(default_factory=list)
-    loop: dict | None = None  # the rounds of the loop (marlrefine.loop), π_final, clean or not
-    certificate: dict | None = None  # {"old"|"final": {spec|"any": {p, low, high, rollouts, method}}}
-    numerics: dict | None = None  # what computed it (marlrefine.numerics.numerics_report)
+    baselines: dict[str, dict[str, Any]]  # A, B, C -> corrected_pct, steps, seconds
+    replays: list[dict[str, Any]] = field(default_factory=list)
+    loop: dict[str, Any] | None = None  # the rounds of the loop (marlrefine.loop), π_final, clean or not
+    certificate: dict[str, Any] | None = None  # {"old"|"final": {spec|"any": {p, low, high, rollouts, method}}}
+    numerics: dict[str, Any] | None = None  # what computed it (marlrefine.numerics.numerics_report)
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         final = self.final.to_json()
         final["certificate"] = (self.certificate or {}).get("final")
         out: dict[str, Any] = {"env": self.env, "policy": self.policy, "final": final}

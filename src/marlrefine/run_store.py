@@ -83,12 +83,12 @@ class Phase:
     silent: bool = False
 
 
-def counterexample_digest(cex: list[dict]) -> str:
+def counterexample_digest(cex: list[dict[str, Any]]) -> str:
     """What refinement reads of a given ``counterexamples.json``: spec, params and seed of each."""
     return digest([[c["spec"], c["params"], c["seed"]] for c in cex])
 
 
-def _recorded(options: dict, section: str) -> dict:
+def _recorded(options: dict[str, Any], section: str) -> dict[str, Any]:
     """``options`` without the added ones that are off (``_ADDED_OFF``)."""
     out = dict(options)
     for key, (off, with_it) in _ADDED_OFF.get(section, {}).items():
@@ -98,7 +98,7 @@ def _recorded(options: dict, section: str) -> dict:
     return out
 
 
-def input_groups(cfg: Config, policy_identity: str | None = None, given: str | None = None) -> dict[str, dict]:
+def input_groups(cfg: Config, policy_identity: str | None = None, given: str | None = None) -> dict[str, dict[str, str]]:
     """The inputs a phase can declare, by group: ``{group: {what it is, in words: digest}}``.
 
     ``policy_identity`` names π_old loaded from ``[run] policy`` (a digest of its weights); None
@@ -199,17 +199,18 @@ class RunDir:
     def phase_file(self, name: str) -> Path:
         return self.path / "phases" / f"{name}.json"
 
-    def done(self, name: str) -> dict | None:
+    def done(self, name: str) -> dict[str, Any] | None:
         f = self.phase_file(name)
         if not f.exists():
             return None
-        return read_json(f, f"delete it to recompute phase '{name}', or rerun with --force")
+        done: dict[str, Any] | None = read_json(f, f"delete it to recompute phase '{name}', or rerun with --force")
+        return done
 
-    def finish(self, name: str, result: dict[str, Any]) -> dict:
+    def finish(self, name: str, result: dict[str, Any]) -> dict[str, Any]:
         write_json(self.phase_file(name), result)
         return result
 
-    def save_policy(self, name: str, policy: Policy, critic: Critic, **meta) -> Path:
+    def save_policy(self, name: str, policy: Policy, critic: Critic, **meta: Any) -> Path:
         return save_checkpoint(self.path / "policies" / name, policy, critic,
                                {"env": {"id": self.cfg.env.id, "options": self.cfg.env.options},
                                 "config": self.cfg.to_dict(), "phase": name, **meta})

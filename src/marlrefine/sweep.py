@@ -22,9 +22,10 @@ import json
 import os
 import shutil
 import statistics
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from marlrefine.builders import spec_from
 from marlrefine.config import Config, ConfigError, LoopConfig, ParallelConfig, parse_config
@@ -110,6 +111,7 @@ def plan_tasks(cfg: Config, policy: str, seeds: int, methods: Sequence[str], spe
     if stable["falsify"].get("acquisition") == "qlogei":
         stable["falsify"] = {k: v for k, v in stable["falsify"].items() if k != "acquisition"}
     todo, finished = [], {}
+    planned: list[tuple[str, Callable[..., dict[str, Any]], dict[str, Any]]]
     if refine:
         planned = [(f"refine/seed{k}", refine_task, {"seed": k}) for k in range(seeds)]
     else:

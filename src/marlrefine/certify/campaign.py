@@ -34,10 +34,10 @@ from marlrefine.certify.estimate import (
 )
 from marlrefine.config import CertifyConfig, Config
 from marlrefine.envs.base import ParamSpace
-from marlrefine.errors import ConfigError, RunDirError
+from marlrefine.errors import ConfigError, RunDirError, StoreError
 from marlrefine.experiment import check_policy_fits, require_specs
 from marlrefine.falsify.campaign import evaluation_seed
-from marlrefine.falsify.store import EvaluationStore, StoreError, is_finite_number, read_records
+from marlrefine.falsify.store import EvaluationStore, is_finite_number, read_records
 from marlrefine.progress import progress_bar
 from marlrefine.records import params_array
 from marlrefine.rl.checkpoint import policy_fingerprint
@@ -244,7 +244,7 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
     points = space.grid(FINITE_LIMIT)
     method = resolve_method(s.method, space, points)
     sampler = Sampler(space, s.seed, points)
-    total = len(points) if method == "exact" else s.samples
+    total = len(points) if method == "exact" and points is not None else s.samples
     least = 8 * (1 + len(specs) * REFITS)
     if method == "is" and total < least:
         raise ConfigError(f"certify: {total} samples are too few for importance sampling over {len(specs)} specs; "
@@ -277,6 +277,7 @@ def _run_stages(rollouts: Rollouts, sampler: Sampler, specs, method: str, total:
     """Every stage of ``method``; the records the estimate is made from (the last stage's)."""
     if method == "exact":
         pts = sampler.points
+        assert pts is not None  # resolve_method gives "exact" only on a finite space
         return rollouts.stage(Draws(pts, np.ones(len(pts))), 0, 0)
     if method == "mc":
         return rollouts.stage(sampler.uniform(total, 0), 0, 0)
@@ -310,6 +311,6 @@ def _run_stages(rollouts: Rollouts, sampler: Sampler, specs, method: str, total:
     # the final draws go to the chains that found violations, the remainder one each to the first
     share, extra = divmod(last, sum(found))
     counts = [0] * len(specs)
-    for k, c in enumerate(np.flatnonzero(found)):
-        counts[c] = share + (k < extra)
+    for j, failing_spec in enumerate(np.flatnonzero(found)):
+        counts[int(failing_spec)] = int(share + (j < extra))
     return rollouts.stage(sampler.draw(proposals, counts, stage), stage, -1)

@@ -73,7 +73,7 @@ class Proposal:
         mass = ndtr((1 - self.mu) / self.sigma) - ndtr(-self.mu / self.sigma)  # (d,)
         z = (u - self.mu) / self.sigma
         tn = np.exp(-0.5 * z ** 2) / (math.sqrt(2 * math.pi) * self.sigma * mass)
-        return self.alpha + (1 - self.alpha) * tn.prod(axis=1)
+        return np.asarray(self.alpha + (1 - self.alpha) * tn.prod(axis=1))
 
     def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """n unit-cube rows from the mixture."""

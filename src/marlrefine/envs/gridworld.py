@@ -253,7 +253,7 @@ def solve_gridworld(specs, layout: Sequence[str] = DEFAULT_LAYOUT, horizon: int 
     safe = np.ones(S, dtype=bool)
     for spec in specs:
         safe &= spec.satisfied(sig)
-    all_done: np.ndarray = done.all(axis=1)
+    all_done = np.asarray(done.all(axis=1))
     index = {(int(a[0]), int(a[1])): k for k, a in enumerate(cells)}
     lookup = np.full((lay.rows, lay.cols), -1)
     for (r, c), k in index.items():

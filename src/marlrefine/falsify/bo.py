@@ -167,7 +167,10 @@ class BOFalsifier(Falsifier):
 
         model, Y = self.fit_model()
         # minimise the spec robustness = maximise the objective -min_k y_k
-        objective = GenericMCObjective(lambda Z, X=None: -self.lowest(Z))
+        def objective_of(Z: torch.Tensor, X: torch.Tensor | None = None) -> torch.Tensor:
+            return -self.lowest(Z)
+
+        objective = GenericMCObjective(objective_of)
         best_f = float((-self.lowest(Y)).max())
         sampler = SobolQMCNormalSampler(torch.Size([self.mc_samples]), seed=self.seed + len(self.X))
         acq = qLogExpectedImprovement(model, best_f=best_f, sampler=sampler, objective=objective)

@@ -8,7 +8,7 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -40,14 +40,14 @@ def evaluation_seed(seed: int, index: int) -> int:
 class CampaignResult:
     spec: str
     method: str
-    records: list[dict] = field(default_factory=list)
+    records: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def evaluations(self) -> int:
         return len(self.records)
 
     @property
-    def violations(self) -> list[dict]:
+    def violations(self) -> list[dict[str, Any]]:
         return [r for r in self.records if r["violated"]]
 
     @property
@@ -104,16 +104,16 @@ def run_campaign(evaluator: BatchEvaluator, falsifier: Falsifier, store: Evaluat
     return result
 
 
-def _batches(records: list[dict]) -> list[list[dict]]:
-    groups: dict[int, list[dict]] = {}
+def _batches(records: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
+    groups: dict[int, list[dict[str, Any]]] = {}
     for r in records:
         groups.setdefault(r["batch"], []).append(r)
     return [groups[k] for k in sorted(groups)]
 
 
-def distinct_counterexamples(records: Sequence[dict], space: ParamSpace, radius: float) -> list[dict]:
+def distinct_counterexamples(records: Sequence[dict[str, Any]], space: ParamSpace, radius: float) -> list[dict[str, Any]]:
     """Greedy de-duplication by unit-cube distance: keep a counterexample farther than ``radius`` from all kept."""
-    kept, units = list[dict](), list[np.ndarray]()
+    kept, units = list[dict[str, Any]](), list[np.ndarray]()
     for r in records:
         if not r["violated"]:
             continue

@@ -66,7 +66,7 @@ class EvaluationStore:
     not one, or None) let another kind of run (``marlrefine certify``) keep its own records with
     the same header, batching and crash rules."""
 
-    def __init__(self, path: str | os.PathLike, identity: dict[str, Any], fmt: str = FORMAT,
+    def __init__(self, path: str | os.PathLike[str], identity: dict[str, Any], fmt: str = FORMAT,
                  problem: Callable[[Any, int], str | None] = record_problem):
         self.path = Path(path)
         self.identity = identity
@@ -91,7 +91,7 @@ class EvaluationStore:
     def _write_header(self) -> None:
         write_text(self.path, json.dumps({"store": self.format, "identity": self.identity}, sort_keys=True) + "\n")
 
-    def load(self) -> list[dict]:
+    def load(self) -> list[dict[str, Any]]:
         """The complete batches on disk (the file is truncated to them); creates the store if new."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         raw = self.path.read_bytes() if self.path.exists() else b""
@@ -136,7 +136,7 @@ class EvaluationStore:
                         f"resuming after evaluation {keep}")
         return records[:keep]
 
-    def append(self, records: list[dict]) -> None:
+    def append(self, records: list[dict[str, Any]]) -> None:
         data = "".join(json.dumps(r, allow_nan=False) + "\n" for r in records).encode()
         with open(self.path, "ab") as fh:
             fh.write(data)
@@ -144,14 +144,14 @@ class EvaluationStore:
             os.fsync(fh.fileno())
 
 
-def read_records(path: str | os.PathLike) -> list[dict]:
+def read_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """The evaluation records of a finished store (header skipped), for reports and metrics; a line
     that is not one is a one-line StoreError."""
     try:
         lines = Path(path).read_text().splitlines()
     except UnicodeDecodeError:
         raise StoreError(f"'{path}' is not a text file; move it away and rerun to recompute the campaign") from None
-    records: list[dict] = []
+    records: list[dict[str, Any]] = []
     for k, line in enumerate(lines[1:]):
         if not line.strip():
             continue
@@ -177,7 +177,7 @@ class StoreCounts:
     fallbacks: int = 0  # batches that BO proposed space-filling because its GP fit failed numerically
 
 
-def store_counts(path: str | os.PathLike) -> StoreCounts:
+def store_counts(path: str | os.PathLike[str]) -> StoreCounts:
     """The one count of a store's evaluations (all zero when it does not exist)."""
     records = read_records(path) if Path(path).exists() else []
     return StoreCounts(len(records), sum(bool(r["violated"]) for r in records),

@@ -20,6 +20,7 @@ import copy
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -48,7 +49,7 @@ class UpdateStats:
 
 def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, *, specs: list[Spec], params: np.ndarray,
                      seeds: np.ndarray, train: TrainConfig, shaping: ShapingConfig, progress: bool = True,
-                     log_path=None, label: str = "type-1 sub-policy",
+                     log_path: str | Path | None = None, label: str = "type-1 sub-policy",
                      converged: Callable[[Policy], bool] | None = None, jitter: float = 0.0) -> MAPPOTrainer:
     """Alg. 1: train π_sub, V_sub in place from the counterexample starts.
 
@@ -90,7 +91,7 @@ class PolicyUpdate:
     jitter: float = 0.0
     gate: str = GATES[0]  # with advantage "sub": keep whole positive trajectories, or positive samples
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.advantage not in ("sub", "one"):
             raise ValueError("advantage must be 'sub' (from V_sub, positive only) or 'one' (Policy B)")
         if self.gate not in GATES:
