@@ -107,8 +107,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         prepare_parent(args.json, "--json")
     policy, _, trained_cfg, meta = load_policy(args.policy)
     cfg = _config_for_policy(args, trained_cfg, policy)  # another config's specs, e.g. to calibrate thresholds
-    env = env_from(cfg, 1)
-    params = env.param_space.enumerate() if args.exhaustive else None
+    params = cfg.probe_env.param_space.enumerate() if args.exhaustive else None
     ev = evaluate_policy(cfg, policy, params=params, episodes=args.episodes, seed=args.seed,
                          deterministic=not args.stochastic)
     n = len(ev.returns)
@@ -135,8 +134,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                                                  for k, s in ev.specs.items()},
               "task": {name: {"median": float(np.median(v)), "p10": float(np.percentile(v, 10)),
                               "mean": float(np.mean(v))} for name, v in ev.task.items()}}
-    if args.exhaustive and hasattr(env, "exact_solution"):
-        sol = env.exact_solution(specs_from(cfg))
+    if args.exhaustive and hasattr(cfg.probe_env, "exact_solution"):
+        sol = cfg.probe_env.exact_solution(specs_from(cfg))
         key = {tuple(p): k for k, p in enumerate(sol.params)}
         order = np.array([key[tuple(p)] for p in ev.params])
         reach = sol.goal_reachable[order]
@@ -180,7 +179,7 @@ def cmd_falsify(args: argparse.Namespace) -> int:
     require_specs(cfg)
     with DirectoryLock(args.out):
         results = falsify_policy(cfg, policy, args.out, names, progress=not args.quiet)
-    space = env_from(cfg, 1).param_space
+    space = cfg.probe_env.param_space
     table = Table(title=f"falsification of {args.policy} ({cfg.falsify.method}, seed {cfg.falsify.seed})")
     for col in ("spec", "evaluations", "counterexamples", "distinct", "lowest robustness", "evals to first"):
         table.add_column(col, justify="right" if col != "spec" else "left")
@@ -213,7 +212,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
         if not (Path(args.hints) / "falsify").is_dir():
             raise ConfigError(f"--hints '{args.hints}' has no falsify/ directory; pass the --out of a "
                               f"'marlrefine falsify' or 'run' of this policy")
-        hints = falsification_hints(Path(args.hints), names=env_from(cfg, 1).param_space.names)
+        hints = falsification_hints(Path(args.hints), names=cfg.probe_env.param_space.names)
     cert = certify_policy(cfg, policy, args.out, progress=not args.quiet, hints=hints)
     table = Table(title=f"violation probability of {args.policy} over the parameter box (uniform), 95 % interval")
     for col in ("spec", "p", "interval", "violations", "rollouts", "method"):

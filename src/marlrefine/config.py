@@ -17,10 +17,12 @@ import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 from marlrefine.builders import env_from, specs_from
+from marlrefine.envs.base import VecEnv
 from marlrefine.errors import ConfigError, RunDirError
 from marlrefine.falsify.base import METHODS
 from marlrefine.ranges import COUNT, COUNT0, FRACTION, MAX_COPIES, PROBABILITY, SIZE, Range, check_ranges
@@ -290,6 +292,12 @@ class Config:
     def to_toml(self) -> str:
         return dumps_toml(self.to_dict())
 
+    @cached_property
+    def probe_env(self) -> VecEnv:
+        """One copy of the env (in this process), built once per config, for reading what it is:
+        its parameter space, spaces, sizes and signals. Never stepped: roll out on ``env_from``."""
+        return env_from(self, 1, **({"n_workers": 1} if "n_workers" in self.env.options else {}))
+
 
 def _plain(x: Any) -> Any:
     if isinstance(x, dict):
@@ -379,7 +387,7 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
                  _build(LoopConfig, data.get("loop", {}), "loop"),
                  _build(CertifyConfig, data.get("certify", {}), "certify"), source)
     f = cfg.falsify
-    env = env_from(cfg, 1)  # validates env options
+    env = cfg.probe_env  # validates env options
     if f.plot_param and f.plot_param not in env.param_space.names:
         raise ConfigError(f"falsify.plot_param '{f.plot_param}' is not a parameter; use one of "
                           f"{', '.join(env.param_space.names)}")

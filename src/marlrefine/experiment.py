@@ -63,7 +63,7 @@ def check_policy_fits(cfg: Config, policy: Policy, name: str = "the policy", env
     ``env`` is one already built from the config (else one copy is built)."""
     from marlrefine.config import ConfigError
 
-    want, have = architecture_for(env if env is not None else env_from(cfg, 1), cfg), policy.arch
+    want, have = architecture_for(env if env is not None else cfg.probe_env, cfg), policy.arch
     for key, what in (("n_agents", "agents"), ("obs_dim", "observation size"), ("action", "action space")):
         if getattr(want, key) != getattr(have, key):
             raise ConfigError(f"{name} was made for {what} {getattr(have, key)}, but the config's env "
@@ -138,8 +138,7 @@ def load_policy(directory: str | Path) -> tuple[Policy, Critic, Config, dict]:
 
     meta = read_meta(directory)
     cfg = parse_config(meta["config"], f"{directory}/meta.json")
-    env = env_from(cfg, 1)
-    policy, critic, meta = load_checkpoint(directory, expect=architecture_for(env, cfg))
+    policy, critic, meta = load_checkpoint(directory, expect=architecture_for(cfg.probe_env, cfg))
     return policy, critic, cfg, meta
 
 
@@ -148,7 +147,7 @@ def evaluate_policy(cfg: Config, policy: Policy, params: np.ndarray | None = Non
                     batch: int | None = None) -> Outcomes:
     """Roll ``policy`` out from ``params`` (or ``episodes`` nominal draws with ``seed``)."""
     specs = specs_from(cfg) if specs is None else list(specs)
-    probe = env_from(cfg, 1)
+    probe = cfg.probe_env
     rng = np.random.default_rng(seed)
     if params is None:
         params, seeds = nominal_draws(probe.param_space, episodes, rng)

@@ -34,7 +34,7 @@ from marlrefine.experiment import check_policy_fits, require_specs
 from marlrefine.falsify import make_falsifier
 from marlrefine.falsify.campaign import BatchEvaluator, CampaignResult, run_campaign, write_counterexamples
 from marlrefine.falsify.store import EvaluationStore
-from marlrefine.parallel import LocalEvaluator, RayEvaluator, ensure_ray, single_process_env
+from marlrefine.parallel import LocalEvaluator, RayEvaluator, ensure_ray
 from marlrefine.progress import progress_bar
 from marlrefine.rl.checkpoint import policy_fingerprint
 from marlrefine.rl.networks import Policy
@@ -86,7 +86,7 @@ def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], p
 
     f = cfg.falsify
     local = cfg.parallel.backend == "local"
-    env = env_from(cfg, f.batch) if local else single_process_env(cfg, 1)  # ray: the actors hold the envs
+    env = env_from(cfg, f.batch) if local else cfg.probe_env  # ray: the actors hold the envs
     check_policy_fits(cfg, policy, env=env)
     (run / "config.toml").write_text(cfg.to_toml())
     param = f.plot_param or env.param_space.names[0]

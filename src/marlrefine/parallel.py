@@ -127,7 +127,7 @@ class RayEvaluator:
                               "generator over the whole batch, so a split batch would differ")
         ray = import_ray()
         self.cfg, self.spec, self.batch, self.deterministic = cfg, spec, int(batch), deterministic
-        self.param_space = single_process_env(cfg, 1).param_space
+        self.param_space = cfg.probe_env.param_space
         self.workers = max(1, min(int(workers), self.batch))
         self.chunks = np.array_split(np.arange(self.batch), self.workers)
         chunk = max(len(c) for c in self.chunks)

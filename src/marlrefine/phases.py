@@ -657,8 +657,7 @@ def render_replays(cfg: Config, out: Path, old: Policy, safe: Policy, counterexa
     from marlrefine.envs import EnvError
     from marlrefine.report.replays import can_render, episode_frames, pick_counterexample, side_by_side, write_gif
 
-    probe = env_from(cfg, 1)
-    if cfg.run.replay_every < 1 or not can_render(probe):
+    if cfg.run.replay_every < 1 or not can_render(cfg.probe_env):
         return []
     try:
         env = env_from(cfg, 1, render_mode="rgb_array")
@@ -672,7 +671,7 @@ def render_replays(cfg: Config, out: Path, old: Policy, safe: Policy, counterexa
     for c, name, is_unresolved in shown:
         if c is None:
             continue
-        (params,), (seed,) = params_array([c], probe.param_space.names)
+        (params,), (seed,) = params_array([c], cfg.probe_env.param_space.names)
         try:
             frames = side_by_side(episode_frames(env, old, params, seed, cfg.run.replay_every),
                                   episode_frames(env, safe, params, seed, cfg.run.replay_every))

@@ -34,7 +34,6 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from marlrefine.builders import env_from
 from marlrefine.config import Config
 from marlrefine.envs.base import ParamSpace
 from marlrefine.errors import RunDirError
@@ -159,7 +158,7 @@ def given_architecture(cfg: Config) -> Architecture | None:
         given = Architecture.from_dict(read_meta(cfg.run.policy)["architecture"])
     except (CheckpointError, KeyError, TypeError, ValueError):
         return None
-    env_arch = architecture_for(env_from(cfg, 1), cfg)
+    env_arch = architecture_for(cfg.probe_env, cfg)
     fits = all(getattr(given, k) == getattr(env_arch, k) for k in ("obs_dim", "state_dim", "n_agents", "action"))
     return given if fits else None
 
@@ -181,13 +180,13 @@ class RunDir:
 
     @cached_property
     def param_space(self) -> ParamSpace:
-        return env_from(self.cfg, 1).param_space if self.root is self else self.root.param_space
+        return self.cfg.probe_env.param_space if self.root is self else self.root.param_space
 
     @cached_property
     def arch(self) -> Architecture:
         if self.root is not self:
             return self.root.arch
-        return given_architecture(self.cfg) or architecture_for(env_from(self.cfg, 1), self.cfg)
+        return given_architecture(self.cfg) or architecture_for(self.cfg.probe_env, self.cfg)
 
     def round_dir(self, k: int, cfg: Config) -> RunDir:
         """Round ``k``'s directory (``RUN/rounds/<k>``; round 0 is the run directory itself)."""

@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from marlrefine.builders import env_from
 from marlrefine.config import Config
 from marlrefine.errors import ConfigError
 from marlrefine.rl.checkpoint import save_checkpoint
@@ -94,7 +93,7 @@ def architecture_from_sb3(state: dict, data: dict, cfg: Config) -> Architecture:
     if tuple(int(w.shape[0]) for w, _ in vf) != hidden:
         raise SB3ImportError(f"unsupported SB3 policy: the value net's widths {[int(w.shape[0]) for w, _ in vf]} differ "
                            f"from the policy net's {list(hidden)}; train with the same net_arch for pi and vf")
-    env = env_from(cfg, 1)
+    env = cfg.probe_env
     obs_dim = int(np.prod(env.observation_space.shape or ()))
     if int(pi[0][0].shape[1]) != obs_dim:
         raise SB3ImportError(f"the SB3 policy takes {int(pi[0][0].shape[1])} inputs but {cfg.env.id}'s agents observe "

@@ -46,7 +46,6 @@ def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, 
     from marlrefine.experiment import load_policy
     from marlrefine.falsification import falsify_policy
     from marlrefine.falsify.campaign import distinct_counterexamples
-    from marlrefine.parallel import single_process_env
 
     torch.set_num_threads(1)
     out_dir = Path(out)
@@ -55,7 +54,7 @@ def campaign_task(config: dict, policy: str, method: str, spec: str, seed: int, 
     cfg = _task_config(config, method=method, seed=int(seed))
     pol = load_policy(policy)[0]
     res = falsify_policy(cfg, pol, out_dir, [spec], progress=False, plots=False)[spec]
-    space = single_process_env(cfg, 1).param_space
+    space = cfg.probe_env.param_space
     summary = {"kind": "falsify", "method": method, "spec": spec, "seed": int(seed), "evaluations": res.evaluations,
                "violations": len(res.violations),
                "distinct": len(distinct_counterexamples(res.records, space, cfg.falsify.exclusion_radius)),
