@@ -24,7 +24,7 @@ from typing import Any
 from marlrefine.builders import env_from, specs_from
 from marlrefine.envs.base import VecEnv
 from marlrefine.errors import ConfigError, RunDirError
-from marlrefine.falsify.base import METHODS
+from marlrefine.falsify.base import BO, METHODS
 from marlrefine.ranges import COUNT, COUNT0, FRACTION, MAX_COPIES, PROBABILITY, SIZE, Range, check_ranges
 from marlrefine.refine.shaping import ShapingConfig
 from marlrefine.refine.type1 import GATES
@@ -75,13 +75,13 @@ class FalsifyConfig:
     budget: int = 200  # evaluations per spec
     batch: int = 8  # evaluations per rollout (BO q-batch)
     seed: int = 0
-    initial: int = 10  # Sobol initial design of bo
-    candidates: int = 2048  # Sobol candidate set of bo's acquisition
-    exclusion_radius: float = 0.05  # unit-cube ball removed around each counterexample; also the dedup distance
-    mc_samples: int = 128
+    initial: int = BO.initial  # Sobol initial design of bo
+    candidates: int = BO.candidates  # Sobol candidate set of bo's acquisition
+    exclusion_radius: float = BO.exclusion_radius  # ball removed around each counterexample; the dedup distance
+    mc_samples: int = BO.mc_samples
     # bo's acquisition: "qlogei" (joint q-batch log-EI, BoTorch) or "fast" (per-candidate log-EI of
     # the min from warm-started per-conjunct GPs, greedy batch; see marlrefine.falsify.bo)
-    acquisition: str = "qlogei"
+    acquisition: str = BO.acquisition
     deterministic: bool = True  # policy actions during falsification
     plot_param: str = ""  # parameter on the x axis of the Fig. 4 plot (default: the first)
 

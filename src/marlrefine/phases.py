@@ -195,12 +195,12 @@ class RoundContext:
             return replay(self.eval_env, policy, self.specs, self.params, self.seeds_of_cex)
         return replay(self.eval_env, policy, self.specs, self.params[rows], self.seeds_of_cex[rows])
 
-    def type1_starts(self, rec: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-        """Type-1's starts: the recoverable counterexamples ``rec`` and, with ``[refine]
+    def type1_starts(self, recoverable: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Type-1's starts: the recoverable counterexamples ``recoverable`` and, with ``[refine]
         region_starts``, up to that many points per spec that the campaign's GP model predicts to
         violate (fresh episode seeds); (params, seeds, how many were predicted)."""
         rc = self.cfg.refine
-        params, seeds = self.params[rec], self.seeds_of_cex[rec]
+        params, seeds = self.params[recoverable], self.seeds_of_cex[recoverable]
         if not rc.region_starts:
             return params, seeds, 0
         space = self.param_space
@@ -357,13 +357,13 @@ def type1_anchor(ctx: RoundContext) -> Anchor | None:
 
 def type1_phase(ctx: RoundContext) -> Type1Result:
     """Alg. 1 then Alg. 2 (skipped when nothing is recoverable), then the recheck; saves π_sub and π_updated."""
-    rec = ctx.recoverable_rows
+    recoverable = ctx.recoverable_rows
     predicted = 0
-    if rec.any():
+    if recoverable.any():
         anchor = type1_anchor(ctx)
-        params, seeds, predicted = ctx.type1_starts(rec)
+        params, seeds, predicted = ctx.type1_starts(recoverable)
         starts = (params, seeds)
-        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, rec, starts))
+        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, recoverable, starts))
         sub, sub_critic = trainer.policy, trainer.critic
         (updated, updated_critic, stats), update_seconds = timed(lambda: ratio_update_phase(
             ctx, ctx.policies["start"], (sub, sub_critic), starts, anchor=anchor))
@@ -383,7 +383,7 @@ def type1_phase(ctx: RoundContext) -> Type1Result:
 def type2_phase(ctx: RoundContext) -> Type2Result:
     """Rounds of Alg. 3: the saddle states of what π_safe still fails, then PPO from them with the
     Type-2 reward, keeping the iterate with the fewest failures; saves π_safe."""
-    rc, cfg, rec = ctx.cfg.refine, ctx.cfg, ctx.recoverable_rows
+    rc, cfg, recoverable = ctx.cfg.refine, ctx.cfg, ctx.recoverable_rows
     after1 = ctx.records["type1"].after
     updated, updated_critic = ctx.policies["updated"]
     safe, safe_critic = updated, updated_critic
@@ -391,12 +391,12 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
         safe_critic = new_networks(ctx.run.arch, ctx.seeds.type2_critic)[1]
     anchor = saddles = None
     steps, rounds, current = 0, [], after1
-    completed = ~after1.violated[rec] & after1.success[rec]
+    completed = ~after1.violated[recoverable] & after1.success[recoverable]
     guard: tuple[np.ndarray, np.ndarray] | None = None  # the nominal starts a Type-2 iterate must not
     # break: drawn with the first saddles
 
     def failures(policy: Policy) -> int:  # still violated, or no longer completing what π_updated completed
-        r = ctx.recheck(policy, rec)
+        r = ctx.recheck(policy, recoverable)
         broken = 0
         assert guard is not None  # drawn before the first training that calls this
         if len(guard[0]):  # nominal starts π_updated was safe on and succeeded from
@@ -406,7 +406,7 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
 
     t0 = time.perf_counter()
     for k in range(rc.type2_rounds):
-        still = current.violated & rec
+        still = current.violated & recoverable
         if not still.any():
             break
         found = find_saddle_states(partial(env_from, cfg), safe, ctx.specs, ctx.params[still], ctx.seeds_of_cex[still])
@@ -418,7 +418,7 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
             guard = guard_starts(ctx, updated)
         if anchor is None and rc.type2_ppo.anchor_coef > 0:
             anchor = safe_behaviour(ctx.anchor_env(), updated, ctx.specs, rc.anchor_episodes, ctx.seeds.type2_anchor,
-                                    ctx.params[rec], ctx.seeds_of_cex[rec])
+                                    ctx.params[recoverable], ctx.seeds_of_cex[recoverable])
         train_cfg = rc.train_config(rc.type2_iterations, cfg.train, rc.type2_ppo, rc.type2_epsilon)
         train_cfg = replace(train_cfg, seed=ctx.seeds.type2_round(k), checkpoint_every=rc.type2_check_every)
         log = ctx.dir.path / "logs" / ("type2.csv" if k == 0 else f"type2_round{k + 1}.csv")
@@ -428,7 +428,7 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
             failures=failures)
         steps += trainer.env_steps
         current = ctx.recheck(safe)
-        rounds.append(Type2Round(int(len(found)), int((current.violated & rec).sum()), kept))
+        rounds.append(Type2Round(int(len(found)), int((current.violated & recoverable).sum()), kept))
     seconds = time.perf_counter() - t0
     ctx.save_policy("safe", safe, safe_critic, steps=steps)
     return Type2Result(steps, rounds, seconds, [] if saddles is None else saddles.times.tolist(), ctx.recheck(safe))
@@ -460,20 +460,20 @@ def baseline_a(ctx: RoundContext, c_steps: int) -> BaselineResult:
     """Policy A (Fig. 5): MAPPO from fresh networks (``baseline_a_init``) on half nominal, half
     counterexample starts with the penalty without β (β = 1), until it has taken at least C's
     ``c_steps`` env steps (and ``baseline_a_iterations`` iterations)."""
-    rc, cfg, rec = ctx.cfg.refine, ctx.cfg, ctx.recoverable_rows
+    rc, cfg, recoverable = ctx.cfg.refine, ctx.cfg, ctx.recoverable_rows
     if rc.baseline_a_init == "old":
         pol_a, crit_a = copy.deepcopy(ctx.old[0]), copy.deepcopy(ctx.old[1])
     else:
         pol_a, crit_a = new_networks(ctx.run.arch, ctx.seeds.baseline_a_init)
     t0 = time.perf_counter()
     steps = 0
-    if rec.any():
+    if recoverable.any():
         # an iteration takes at least num_envs steps (episodes of a fresh policy can end at once), so
         # this many iterations always reach C's steps; training stops as soon as they are reached
         cap = max(rc.baseline_a_iterations, 1) + -(-c_steps // rc.num_envs)
         train = replace(rc.train_config(cap, cfg.train), checkpoint_every=1)
-        tr = MAPPOTrainer(ctx.train_env, pol_a, crit_a, train, MixedStarts(ctx.params[rec], ctx.seeds_of_cex[rec], 0.5),
-                          ctx.specs, type1_reward(rc.shaping, use_beta=False))
+        starts = MixedStarts(ctx.params[recoverable], ctx.seeds_of_cex[recoverable], 0.5)
+        tr = MAPPOTrainer(ctx.train_env, pol_a, crit_a, train, starts, ctx.specs, type1_reward(rc.shaping, use_beta=False))
         tr.train(ctx.dir.path / "logs" / "baseline_a.csv", progress=ctx.progress,
                  label="baseline A (penalty without β)",
                  on_checkpoint=lambda t: t.env_steps >= c_steps and len(t.history) >= rc.baseline_a_iterations)
@@ -488,11 +488,11 @@ def baseline_b(ctx: RoundContext) -> BaselineResult:
     (Alg. 1 with that spec's penalty, from that spec's recoverable counterexamples), then Alg. 2
     towards it with the advantage fixed to 1; no Type-2. Anchored as C's Alg. 2 is."""
     t0 = time.perf_counter()
-    rec = ctx.recoverable_rows
+    recoverable = ctx.recoverable_rows
     pol_b, steps, subs = ctx.policies["start"], 0, 0
-    anchor = type1_anchor(ctx) if rec.any() else None
+    anchor = type1_anchor(ctx) if recoverable.any() else None
     for spec in ctx.specs:
-        rows = rec & np.array([c.spec == spec.name for c in ctx.counterexamples], dtype=bool)
+        rows = recoverable & np.array([c.spec == spec.name for c in ctx.counterexamples], dtype=bool)
         if not rows.any():
             continue
         starts = (ctx.params[rows], ctx.seeds_of_cex[rows])

@@ -112,13 +112,13 @@ def build_metrics(ctx: RoundContext, old_dir: Path) -> RunMetrics:
                "measure": measured.seconds, "loop": r["loop"]["seconds"], "replays": r["replays"]["seconds"]}
     if "certify" in r:
         seconds["certify"] = r["certify"]["seconds"]
-    rec = r["initial"].recoverable
+    recoverable = r["initial"].recoverable
     r_old, r_new = measured.return_old, measured.return_new
     first_pass = PolicyFigures("policies/safe", 1, measured.distance, (r_new / r_old) if r_old != 0 else None, r_old,
                                r_new, r["classify"].count())
     baselines = {}
     for key, b in (r["baselines"].results if "baselines" in r else {}).items():
-        baselines[key] = {"corrected_pct": corrected_pct(b.after.violated, rec),
+        baselines[key] = {"corrected_pct": corrected_pct(b.after.violated, recoverable),
                           "corrected_pct_all": corrected_pct_all(b.after.violated), "steps": int(b.steps),
                           "seconds": float(b.seconds), **b.details}
     return RunMetrics(

@@ -9,12 +9,27 @@ what an uninterrupted one would have.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 
 import numpy as np
 
 from marlrefine.envs.base import ParamSpace
 
 METHODS = ("bo", "random", "sobol")  # the falsifiers of make_falsifier, the one list of their names
+
+
+@dataclass(frozen=True)
+class BODefaults:
+    """The BO falsifier's defaults, defined once: ``BOFalsifier`` and ``[falsify]`` read them."""
+
+    initial: int = 10  # Sobol initial design
+    candidates: int = 2048  # Sobol candidate set of the acquisition
+    exclusion_radius: float = 0.05  # unit-cube ball removed around each counterexample; the dedup distance
+    mc_samples: int = 128
+    acquisition: str = "qlogei"
+
+
+BO = BODefaults()
 
 
 class Falsifier(ABC):

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from marlrefine.envs.base import ParamSpace
-from marlrefine.falsify.base import Falsifier
+from marlrefine.falsify.base import BO, Falsifier
 from marlrefine.falsify.sobol import sobol_points
 from marlrefine.specs import GPTree, compose
 
@@ -54,8 +54,9 @@ def numerical_failures() -> tuple[type[BaseException], ...]:
 class BOFalsifier(Falsifier):
     method = "bo"
 
-    def __init__(self, space: ParamSpace, seed: int = 0, initial: int = 10, candidates: int = 2048,
-                 exclusion_radius: float = 0.05, mc_samples: int = 128, acquisition: str = "qlogei",
+    def __init__(self, space: ParamSpace, seed: int = 0, initial: int = BO.initial, candidates: int = BO.candidates,
+                 exclusion_radius: float = BO.exclusion_radius, mc_samples: int = BO.mc_samples,
+                 acquisition: str = BO.acquisition,
                  composition: Callable[[int], GPTree | None] | None = None):
         """``composition(K)``: how the K columns told compose into the robustness (a spec's
         ``gp_tree``); None: their min."""
