@@ -11,6 +11,7 @@
                      [--backend local|ray] [--address auto|HOST:PORT] [--workers N] --out DIR
     marlrefine refine --run RUN [--policy DIR] [--config CONFIG]
     marlrefine baselines RUN
+    marlrefine explain RUN [--policy DIR] [--samples 200]
     marlrefine report RUN
     marlrefine check-env CONFIG [--copies 4] [--seed 0]
     marlrefine import sb3 MODEL.zip --config CONFIG --out DIR
@@ -300,6 +301,69 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     return 0
 
 
+MAX_EXPLAIN_SAMPLES = 100_000
+
+
+def cmd_explain(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from marlrefine.config import load_config
+    from marlrefine.explain import explain_run
+    from marlrefine.rl.checkpoint import load_checkpoint
+    from marlrefine.rundir import DirectoryLock, read_json
+
+    run = Path(args.run)
+    if not (run / "falsify").is_dir() and not (run / "certify").is_dir():
+        raise ConfigError(f"'{run}' has no falsify/ or certify/ directory; pass the --out of `marlrefine run`, "
+                          f"`falsify` or `certify`")
+    _positive("--samples", args.samples)
+    if args.samples > MAX_EXPLAIN_SAMPLES:
+        raise ConfigError(f"--samples must be at most {MAX_EXPLAIN_SAMPLES:,} rollouts per rule, got {args.samples}")
+    config = Path(args.config) if args.config else run / "config.toml"
+    if not config.is_file():
+        raise ConfigError(f"'{run}' has no config.toml; pass --config CONFIG (the config it was made with)")
+    cfg = load_config(config)
+    metrics = read_json(run / "metrics.json", "rerun the run") if (run / "metrics.json").exists() else {}
+    old = args.policy or (metrics.get("policy") if isinstance(metrics, dict) else None) or cfg.run.policy
+    if not old and (run / "policies" / "old").is_dir():
+        old = str(run / "policies" / "old")
+    arch = None
+    policies = {}
+    for name, directory in (("old", old), ("final", run / "policies" / "final")):
+        if directory and (Path(directory).is_dir() or directory == args.policy):  # a given --policy must load
+            policies[name] = load_checkpoint(directory, expect=arch)[0]
+            arch = policies[name].arch
+    with DirectoryLock(run):
+        out = explain_run(run, cfg, policies, samples=args.samples, seed=args.seed, progress=not args.quiet)
+        if (run / "metrics.json").exists():
+            from marlrefine.report.markdown import write_report
+            write_report(run)
+    space = cfg.probe_env.param_space
+    if not any(s["failures"] for s in out["specs"].values()):
+        print(f"no failure mode to explain: no evaluation in '{run}' violated a spec")
+        return 0
+    table = Table(title=f"failure modes in {run} (rates: failures inside the box, 95 % interval)")
+    for col in ("rule", "volume", "of failures", "precision", "recall", *(f"π_{k}" for k in policies)):
+        table.add_column(col, justify="left" if col == "rule" else "right")
+
+    def pct(x: float | None) -> str:
+        return "–" if x is None else f"{100 * x:.3g} %"
+
+    for spec, s in out["specs"].items():
+        for r in s["rules"]:
+            rates = [f"{pct(v['p'])} [{pct(v['low'])}, {pct(v['high'])}]" for v in r["rates"].values()]
+            table.add_row(r["rule"], pct(r["volume"]), pct(r["failures_share"]), pct(r["precision"]), pct(r["recall"]),
+                          *rates)
+        if not s["rules"] and s["failures"]:
+            table.add_row(f"{spec}: {s['failures']} failures, no rule found", "", "", "", "", *([""] * len(policies)))
+    Console().print(table)
+    held = {r["held_back"] for s in out["specs"].values() for r in s["rules"]}
+    print(f"precision and recall on: {', '.join(sorted(held)) or '–'} (exhaustive: every valid start; split: the 30 % "
+          f"of the evaluations held back); {space.dim} parameters; written {run}/explain.json")
+    return 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
     from marlrefine.sweep import run_sweep
@@ -489,6 +553,15 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("run", help="run directory of a `marlrefine run` (or `refine`)")
     bl.add_argument("--quiet", action="store_true", help="no progress bars")
     bl.set_defaults(func=cmd_baselines)
+
+    xp = sub.add_parser("explain", help="where each spec fails, as a few readable rules with their failure rates")
+    xp.add_argument("run", help="the --out of `marlrefine run`, `falsify` or `certify`")
+    xp.add_argument("--config", help="the config it was made with (default RUN/config.toml)")
+    xp.add_argument("--policy", help="π_old, to rate the rules under (default: the run's)")
+    xp.add_argument("--samples", type=int, default=200, help="rollouts per rule and policy for its rate (default 200)")
+    xp.add_argument("--seed", type=int, default=0, help="seed of the held-back split and the rate rollouts (default 0)")
+    xp.add_argument("--quiet", action="store_true", help="no progress bar")
+    xp.set_defaults(func=cmd_explain)
 
     rp = sub.add_parser("report", help="rebuild RUN/report.md and its figures")
     rp.add_argument("run", help="run directory")

@@ -13,7 +13,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from marlrefine.builders import env_from
+from marlrefine.envs.base import ParamSpace
 from marlrefine.errors import RunDirError
+from marlrefine.explain import read_explain
 from marlrefine.records import read_classified
 from marlrefine.report.plots import save_figure  # noqa: E402
 from marlrefine.rl.mappo import read_log  # noqa: E402
@@ -234,6 +236,67 @@ def certificate_lines(certificate: dict, fig: Path) -> list[str]:
     return lines
 
 
+def plot_failure_modes(run: Path, spec: str, rules: list[dict], space: ParamSpace, path: Path) -> Path | None:
+    """The campaign's evaluations of ``spec`` on the two parameters its rules constrain most
+    (violations in red), with each rule's box drawn over them (paper Fig. 4, two axes)."""
+    from matplotlib.patches import Rectangle
+
+    from marlrefine.falsify.store import read_records
+    from marlrefine.records import params_array
+
+    names, low, high = space.names, space.low, space.high
+    pad = np.where(space.integer, 0.45, 0.0)  # an integer box [2, 4] covers the points 2, 3 and 4
+    store = run / "falsify" / f"{spec}.jsonl"
+    if not rules or not store.exists() or len(names) < 2:
+        return None
+    records = read_records(store)
+    if not records:
+        return None
+    used = [n for r in rules for n in r["bounds"]]
+    axes = sorted(names, key=lambda n: (-used.count(n), names.index(n)))[:2]
+    ix, iy = names.index(axes[0]), names.index(axes[1])
+    params, _ = params_array(records, names)
+    bad = np.array([bool(r["violated"]) for r in records])
+    fig, ax = plt.subplots(figsize=(5.5, 4.5), dpi=110)
+    ax.scatter(params[~bad, ix], params[~bad, iy], s=8, c="0.7", label="satisfied")
+    ax.scatter(params[bad, ix], params[bad, iy], s=10, c="tab:red", label="violated")
+    for k, r in enumerate(rules):
+        (x0, x1), (y0, y1) = (r["bounds"].get(axes[i], (low[j], high[j])) for i, j in ((0, ix), (1, iy)))
+        x0, x1, y0, y1 = x0 - pad[ix], x1 + pad[ix], y0 - pad[iy], y1 + pad[iy]
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.8, color=f"C{k}",
+                               label=f"rule {k + 1}: precision {r['precision'] or 0:.2f}"))
+    ax.set_xlim(low[ix] - 2 * pad[ix], high[ix] + 2 * pad[ix])
+    ax.set_ylim(low[iy] - 2 * pad[iy], high[iy] + 2 * pad[iy])
+    ax.set(xlabel=axes[0], ylabel=axes[1], title=f"{spec}: failure modes over the campaign's evaluations")
+    ax.legend(fontsize=7, loc="best")
+    return save_figure(fig, path)
+
+
+def failure_mode_lines(run: Path, explain: dict, space: ParamSpace, fig: Path) -> list[str]:
+    """The report's section of ``marlrefine explain``: each spec's rules, and the picture."""
+    def pct(x: float | None) -> str:
+        return "–" if x is None else f"{100 * x:.3g} %"
+
+    lines = ["", "## Failure modes (`marlrefine explain`)", "",
+             "Where each spec fails, as boxes of the parameter space fitted by a depth-3 decision tree on the "
+             "campaign's (and the certificate's) evaluations. Precision and recall are on held-back evaluations; "
+             "the rates are π_old's and π_final's failures inside each box, with 95 % intervals.", "",
+             "| rule | volume | of failures | precision | recall | π_old | π_final |", "|---|---|---|---|---|---|---|"]
+    for spec, s in explain["specs"].items():
+        for r in s["rules"]:
+            rates = [f"{pct(r['rates'][k]['p'])} [{pct(r['rates'][k]['low'])}, {pct(r['rates'][k]['high'])}]"
+                     if k in r["rates"] else "–" for k in ("old", "final")]
+            lines.append(f"| {r['rule']} | {pct(r['volume'])} | {pct(r['failures_share'])} | {pct(r['precision'])} | "
+                         f"{pct(r['recall'])} | {rates[0]} | {rates[1]} |")
+        if not s["rules"]:
+            lines.append(f"| {spec}: {'no failure' if not s['failures'] else 'no rule found'} | | | | | | |")
+    for spec, s in explain["specs"].items():
+        picture = plot_failure_modes(run, spec, s["rules"], space, fig / f"explain_{spec}.png")
+        if picture is not None:
+            lines += ["", f"![{spec} failure modes](figures/explain_{spec}.png)"]
+    return lines
+
+
 def figures_text(p: dict, name: str) -> str:
     """One line of a refined policy's figures (``metrics.json``'s ``final`` or ``first_pass``)."""
     d, kept = p["distance"], p["return_kept"]
@@ -303,6 +366,11 @@ def write_report(run: str | Path) -> Path:
         lines += loop_lines(metrics["loop"], fig)
     if metrics.get("certificate"):
         lines += certificate_lines(metrics["certificate"], fig)
+    explain = read_explain(run)
+    if explain is not None:
+        from marlrefine.config import load_config
+
+        lines += failure_mode_lines(run, explain, load_config(run / "config.toml").probe_env.param_space, fig)
     if metrics.get("baselines"):
         lines += ["", "## Baselines (paper Fig. 5)", "",
                   "| policy | how | corrected, of the recoverable (%) | corrected, of all (%, the paper's basis) | "
