@@ -263,10 +263,13 @@ def box_rate(cfg: Config, policy: Policy, spec: Spec, space: ParamSpace, rule: R
 def explain_spec(cfg: Config, space: ParamSpace, spec: Spec, ev: Evaluations, policies: dict[str, Policy],
                  samples: int, seed: int = 0, exhaustive: tuple[np.ndarray, np.ndarray] | None = None) -> list[Rule]:
     """The rules of one spec, scored and rated. ``exhaustive``: (every valid point, π_old violates
-    it) on a finite space, the held-back set; otherwise 30 % of ``ev`` is held back."""
-    if exhaustive is not None:
-        fit, held = ev, Evaluations(exhaustive[0], exhaustive[1], np.ones(len(exhaustive[0])),
-                                    np.full(len(exhaustive[0]), "exhaustive"))
+    it) on a finite space, the held-back set, the rules then fitted on the campaign's evaluations
+    alone (an exact certificate would hold the answer); otherwise 30 % of ``ev`` is held back."""
+    if exhaustive is not None:  # fitted on the campaign alone, held back: every valid start
+        campaign = ev.rows(np.flatnonzero(ev.source == "campaign"))
+        fit = campaign if campaign.violated.any() else ev
+        held = Evaluations(exhaustive[0], exhaustive[1], np.ones(len(exhaustive[0])),
+                           np.full(len(exhaustive[0]), "exhaustive"))
         how = "exhaustive"
     else:
         order = np.random.default_rng(seed).permutation(len(ev.params))
