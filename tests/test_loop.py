@@ -100,6 +100,18 @@ def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
     assert final["certificate"] == m["certificate"]["final"]
     report = (path / "report.md").read_text()
     assert report.index(f"## π_final = π_{final['index']}") < report.index("## First pass")
+    # where the time went: every round's trainers and campaigns, from their own records and stores
+    cost = m["cost"]
+    assert [r["round"] for r in cost["rounds"]] == [0, 1] and "## Where the time went" in report
+    for r, directory in zip(cost["rounds"], (path, path / "rounds" / "1"), strict=True):
+        t1 = json.loads((directory / "phases" / "type1.json").read_text())
+        t2 = json.loads((directory / "phases" / "type2.json").read_text())
+        assert r["refinement_env_steps"] == t1["steps_sub"] + t1["steps_update"] + t2["steps"] > 0
+        stores = list((directory / "retest" / "falsify").glob("*.jsonl"))
+        records = [json.loads(x) for s in stores for x in s.read_text().splitlines()[1:]]
+        assert r["phases"]["campaign"]["env_steps"] == sum(x["steps"] for x in records) > 0
+        assert all(0 < x["steps"] <= 10 for x in records)  # an episode's steps, at most the grid's horizon
+    assert cost["total"]["env_steps"] == sum(p["env_steps"] or 0 for r in cost["rounds"] for p in r["phases"].values())
     # a rerun continues: nothing is recomputed, the record is the same
     again = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), path, progress=False)
     assert without_seconds(again["loop"]) == without_seconds(loop)

@@ -61,14 +61,14 @@ def evaluate_chunk(env, policy: Policy, spec: Spec, params: np.ndarray, seeds: n
     """One chunk of a falsification batch as plain arrays."""
     out = rollout_outcomes(env, policy, [spec], params, seeds, deterministic).specs[spec.name]
     return {"robustness": out.robustness, "conjuncts": out.conjuncts, "violated": out.violated,
-            "first_violation": out.first_violation, "agents": out.agents}
+            "first_violation": out.first_violation, "agents": out.agents, "steps": out.steps}
 
 
 def _join(parts: Sequence[dict]) -> SpecOutcome:
     cat = np.concatenate
     return SpecOutcome(cat([p["robustness"] for p in parts]), cat([p["conjuncts"] for p in parts]),
                        cat([p["violated"] for p in parts]), cat([p["first_violation"] for p in parts]),
-                       [a for p in parts for a in p["agents"]])
+                       [a for p in parts for a in p["agents"]], cat([p["steps"] for p in parts]))
 
 
 # --------------------------------------------------------------------------- #

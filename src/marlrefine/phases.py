@@ -582,10 +582,12 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         rounds.append(row)
         if not new:
             confirm_dir = ctx.dir.path / "confirm"
+            t_confirm = time.perf_counter()
             campaign(cfg, policy[0], confirm_dir, lc.confirm_method, cfg.falsify.seed + k, ctx.progress)
+            confirm_seconds = time.perf_counter() - t_confirm
             new = recoverable(cfg, policy[0], ctx.specs, read_counterexamples(confirm_dir / "counterexamples.json"))
             row.confirm = {"campaign": confirm_dir.relative_to(run.path).as_posix(), "method": lc.confirm_method,
-                           "found": _found(confirm_dir, cfg), "recoverable": len(new)}
+                           "found": _found(confirm_dir, cfg), "recoverable": len(new), "seconds": confirm_seconds}
             if not new:
                 clean = True
                 break

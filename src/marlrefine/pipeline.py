@@ -16,6 +16,7 @@ from typing import Any
 
 from marlrefine.builders import specs_from
 from marlrefine.config import Config, ConfigError
+from marlrefine.cost import run_cost
 from marlrefine.experiment import check_trained_on, require_specs
 from marlrefine.falsify.store import store_counts
 from marlrefine.metrics import corrected_pct, corrected_pct_all
@@ -127,7 +128,7 @@ def build_metrics(ctx: RoundContext, old_dir: Path) -> RunMetrics:
         seconds={k: round(v, 3) for k, v in seconds.items()}, baselines=baselines, replays=r["replays"]["replays"],
         loop={k: v for k, v in r["loop"].items() if k != "seconds"},
         certificate={k: v for k, v in r["certify"].items() if k != "seconds"} if "certify" in r else None,
-        numerics=numerics_report())
+        cost=run_cost(run.path, [s.name for s in run.cfg.specs], r["loop"], seconds), numerics=numerics_report())
 
 
 def final_figures(loop: Mapping[str, Any], first_pass: PolicyFigures) -> PolicyFigures:

@@ -349,6 +349,7 @@ class RunMetrics:
     replays: list[dict[str, Any]] = field(default_factory=list)
     loop: dict[str, Any] | None = None  # the rounds of the loop (marlrefine.loop), π_final, clean or not
     certificate: dict[str, Any] | None = None  # {"old"|"final": {spec|"any": {p, low, high, rollouts, method}}}
+    cost: dict[str, Any] | None = None  # seconds and env steps per phase and round (marlrefine.cost.run_cost)
     numerics: dict[str, Any] | None = None  # what computed it (marlrefine.numerics.numerics_report)
 
     def to_json(self) -> dict[str, Any]:
@@ -361,5 +362,6 @@ class RunMetrics:
             out["certificate"] = self.certificate
         out["first_pass"] = {**self.first_pass.to_json(), "specs": {k: v.to_json() for k, v in self.specs.items()},
                              "steps": self.steps}
-        out.update(baselines=self.baselines, seconds=self.seconds, replays=self.replays, numerics=self.numerics)
+        out.update(baselines=self.baselines, seconds=self.seconds, cost=self.cost, replays=self.replays,
+                   numerics=self.numerics)
         return out

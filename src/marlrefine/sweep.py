@@ -90,7 +90,8 @@ def refine_task(config: dict, policy: str, seed: int, out: str, inputs: str = ""
                "corrected": {k: v["corrected_pct"] for k, v in m.get("baselines", {}).items()},
                "corrected_all": {k: v.get("corrected_pct_all") for k, v in m.get("baselines", {}).items()},
                "steps": {k: v["steps"] for k, v in m.get("baselines", {}).items()},
-               "clean": loop.get("clean"), "refinement_rounds": loop.get("refinement_rounds"), "inputs": inputs}
+               "clean": loop.get("clean"), "refinement_rounds": loop.get("refinement_rounds"),
+               "cost": (m.get("cost") or {}).get("total"), "inputs": inputs}
     write_json(out_dir / "result.json", summary)
     return summary
 
@@ -183,6 +184,12 @@ def aggregate(results: dict[str, dict]) -> dict:
             "certified_any_final": _stats([r["certified_any"]["final"] for r in runs
                                            if (r.get("certified_any") or {}).get("final") is not None]),
             "certified_separate": sum(bool((r.get("certified_any") or {}).get("separate")) for r in runs),
+            # where the time went: each run's total seconds and counted env steps, and the
+            # refinement's env steps (π_sub + Alg. 2 + Type-2) per round
+            "cost_seconds": _stats([r["cost"]["seconds"] for r in runs if r.get("cost")]),
+            "cost_env_steps": _stats([r["cost"]["env_steps"] for r in runs if r.get("cost")]),
+            "refinement_env_steps_per_round": _stats([s for r in runs if r.get("cost")
+                                                      for s in r["cost"]["refinement_env_steps"]]),
         }
     return out
 
@@ -219,6 +226,9 @@ def markdown_table(agg: dict, failures: dict[str, str]) -> str:
             lines += ["", f"The loop came back clean in {r['clean']} of {r['seeds']} seeds (per seed: "
                           f"{r.get('clean_per_seed')}, refinement rounds {r.get('refinement_rounds_per_seed')}); "
                           f"refinement rounds to clean {_pm(r['rounds_to_clean'])}."]
+        if r.get("cost_seconds", {}).get("n"):
+            lines += ["", f"Cost per run: {_pm(r['cost_seconds'])} s, {_pm(r['cost_env_steps'], 0)} env steps counted; "
+                          f"refinement env steps per round {_pm(r['refinement_env_steps_per_round'], 0)}."]
         if r.get("certified_any_final", {}).get("n"):
             lines += ["", f"π_final's certified P(any spec fails) {_pm(r['certified_any_final'], 5)}; its interval "
                           f"lies below π_old's in {r['certified_separate']} of {r['seeds']} seeds."]

@@ -94,6 +94,7 @@ def run_campaign(evaluator: BatchEvaluator, falsifier: Falsifier, store: Evaluat
                 "params": row, "seed": int(seeds[k]), "robustness": float(out.robustness[k]),
                 "conjuncts": [float(v) for v in out.conjuncts[k]], "violated": bool(out.violated[k]),
                 "violation_step": int(out.first_violation[k]), "agents": out.agents[k],
+                **({"steps": int(out.steps[k])} if out.steps is not None else {}),
                 **({"fallback": True} if fell_back else {}),
             })
         store.append(recs)

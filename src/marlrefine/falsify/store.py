@@ -175,6 +175,7 @@ class StoreCounts:
     violated: int  # evaluations that violated the spec
     recoverable: int  # of those, violated after the initial state (the spec's own violation step > 0)
     fallbacks: int = 0  # batches that BO proposed space-filling because its GP fit failed numerically
+    env_steps: int = 0  # env steps of its evaluations (records written before they were counted: 0)
 
 
 def store_counts(path: str | os.PathLike[str]) -> StoreCounts:
@@ -182,4 +183,5 @@ def store_counts(path: str | os.PathLike[str]) -> StoreCounts:
     records = read_records(path) if Path(path).exists() else []
     return StoreCounts(len(records), sum(bool(r["violated"]) for r in records),
                        sum(bool(r["violated"]) and r["violation_step"] > 0 for r in records),
-                       len({r["batch"] for r in records if r.get("fallback")}))
+                       len({r["batch"] for r in records if r.get("fallback")}),
+                       sum(int(r.get("steps", 0)) for r in records))

@@ -297,6 +297,33 @@ def failure_mode_lines(run: Path, explain: dict, space: ParamSpace, fig: Path) -
     return lines
 
 
+COST_NAMES = {"falsify": "falsification (π_old)", "pi_sub": "Type-1 π_sub (Alg. 1)", "alg2": "Type-1 update (Alg. 2)",
+              "type2": "Type-2 (Alg. 3)", "baseline_A": "baseline A", "baseline_B": "baseline B",
+              "measure": "D_v and returns", "campaign": "campaign on the refined policy",
+              "confirmation": "confirmation campaign", "replays": "replays", "certify": "certificate"}
+
+
+def cost_lines(cost: dict | None, seconds: dict) -> list[str]:
+    """The report's "Where the time went": seconds and env steps per phase of every round."""
+    if not cost:  # a run made before costs were recorded
+        return ["", "## Time (s)", "", "| phase | seconds |", "|---|---|"] + [f"| {k} | {v:.1f} |"
+                                                                            for k, v in seconds.items()]
+    lines = ["", "## Where the time went", "", "| round | phase | seconds | env steps |", "|---|---|---|---|"]
+    for r in cost["rounds"]:
+        for name, p in r["phases"].items():
+            steps = "–" if p["env_steps"] is None else f"{p['env_steps']:,}"
+            secs = "–" if p["seconds"] is None else f"{p['seconds']:.1f}"
+            lines.append(f"| {r['round']} | {COST_NAMES.get(name, name)} | {secs} | {steps} |")
+    for name, p in cost["run"].items():
+        lines.append(f"| – | {COST_NAMES.get(name, name)} | {p['seconds']:.1f} | – |")
+    t = cost["total"]
+    per_round = ", ".join(f"{s:,}" for s in t["refinement_env_steps"])
+    lines += [f"| **total** | | **{t['seconds']:.1f}** | **{t['env_steps']:,}** (counted) |", "",
+              f"Refinement env steps (π_sub + Alg. 2 + Type-2) per round: {per_round}. D_v, the replays and the "
+              "certificate's rollouts are not counted in env steps."]
+    return lines
+
+
 def figures_text(p: dict, name: str) -> str:
     """One line of a refined policy's figures (``metrics.json``'s ``final`` or ``first_pass``)."""
     d, kept = p["distance"], p["return_kept"]
@@ -400,7 +427,6 @@ def write_report(run: str | Path) -> Path:
             p = ", ".join(f"{k} {v:.3g}" for k, v in r["params"].items())
             what = "unresolved after the loop" if r.get("unresolved") else r["class"]
             lines += [f"**{r['spec']}** ({what}; {p}; seed {r['seed']})", "", f"![{r['spec']}]({r['path']})", ""]
-    lines += ["", "## Time (s)", "", "| phase | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in metrics["seconds"].items()]
+    lines += cost_lines(metrics.get("cost"), metrics["seconds"])
     (run / "report.md").write_text("\n".join(lines) + "\n")
     return run / "report.md"

@@ -23,6 +23,7 @@ class SpecOutcome:
     violated: np.ndarray  # (n,) bool (Boolean semantics)
     first_violation: np.ndarray  # (n,) step index into s_0..s_T, -1 if never
     agents: list[list[int]]  # per episode, the agents the violation is attributed to
+    steps: np.ndarray | None = None  # (n,) env steps of each episode (the evaluation's cost)
 
 
 @dataclass
@@ -56,7 +57,7 @@ def spec_outcome(spec: Spec, ep: Episodes) -> SpecOutcome:
     robustness, conjuncts = spec.robustness(ep.signals, lengths), spec.conjunct_robustness(ep.signals, lengths)
     if not (np.isfinite(robustness).all() and np.isfinite(conjuncts).all()):
         raise non_finite_robustness(spec, ep, lengths, robustness, conjuncts)
-    return SpecOutcome(robustness, conjuncts, violated, first, agents)
+    return SpecOutcome(robustness, conjuncts, violated, first, agents, np.asarray(ep.lengths, dtype=np.int64))
 
 
 def non_finite_robustness(spec: Spec, ep: Episodes, lengths: np.ndarray, robustness: np.ndarray,
@@ -101,7 +102,8 @@ def rollout_outcomes(env: VecEnv, policy: Policy, specs: Sequence[Spec], params:
         per = [(spec_outcome(s, ep), k) for ep, k in parts]
         outs[s.name] = SpecOutcome(cat([o.robustness[k] for o, k in per]), cat([o.conjuncts[k] for o, k in per]),
                                    cat([o.violated[k] for o, k in per]), cat([o.first_violation[k] for o, k in per]),
-                                   [a for o, k in per for a in o.agents[k]])
+                                   [a for o, k in per for a in o.agents[k]],
+                                   cat([o.steps[k] for o, k in per if o.steps is not None]))
     measures = [(env.task_measures(ep.signals, ep.lengths), k) for ep, k in parts]
     task = {name: cat([m[name][k] for m, k in measures]) for name in measures[0][0]} if measures else {}
     return Outcomes(params, seeds, cat([ep.returns()[k] for ep, k in parts]), cat([ep.lengths[k] for ep, k in parts]),
