@@ -217,11 +217,14 @@ def markdown_table(agg: dict, failures: dict[str, str]) -> str:
             lines.append(f"| {spec} | " + " | ".join(_pm(cols[c]) for c in
                                                    ("found", "after_type1", "after_type2", "irrecoverable",
                                                     "retest_found")) + " |")
-        lines += ["", f"π_final: D_v {_pm(r['distance'], 2)} (normalised {_pm(r.get('distance_normalised'), 3)}); "
-                      f"return kept {_pm(r['return_kept'], 3)}; corrected % of the recoverable " +
-                  ", ".join(f"{k} {_pm(v)}" for k, v in r["corrected"].items()) + "; of all (the paper's basis) " +
-                  ", ".join(f"{k} {_pm(v)}" for k, v in r.get("corrected_all", {}).items()) + "; env steps " +
-                  ", ".join(f"{k} {_pm(v, 0)}" for k, v in r.get("steps", {}).items())]
+        text = (f"π_final: D_v {_pm(r['distance'], 2)} (normalised {_pm(r.get('distance_normalised'), 3)}); "
+                f"return kept {_pm(r['return_kept'], 3)}")
+        if r["corrected"]:  # the baselines ran ([refine] baselines, or `marlrefine baselines`)
+            text += ("; corrected % of the recoverable " + ", ".join(f"{k} {_pm(v)}" for k, v in r["corrected"].items())
+                     + "; of all (the paper's basis) "
+                     + ", ".join(f"{k} {_pm(v)}" for k, v in r.get("corrected_all", {}).items()) + "; env steps "
+                     + ", ".join(f"{k} {_pm(v, 0)}" for k, v in r.get("steps", {}).items()))
+        lines += ["", text + "."]
         if "clean" in r:
             lines += ["", f"The loop came back clean in {r['clean']} of {r['seeds']} seeds (per seed: "
                           f"{r.get('clean_per_seed')}, refinement rounds {r.get('refinement_rounds_per_seed')}); "
