@@ -213,9 +213,17 @@ def fit_rules(space: ParamSpace, spec: str, ev: Evaluations, max_depth: int = 3,
 
 
 def volume_share(space: ParamSpace, rule: Rule, seed: int = 0) -> float:
-    """The share of the valid points of the box inside ``rule``: counted on a finite space, else
-    estimated from :data:`VOLUME_SAMPLES` uniform draws."""
+    """The share of the valid points of the box inside ``rule``: counted on a finite space, the
+    product of the interval shares on a plain continuous box, else estimated from
+    :data:`VOLUME_SAMPLES` uniform draws (a constraint, or mixed integer parameters)."""
     points = space.grid(limit=1_000_000)
+    if points is None and space.constraint is None and not space.integer.any():  # a plain box: exact
+        share = 1.0
+        for name, (lo, hi) in rule.bounds.items():
+            i = space.names.index(name)
+            width = space.high[i] - space.low[i]
+            share *= (min(hi, space.high[i]) - max(lo, space.low[i])) / width if width > 0 else 1.0
+        return float(max(share, 0.0))
     if points is None:
         points = space.sample(VOLUME_SAMPLES, np.random.default_rng(seed))
     return float(rule.contains(space, points).mean()) if len(points) else 0.0

@@ -257,18 +257,33 @@ def plot_failure_modes(run: Path, spec: str, rules: list[dict], space: ParamSpac
     ix, iy = names.index(axes[0]), names.index(axes[1])
     params, _ = params_array(records, names)
     bad = np.array([bool(r["violated"]) for r in records])
-    fig, ax = plt.subplots(figsize=(5.5, 4.5), dpi=110)
-    ax.scatter(params[~bad, ix], params[~bad, iy], s=8, c="0.7", label="satisfied")
-    ax.scatter(params[bad, ix], params[bad, iy], s=10, c="tab:red", label="violated")
-    for k, r in enumerate(rules):
+    boxes = []
+    for r in rules:
         (x0, x1), (y0, y1) = (r["bounds"].get(axes[i], (low[j], high[j])) for i, j in ((0, ix), (1, iy)))
-        x0, x1, y0, y1 = x0 - pad[ix], x1 + pad[ix], y0 - pad[iy], y1 + pad[iy]
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.8, color=f"C{k}",
-                               label=f"rule {k + 1}: precision {r['precision'] or 0:.2f}"))
-    ax.set_xlim(low[ix] - 2 * pad[ix], high[ix] + 2 * pad[ix])
-    ax.set_ylim(low[iy] - 2 * pad[iy], high[iy] + 2 * pad[iy])
-    ax.set(xlabel=axes[0], ylabel=axes[1], title=f"{spec}: failure modes over the campaign's evaluations")
-    ax.legend(fontsize=7, loc="best")
+        boxes.append((x0 - pad[ix], x1 + pad[ix], y0 - pad[iy], y1 + pad[iy]))
+    full = (low[ix] - 2 * pad[ix], high[ix] + 2 * pad[ix], low[iy] - 2 * pad[iy], high[iy] + 2 * pad[iy])
+    # a second panel zoomed on the boxes when they are small beside the whole box
+    bx0, bx1 = min(b[0] for b in boxes), max(b[1] for b in boxes)
+    by0, by1 = min(b[2] for b in boxes), max(b[3] for b in boxes)
+    small = (bx1 - bx0) < 0.2 * (full[1] - full[0]) or (by1 - by0) < 0.2 * (full[3] - full[2])
+    views = [full]
+    if small:
+        mx, my = max(bx1 - bx0, 1e-9), max(by1 - by0, 1e-9)
+        views.append((max(full[0], bx0 - mx), min(full[1], bx1 + mx), max(full[2], by0 - my), min(full[3], by1 + my)))
+    fig, panels = plt.subplots(1, len(views), figsize=(5.5 * len(views), 4.5), dpi=110, squeeze=False)
+    for ax, (vx0, vx1, vy0, vy1) in zip(panels[0], views, strict=True):
+        ax.scatter(params[~bad, ix], params[~bad, iy], s=8, c="0.7", label="satisfied")
+        ax.scatter(params[bad, ix], params[bad, iy], s=10, c="tab:red", label="violated")
+        for k, (r, (x0, x1, y0, y1)) in enumerate(zip(rules, boxes, strict=True)):
+            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.8, color=f"C{k}",
+                                   label=f"rule {k + 1}: precision {r['precision'] or 0:.2f}"))
+        ax.set_xlim(vx0, vx1)
+        ax.set_ylim(vy0, vy1)
+        ax.set(xlabel=axes[0], ylabel=axes[1])
+    panels[0][0].set_title(f"{spec}: failure modes over the campaign's evaluations", fontsize=10)
+    if small:
+        panels[0][1].set_title("zoomed on the rules' boxes", fontsize=10)
+    panels[0][-1].legend(fontsize=7, loc="best")
     return save_figure(fig, path)
 
 
