@@ -181,3 +181,17 @@ def test_certify_into_a_run_directory_or_one_in_use_is_refused(finished, tmp_pat
     with DirectoryLock(tmp_path / "cert"):  # another certify is writing it
         one_line_error(capsys, certify + [str(tmp_path / "cert")], "in use")
     assert not (tmp_path / "cert" / "config.toml").exists()
+
+
+def test_a_full_disk_during_a_checkpoint_save_is_one_line_and_leaves_no_partial_file(tmp_path, capsys, monkeypatch):
+    import marlrefine.rl.checkpoint as checkpoint
+
+    def full_disk(obj, path):  # what torch.save raises when the disk fills mid-write
+        with open(path, "wb") as fh:
+            fh.write(b"PK\x03\x04partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 704 vs 598")
+
+    monkeypatch.setattr(checkpoint.torch, "save", full_disk)
+    one_line_error(capsys, ["train", "configs/gridworld.toml", "--out", str(tmp_path / "pol"), "--iterations", "1",
+                            "--quiet"], "the disk may be full")
+    assert not list((tmp_path / "pol").glob("*.tmp"))
