@@ -6,8 +6,8 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import POLICY, grid_config, grid_data, one_line_error, write_config
 
+from conftest import POLICY, grid_config, grid_data, one_line_error, write_config
 from marlrefine.cli import main
 from marlrefine.experiment import evaluate_policy
 from marlrefine.explain import Rule, box_space, fit_rules, run_evaluations
