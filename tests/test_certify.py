@@ -110,3 +110,34 @@ def test_certify_cli_table_and_errors(tmp_path, capsys):
 def test_exact_needs_a_finite_space(tmp_path, capsys):
     one_line_error(capsys, ["certify", "--policy", "policies/cacc", "--method", "exact", "--out", str(tmp_path)],
                    "needs a finite parameter space")
+
+
+def test_sequential_mc_stops_when_the_interval_separates_or_the_budget_is_spent(grid, tmp_path, capsys):
+    from marlrefine.certify.campaign import Sequential
+
+    cfg, policy, truth = grid  # π_old's exact P(any) is 0.587
+    settings = CertifyConfig(method="mc", samples=50)
+    easy = certify_policy(cfg, policy, tmp_path / "easy", settings, progress=False, sequential=Sequential(0.95, 200))
+    assert easy["sequential"]["stopped"] == "separated" and easy["sequential"]["stages"] == 1
+    assert easy["any"]["rollouts"] == 50 and easy["any"]["level"] == pytest.approx(1 - 0.05 / 4)
+    assert easy["any"]["high"] < 0.95 and easy["any"]["high"] > clopper_pearson(easy["any"]["violations"], 50)[1]
+    hard = certify_policy(cfg, policy, tmp_path / "hard", settings, progress=False, sequential=Sequential(0.01, 200))
+    assert hard["sequential"] == {"below": 0.01, "max_samples": 200, "stages": 4, "level": pytest.approx(0.9875),
+                                  "stopped": "max_samples"}
+    assert hard["any"]["rollouts"] == hard["any"]["estimated_from"] == 200
+    assert hard["any"]["low"] <= truth["any"] <= hard["any"]["high"]
+    lines = (tmp_path / "hard" / "certify" / "rollouts.jsonl").read_text().splitlines()
+    assert len(lines) == 1 + 200 and {json.loads(x)["stage"] for x in lines[1:]} == {0, 1, 2, 3}
+    # the first stage is the same draws as the easy run's: stages come from their own seeded streams
+    first = [json.loads(x)["params"] for x in lines[1:51]]
+    easy_lines = (tmp_path / "easy" / "certify" / "rollouts.jsonl").read_text().splitlines()[1:]
+    assert first == [json.loads(x)["params"] for x in easy_lines]
+    again = certify_policy(cfg, policy, tmp_path / "hard", settings, progress=False, sequential=Sequential(0.01, 200))
+    assert again == hard  # resumed from the store, nothing rolled out again
+    one_line_error(capsys, ["certify", "--policy", POLICY, "--method", "auto", "--below", "0.1", "--max-samples",
+                            "100", "--out", str(tmp_path / "x")], "needs method 'mc'")
+    one_line_error(capsys, ["certify", "--policy", POLICY, "--method", "mc", "--below", "0.1", "--out",
+                            str(tmp_path / "y")], "go together")
+    assert main(["certify", "--policy", POLICY, "--method", "mc", "--samples", "50", "--below", "0.95",
+                 "--max-samples", "200", "--quiet", "--out", str(tmp_path / "cli")]) == 0
+    assert "sequential: separated" in capsys.readouterr().out

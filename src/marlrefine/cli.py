@@ -214,7 +214,19 @@ def cmd_certify(args: argparse.Namespace) -> int:
             raise ConfigError(f"--hints '{args.hints}' has no falsify/ directory; pass the --out of a "
                               f"'marlrefine falsify' or 'run' of this policy")
         hints = falsification_hints(Path(args.hints), names=cfg.probe_env.param_space.names)
-    cert = certify_policy(cfg, policy, args.out, progress=not args.quiet, hints=hints)
+    sequential = None
+    if (args.below is None) != (args.max_samples is None):
+        raise ConfigError("--below and --max-samples go together: stages of --samples rollouts until the interval "
+                          "lies below --below, at most --max-samples")
+    if args.below is not None:
+        from marlrefine.certify.campaign import Sequential
+        from marlrefine.config import MAX_CERTIFY_SAMPLES
+
+        if args.max_samples > MAX_CERTIFY_SAMPLES:
+            raise ConfigError(f"--max-samples must be at most {MAX_CERTIFY_SAMPLES:,}, got {args.max_samples}")
+        sequential = Sequential(float(args.below), int(args.max_samples))
+    cert = certify_policy(cfg, policy, args.out, progress=not args.quiet, hints=hints, sequential=sequential)
+    stop = cert.pop("sequential", None)
     table = Table(title=f"violation probability of {args.policy} over the parameter box (uniform), 95 % interval")
     for col in ("spec", "p", "interval", "violations", "rollouts", "method"):
         table.add_column(col, justify="right" if col != "spec" else "left")
@@ -223,6 +235,11 @@ def cmd_certify(args: argparse.Namespace) -> int:
                       f"{c['rollouts']}" + (f" ({c['estimated_from']} in the estimate)"
                                             if c["estimated_from"] != c["rollouts"] else ""), c["method"])
     Console().print(table)
+    if stop is not None:
+        how = ("separated: P(any)'s upper bound lies below" if stop["stopped"] == "separated"
+               else "not separated: --max-samples spent, P(any)'s upper bound is not below")
+        print(f"sequential: {how} {stop['below']:.4g} after {stop['stages']} stage(s); intervals at level "
+              f"{stop['level']:.4f} (95 % over the {-(-stop['max_samples'] // cfg.certify.samples)} looks planned)")
     print(f"certificate: {args.out}/certificate.json; rollouts: {args.out}/certify/rollouts.jsonl")
     return 0
 
@@ -493,6 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exact enumeration (finite spaces), plain Monte Carlo with Clopper-Pearson intervals, or "
                         "cross-entropy importance sampling; auto (default): exact where finite, else is")
     c.add_argument("--seed", type=int, help="override certify.seed (default 0)")
+    c.add_argument("--below", type=float, help="sequential (method mc): add stages of --samples rollouts until "
+                   "P(any)'s upper bound lies below this, e.g. another policy's lower bound")
+    c.add_argument("--max-samples", type=int, help="sequential: the rollouts it may spend at most")
     c.add_argument("--hints", help="a falsification run directory (falsify/<spec>.jsonl) of this policy: 'is' "
                                    "starts its proposals at its lowest-robustness points")
     c.add_argument("--out", required=True, help="output directory; re-running the same command resumes it")

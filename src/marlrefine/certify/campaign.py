@@ -193,8 +193,23 @@ def _fit(space: ParamSpace, chain: list[dict], spec: str) -> Proposal:
                              np.array([r["weight"] for r in chain]))
 
 
-def _estimate(recs: list[dict], target, method: str, rollouts: int) -> dict:
-    """p, its 95 % interval, and ``rollouts`` (all of the run's, adaptation stages included)."""
+def _sequential_stages(rollouts: Rollouts, sampler: Sampler, samples: int,
+                       sequential: Sequential) -> tuple[list[dict], str]:
+    """Uniform stages of ``samples`` (stage k from its own seeded stream, so the union is i.i.d.
+    uniform) until P(any)'s upper bound at the Bonferroni level lies below ``sequential.below``:
+    the records, and "separated" or "max_samples"."""
+    records: list[dict] = []
+    for stage in range(sequential.looks(samples)):
+        n = min(samples, sequential.max_samples - len(records))
+        records += rollouts.stage(sampler.uniform(n, stage), stage, 0)
+        k = sum(any(r["violated"].values()) for r in records)
+        if clopper_pearson(k, len(records), sequential.level(samples))[1] < sequential.below:
+            return records, "separated"
+    return records, "max_samples"
+
+
+def _estimate(recs: list[dict], target, method: str, rollouts: int, level: float = 0.95) -> dict:
+    """p, its interval at ``level`` (95 %), and ``rollouts`` (all of the run's, adaptation stages included)."""
     hits = np.array([target(r) for r in recs], dtype=bool)
     n, k = len(recs), int(hits.sum())
     weights = np.array([r["weight"] for r in recs])
@@ -203,9 +218,9 @@ def _estimate(recs: list[dict], target, method: str, rollouts: int) -> dict:
         p, low, high = weighted_interval(weights, hits)
     else:
         p = k / n if n else 0.0
-        low, high = (p, p) if method == "exact" else clopper_pearson(k, n)
+        low, high = (p, p) if method == "exact" else clopper_pearson(k, n, level)
     return {"p": p, "low": low, "high": high, "rollouts": rollouts, "method": method, "violations": k,
-            "estimated_from": n}
+            "estimated_from": n, **({"level": level} if level != 0.95 else {})}
 
 
 def stage_size(samples: int, chains: int) -> int:
@@ -229,11 +244,31 @@ def falsification_hints(*campaigns: Path, names: tuple[str, ...], lowest: int = 
             for spec, recs in found.items()}
 
 
+@dataclass(frozen=True)
+class Sequential:
+    """Sequential Monte Carlo: stages of ``samples`` uniform rollouts until the upper end of
+    P(any spec fails)'s interval lies below ``below`` (e.g. another policy's lower end), or
+    ``max_samples`` rollouts are spent. Every look's Clopper–Pearson interval is taken at level
+    1 − 0.05 / K over the K = ⌈max_samples / samples⌉ looks planned (Bonferroni), so stopping at
+    the first look that separates keeps the 95 % guarantee."""
+
+    below: float
+    max_samples: int
+
+    def looks(self, samples: int) -> int:
+        return max(1, -(-self.max_samples // samples))
+
+    def level(self, samples: int) -> float:
+        return 1 - 0.05 / self.looks(samples)
+
+
 def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: CertifyConfig | None = None,
-                   progress: bool = True, hints: dict[str, np.ndarray] | None = None) -> dict:
+                   progress: bool = True, hints: dict[str, np.ndarray] | None = None,
+                   sequential: Sequential | None = None) -> dict:
     """The certificate of ``policy`` under ``settings`` (default ``cfg.certify``), resumable in
     ``out``; ``hints`` (per spec, params rows where it is known to fail or nearly) start the
-    importance sampler's chains there (:func:`falsification_hints`)."""
+    importance sampler's chains there (:func:`falsification_hints`); ``sequential`` (method mc
+    only) adds stages of rollouts until the interval lies below a bound (:class:`Sequential`)."""
     require_specs(cfg)
     s = settings or cfg.certify
     out = prepare_dir(out)
@@ -249,11 +284,19 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
     if method == "is" and total < least:
         raise ConfigError(f"certify: {total} samples are too few for importance sampling over {len(specs)} specs; "
                           f"give at least {least}")
+    if sequential is not None and method != "mc":
+        raise ConfigError(f"certify: sequential certification (--below) draws uniform stages: it needs method 'mc', "
+                          f"not '{method}'; pass --method mc")
+    if sequential is not None and not (0 < sequential.below <= 1 and sequential.max_samples >= total):
+        raise ConfigError(f"certify: --below must be a probability in (0, 1] and --max-samples at least --samples "
+                          f"({total}), got {sequential.below} and {sequential.max_samples}")
     hints = {k: v for k, v in (hints or {}).items() if k in {x.name for x in specs}} if method == "is" else {}
     identity = {"method": method, "samples": total, "seed": s.seed, "policy": policy_fingerprint(policy),
                 "env": {"id": cfg.env.id, **cfg.env.options}, "specs": [[x.name, x.scope, x.formula] for x in specs],
                 **({"sampler": SAMPLER_SETTINGS} if method == "is" else {}),
-                **({"hints": {k: v.tolist() for k, v in sorted(hints.items())}} if hints else {})}
+                **({"hints": {k: v.tolist() for k, v in sorted(hints.items())}} if hints else {}),
+                **({"sequential": {"below": sequential.below, "max_samples": sequential.max_samples}}
+                   if sequential else {})}
     if (out / "phases").is_dir() or (out / "inputs.json").exists():
         raise RunDirError(f"certify --out '{out}' is a run directory (a run writes its own certificate into "
                           f"certify/); pass another directory")
@@ -261,13 +304,22 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
         (out / "config.toml").write_text(cfg.to_toml())
         store = EvaluationStore(out / "certify" / "rollouts.jsonl", identity, FORMAT, rollout_problem)
         try:
-            with progress_bar(f"certify ({method})", total=total, enabled=progress) as bar:
-                final = _run_stages(Rollouts(store, env, policy, specs, s.seed, bar), sampler, specs, method, total,
-                                    hints)
+            planned = sequential.max_samples if sequential else total
+            with progress_bar(f"certify ({method})", total=planned, enabled=progress) as bar:
+                rollouts = Rollouts(store, env, policy, specs, s.seed, bar)
+                if sequential is None:
+                    final = _run_stages(rollouts, sampler, specs, method, total, hints)
+                else:
+                    final, stopped = _sequential_stages(rollouts, sampler, total, sequential)
         finally:
             env.close()
-    certificate = {x.name: _estimate(final, lambda r, n=x.name: r["violated"][n], method, total) for x in specs}
-    certificate["any"] = _estimate(final, lambda r: any(r["violated"].values()), method, total)
+    level = sequential.level(total) if sequential else 0.95
+    spent = len(final) if sequential else total
+    certificate = {x.name: _estimate(final, lambda r, n=x.name: r["violated"][n], method, spent, level) for x in specs}
+    certificate["any"] = _estimate(final, lambda r: any(r["violated"].values()), method, spent, level)
+    if sequential is not None:
+        certificate["sequential"] = {"below": sequential.below, "max_samples": sequential.max_samples,
+                                     "stages": len(final) // total, "level": level, "stopped": stopped}
     write_json(out / "certificate.json", certificate)
     return certificate
 
