@@ -122,8 +122,8 @@ def test_sequential_mc_stops_when_the_interval_separates_or_the_budget_is_spent(
     assert easy["any"]["rollouts"] == 50 and easy["any"]["level"] == pytest.approx(1 - 0.05 / 4)
     assert easy["any"]["high"] < 0.95 and easy["any"]["high"] > clopper_pearson(easy["any"]["violations"], 50)[1]
     hard = certify_policy(cfg, policy, tmp_path / "hard", settings, progress=False, sequential=Sequential(0.01, 200))
-    assert hard["sequential"] == {"below": 0.01, "max_samples": 200, "stages": 4, "level": pytest.approx(0.9875),
-                                  "stopped": "max_samples"}
+    assert hard["sequential"] == {"below": 0.01, "max_samples": 200, "stages": 4, "looks": 4,
+                                  "level": pytest.approx(0.9875), "stopped": "max_samples"}
     assert hard["any"]["rollouts"] == hard["any"]["estimated_from"] == 200
     assert hard["any"]["low"] <= truth["any"] <= hard["any"]["high"]
     lines = (tmp_path / "hard" / "certify" / "rollouts.jsonl").read_text().splitlines()

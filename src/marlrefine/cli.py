@@ -239,7 +239,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
         how = ("separated: P(any)'s upper bound lies below" if stop["stopped"] == "separated"
                else "not separated: --max-samples spent, P(any)'s upper bound is not below")
         print(f"sequential: {how} {stop['below']:.4g} after {stop['stages']} stage(s); intervals at level "
-              f"{stop['level']:.4f} (95 % over the {-(-stop['max_samples'] // cfg.certify.samples)} looks planned)")
+              f"{stop['level']:.4f} (95 % over the {stop['looks']} looks planned)")
     print(f"certificate: {args.out}/certificate.json; rollouts: {args.out}/certify/rollouts.jsonl")
     return 0
 

@@ -9,21 +9,20 @@ replays and the certificate roll out too, but their steps are not counted (None)
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from marlrefine.falsify.store import store_counts
+from marlrefine.rundir import read_json
 
 # the refinement proper, C's cost in the paper's Fig. 5: π_sub, Alg. 2 and Type-2
 REFINEMENT = ("pi_sub", "alg2", "type2")
 
 
 def _record(directory: Path, name: str) -> dict[str, Any]:
+    """A phase's record in ``directory`` ({} when the phase did not run there)."""
     path = directory / "phases" / f"{name}.json"
-    if not path.exists():
-        return {}
-    data = json.loads(path.read_text())
+    data = read_json(path, f"delete it to recompute phase '{name}', or rerun with --force") if path.exists() else {}
     return data if isinstance(data, dict) else {}
 
 

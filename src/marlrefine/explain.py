@@ -18,7 +18,6 @@ Per rule (:class:`Rule`):
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -146,17 +145,7 @@ def _certificate_records(path: Path) -> list[dict[str, Any]]:
     """The records of a certificate's final stage (the draws its estimate is made from)."""
     from marlrefine.certify.campaign import rollout_problem
 
-    lines = path.read_text().splitlines()[1:]
-    records: list[dict[str, Any]] = []
-    for k, line in enumerate(lines):
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            rec = None
-        if rec is None or rollout_problem(rec, len(records)):
-            raise RunDirError(f"'{path}' line {k + 2} is not a certification record; rerun `marlrefine certify` "
-                              f"(or the run) to rewrite it")
-        records.append(rec)
+    records = read_records(path, rollout_problem)
     last = max((r["stage"] for r in records), default=None)
     return [r for r in records if r["stage"] == last]
 
@@ -198,7 +187,6 @@ def fit_rules(space: ParamSpace, spec: str, ev: Evaluations, max_depth: int = 3,
         if int(np.argmax(t.value[node][0])) != 1 or not ev.violated[mine].any():
             continue
         box_lo, box_hi = space.low + lo * (space.high - space.low), space.low + hi * (space.high - space.low)
-        # the box's own evaluations bound it tighter than the split midpoints, where that is all it holds
         bounds = {}
         for i, name in enumerate(space.names):
             if lo[i] > 0 or hi[i] < 1:
@@ -268,16 +256,32 @@ def box_rate(cfg: Config, policy: Policy, spec: Spec, space: ParamSpace, rule: R
     return BoxRate(k / n, low, high, k, n, method)
 
 
+@dataclass(frozen=True)
+class Exhaustive:
+    """Every valid point of a finite space, and from which of them each policy violates the spec
+    (each policy rolled out once, then every rule's box read off by a mask)."""
+
+    points: np.ndarray  # (n, P)
+    violated: dict[str, np.ndarray]  # policy name -> (n,) bool
+
+    def rate(self, space: ParamSpace, rule: Rule, name: str) -> BoxRate:
+        """``name``'s exact failure rate over the valid points of ``rule``'s box."""
+        inside = rule.contains(space, self.points)
+        k, n = int((self.violated[name] & inside).sum()), int(inside.sum())
+        return BoxRate(k / n, k / n, k / n, k, n, "exact") if n else BoxRate(0.0, 0.0, 1.0, 0, 0, "exact")
+
+
 def explain_spec(cfg: Config, space: ParamSpace, spec: Spec, ev: Evaluations, policies: dict[str, Policy],
-                 samples: int, seed: int = 0, exhaustive: tuple[np.ndarray, np.ndarray] | None = None) -> list[Rule]:
-    """The rules of one spec, scored and rated. ``exhaustive``: (every valid point, π_old violates
-    it) on a finite space, the held-back set, the rules then fitted on the campaign's evaluations
-    alone (an exact certificate would hold the answer); otherwise 30 % of ``ev`` is held back."""
+                 samples: int, seed: int = 0, exhaustive: Exhaustive | None = None) -> list[Rule]:
+    """The rules of one spec, scored and rated. ``exhaustive`` (a finite space, π_old among its
+    policies): every valid point is the held-back set, the rules are fitted on the campaign's
+    evaluations alone (an exact certificate would hold the answer), and the rates are exact;
+    otherwise 30 % of ``ev`` is held back and the rates come from :func:`box_rate`."""
     if exhaustive is not None:  # fitted on the campaign alone, held back: every valid start
         campaign = ev.rows(np.flatnonzero(ev.source == "campaign"))
         fit = campaign if campaign.violated.any() else ev
-        held = Evaluations(exhaustive[0], exhaustive[1], np.ones(len(exhaustive[0])),
-                           np.full(len(exhaustive[0]), "exhaustive"))
+        n = len(exhaustive.points)
+        held = Evaluations(exhaustive.points, exhaustive.violated["old"], np.ones(n), np.full(n, "exhaustive"))
         how = "exhaustive"
     else:
         order = np.random.default_rng(seed).permutation(len(ev.params))
@@ -289,7 +293,8 @@ def explain_spec(cfg: Config, space: ParamSpace, spec: Spec, ev: Evaluations, po
     for rule in rules:
         rule.volume = volume_share(space, rule, seed)
         for name, policy in policies.items():
-            rule.rates[name] = box_rate(cfg, policy, spec, space, rule, samples, seed)
+            rule.rates[name] = (exhaustive.rate(space, rule, name) if exhaustive is not None
+                                else box_rate(cfg, policy, spec, space, rule, samples, seed))
     return rules
 
 
@@ -307,15 +312,17 @@ def explain_run(run: Path, cfg: Config, policies: dict[str, Policy], samples: in
 
     space = cfg.probe_env.param_space
     specs = specs_from(cfg)
-    points = space.grid(limit=100_000)
-    truth = None
-    if points is not None and "old" in policies:  # a finite space: π_old on every valid point
-        truth = evaluate_policy(cfg, policies["old"], params=points, seed=seed, specs=specs)
+    points = space.grid(limit=EXACT_LIMIT)
+    outcomes = {}
+    if points is not None and "old" in policies:  # a finite space: each policy on every valid point, once
+        outcomes = {name: evaluate_policy(cfg, policy, params=points, seed=seed, specs=specs).specs
+                    for name, policy in policies.items()}
     out: dict[str, Any] = {"format": FORMAT, "samples": samples, "seed": seed, "specs": {}}
     with progress_bar("explain", total=len(specs), enabled=progress) as bar:
         for spec in specs:
             ev = run_evaluations(run, spec.name, space.names)
-            exhaustive = None if truth is None or points is None else (points, truth.specs[spec.name].violated)
+            exhaustive = None if not outcomes or points is None else Exhaustive(
+                points, {name: o[spec.name].violated for name, o in outcomes.items()})
             rules = explain_spec(cfg, space, spec, ev, policies, samples, seed, exhaustive)
             out["specs"][spec.name] = {
                 "evaluations": int(len(ev.params)), "failures": int(ev.violated.sum()),

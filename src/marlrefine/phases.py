@@ -280,9 +280,9 @@ def falsify_phase(ctx: RoundContext) -> PlainRecord:
     given = ctx.dir.counterexamples_given
     spent = 0.0 if given else timed(lambda: falsify_policy(ctx.cfg, ctx.old[0], ctx.dir.path,
                                                            progress=ctx.progress))[1]
-    written = read_counterexamples(ctx.dir.path / "counterexamples.json")
     # the digest of what it wrote: `refine --run` on this run then knows the file is its own
-    return PlainRecord(seconds=spent, given=given, counterexamples=counterexample_digest([c.to_json() for c in written]))
+    return PlainRecord(seconds=spent, given=given,
+                       counterexamples=counterexample_digest(ctx.dir.path / "counterexamples.json"))
 
 
 def campaign(cfg: Config, policy: Policy, out: Path, method: str, seed: int, progress: bool) -> None:

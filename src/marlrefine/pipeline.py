@@ -59,8 +59,7 @@ def falsified_here(run: Path) -> bool:
     done = read_json(record, "delete it to recompute phase 'falsify', or rerun with --force")
     if not isinstance(done, dict) or done.get("given", True) or "counterexamples" not in done:
         return False
-    current = [c.to_json() for c in read_counterexamples(run / "counterexamples.json")]
-    return bool(done["counterexamples"] == counterexample_digest(current))
+    return bool(done["counterexamples"] == counterexample_digest(run / "counterexamples.json"))
 
 
 def _run_locked(run: RunDir, force: bool) -> dict[str, Any]:
@@ -71,7 +70,7 @@ def _run_locked(run: RunDir, force: bool) -> dict[str, Any]:
         given = load_checkpoint(cfg.run.policy, expect=run.arch)[:2]
     cex_given = None
     if run.counterexamples_given:
-        cex_given = counterexample_digest([c.to_json() for c in read_counterexamples(require_counterexamples(run.path))])
+        cex_given = counterexample_digest(require_counterexamples(run.path))
     run.reconcile(PHASES, phase_inputs(cfg, PHASES, policy_fingerprint(given[0]) if given else None, cex_given), force)
     (run.path / "config.toml").write_text(cfg.to_toml())
     ctx = RoundContext(run, 0, [], {"old": given} if given else {})

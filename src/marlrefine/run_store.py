@@ -38,6 +38,7 @@ from marlrefine.config import Config
 from marlrefine.envs.base import ParamSpace
 from marlrefine.errors import RunDirError
 from marlrefine.experiment import architecture_for
+from marlrefine.records import read_counterexamples
 from marlrefine.rl.checkpoint import CheckpointError, load_checkpoint, read_meta, save_checkpoint
 from marlrefine.rl.networks import Architecture, Critic, Policy
 from marlrefine.rundir import digest, read_json, write_json
@@ -82,9 +83,9 @@ class Phase:
     silent: bool = False
 
 
-def counterexample_digest(cex: list[dict[str, Any]]) -> str:
-    """What refinement reads of a given ``counterexamples.json``: spec, params and seed of each."""
-    return digest([[c["spec"], c["params"], c["seed"]] for c in cex])
+def counterexample_digest(path: Path) -> str:
+    """What refinement reads of a ``counterexamples.json``: spec, params and seed of each."""
+    return digest([[c.spec, c.params, c.seed] for c in read_counterexamples(path)])
 
 
 def _recorded(options: dict[str, Any], section: str) -> dict[str, Any]:

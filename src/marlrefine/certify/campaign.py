@@ -319,7 +319,8 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
     certificate["any"] = _estimate(final, lambda r: any(r["violated"].values()), method, spent, level)
     if sequential is not None:
         certificate["sequential"] = {"below": sequential.below, "max_samples": sequential.max_samples,
-                                     "stages": len(final) // total, "level": level, "stopped": stopped}
+                                     "stages": len(final) // total, "looks": sequential.looks(total), "level": level,
+                                     "stopped": stopped}
     write_json(out / "certificate.json", certificate)
     return certificate
 

@@ -111,13 +111,9 @@ class EvaluationStore:
         torn = body.pop() if body and not body[-1].endswith(b"\n") else b""
         records: list[dict[str, Any]] = []
         for k, line in enumerate(body):
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                raise self._damaged(k + 2, "not valid JSON") from None
-            problem = self.problem(rec, len(records))
+            rec, problem = parse_record(line, len(records), self.problem)
             if problem:
-                raise self._damaged(k + 2, f"not an evaluation record ({problem})")
+                raise self._damaged(k + 2, problem if rec is None else f"not an evaluation record ({problem})")
             records.append(rec)
         keep = len(records)  # whole batches only
         if records:
@@ -144,9 +140,21 @@ class EvaluationStore:
             os.fsync(fh.fileno())
 
 
-def read_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """The evaluation records of a finished store (header skipped), for reports and metrics; a line
-    that is not one is a one-line StoreError."""
+def parse_record(line: str | bytes, position: int, problem: Callable[[Any, int], str | None] = record_problem
+                 ) -> tuple[Any, str | None]:
+    """A store line as a record and why it is not the one expected at ``position`` (None: it is);
+    (None, "not valid JSON") for a line that does not parse."""
+    try:
+        rec = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None, "not valid JSON"
+    return rec, problem(rec, position)
+
+
+def read_records(path: str | os.PathLike[str], problem: Callable[[Any, int], str | None] = record_problem
+                 ) -> list[dict[str, Any]]:
+    """The records of a finished store (header skipped; ``problem`` checks each, an evaluation
+    record by default), for reports and metrics; a line that is not one is a one-line StoreError."""
     try:
         lines = Path(path).read_text().splitlines()
     except UnicodeDecodeError:
@@ -155,13 +163,9 @@ def read_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     for k, line in enumerate(lines[1:]):
         if not line.strip():
             continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            rec = None
-        problem = "not valid JSON" if rec is None else record_problem(rec, len(records))
-        if problem:
-            raise StoreError(f"'{path}' line {k + 2} is not an evaluation record ({problem}); delete that line "
+        rec, why = parse_record(line, len(records), problem)
+        if why:
+            raise StoreError(f"'{path}' line {k + 2} is not an evaluation record ({why}); delete that line "
                              f"(or the store, to recompute its campaign) and rerun")
         records.append(rec)
     return records
