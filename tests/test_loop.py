@@ -117,6 +117,27 @@ def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
     assert without_seconds(again["loop"]) == without_seconds(loop)
 
 
+def test_round_one_starts_its_sub_policy_from_round_zeros_and_records_its_update_rounds(two_rounds):
+    """[refine] sub_warm_start: round k's π_sub starts from round k-1's trained one (off: from
+    π_k's or fresh networks, as round 0); Alg. 2 records the rounds it ran (update_check)."""
+    import torch
+
+    from marlrefine.phases import RoundContext
+    from marlrefine.run_store import RunDir
+
+    path, m = two_rounds
+    for warm in (True, False):
+        cfg = grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}, refine={"sub_warm_start": warm})
+        run = RunDir(path, cfg, progress=False)
+        ctx = RoundContext(run, 1, [], {"old": run.load_policy("safe"), "start": run.load_policy("safe")})
+        start, _ = ctx.sub_networks()
+        trained, _ = run.load_policy("sub")
+        same = all(torch.equal(a, b) for a, b in zip(start.state_dict().values(), trained.state_dict().values()))
+        assert same == warm
+    t1 = json.loads((path / "phases" / "type1.json").read_text())
+    assert t1["steps_sub"] > 0 and 1 <= t1["update_rounds"] <= grid_config().refine.update_rounds
+
+
 def test_a_loop_killed_in_round_one_continues_there_to_the_same_end(two_rounds, tmp_path):
     path, m = two_rounds
     cut = tmp_path / "run"
@@ -186,3 +207,24 @@ def test_region_starts_join_type1_and_leave_the_default_inputs_alone(tmp_path):
     assert set(m["first_pass"]["specs"]) == {"flame", "collision"}  # the pass completed
     on, off = phase_inputs(grid_config(refine={"region_starts": 4}), PHASES), phase_inputs(grid_config(), PHASES)
     assert on["type1"] != off["type1"] and on["falsify"] == off["falsify"]
+
+
+def test_the_runs_certificate_of_pi_final_adds_stages_until_it_lies_below_pi_olds(tmp_path):
+    """[certify] max_rollouts: π_final's rollouts come in uniform stages of `samples` until its
+    P(any) interval lies below π_old's lower end (here at once: the grid's π_old fails about half
+    of the starts), its intervals at the Bonferroni level; the report and metrics say so."""
+    cfg = grid_config(certify={"method": "mc", "samples": 50, "max_rollouts": 200})
+    m = run_pipeline(cfg, tmp_path / "run", progress=False)
+    old, final = m["certificate"]["old"], m["certificate"]["final"]
+    assert old["any"]["method"] == "mc" and old["any"]["rollouts"] == 50 and "sequential" not in old
+    seq = final["sequential"]
+    assert seq["below"] == old["any"]["low"] and seq["max_samples"] == 200 and seq["looks"] == 4
+    assert seq["level"] == pytest.approx(1 - 0.05 / 4)
+    assert final["any"]["rollouts"] == 50 * seq["stages"]
+    separated = final["any"]["high"] < old["any"]["low"]
+    assert seq["stopped"] == ("separated" if separated else "max_samples")
+    assert separated or seq["stages"] == 4
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "π_final was certified in uniform stages" in report and m["final"]["certificate"] == final
+    with pytest.raises(ValueError, match="max_rollouts must be 0"):
+        grid_config(certify={"samples": 50, "max_rollouts": 20})

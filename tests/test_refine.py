@@ -197,9 +197,9 @@ def test_sub_policy_stops_once_converged_and_trains_on_otherwise():
     params = np.array([[5, 0, 5, 1]], float)
     calls = []
 
-    def converged_at_second_check(policy):
+    def converged_at_second_check(policy):  # the rows still failing: none at the second check
         calls.append(len(calls))
-        return len(calls) == 2
+        return np.array([], int) if len(calls) == 2 else np.array([0])
 
     torch.manual_seed(0)
     sub, critic = new_networks(architecture_for(env, load_config("configs/gridworld.toml")), 0)
@@ -210,6 +210,46 @@ def test_sub_policy_stops_once_converged_and_trains_on_otherwise():
     tr = train_sub_policy(env, sub, critic, specs=SPECS, params=params, seeds=np.zeros(1), train=cfg,
                           shaping=ShapingConfig(), progress=False)
     assert len(tr.history) == 20
+
+
+def test_focused_starts_give_half_of_the_draws_to_the_focus_rows():
+    from marlrefine.rl.rollout import ParamStarts
+
+    env = GridWorld(8)
+    starts = ParamStarts(np.array([[5, 0, 5, 1], [4, 0, 5, 1], [3, 0, 5, 1], [2, 0, 5, 1]], float), order="random")
+    rng = np.random.default_rng(0)
+    uniform = np.concatenate([starts.draw(env, rng, 1000)[0][:, 0] for _ in range(4)])
+    starts.focus = np.array([3])
+    focused = np.concatenate([starts.draw(env, rng, 1000)[0][:, 0] for _ in range(4)])
+    assert abs((uniform == 2).mean() - 0.25) < 0.03
+    assert abs((focused == 2).mean() - (0.5 + 0.5 * 0.25)) < 0.03  # half from row 3, the rest uniform
+    assert set(focused) == {2.0, 3.0, 4.0, 5.0}  # the other rows are still drawn
+
+
+def test_ratio_update_stops_once_converged_and_runs_every_round_otherwise():
+    """Alg. 2 with ``converged``: the update ends after the first round whose policy passes the
+    check (the smallest change that fixes the counterexamples); without it, all rounds run."""
+    from marlrefine.experiment import architecture_for, new_networks
+    from marlrefine.refine.type1 import PolicyUpdate, update_policy
+    from marlrefine.rl.ppo import PPOConfig
+
+    env = GridWorld(8)
+    params = np.array([[5, 0, 5, 1], [4, 0, 5, 1]], float)
+    old, old_critic = new_networks(architecture_for(env, load_config("configs/gridworld.toml")), 0)
+    sub, sub_critic = new_networks(architecture_for(env, load_config("configs/gridworld.toml")), 1)
+    settings = PolicyUpdate(ppo=PPOConfig(epochs=1), shaping=ShapingConfig(), rounds=5, rollouts=1, gamma=0.99,
+                            lam=0.95, seed=0)
+    calls = []
+
+    def converged_at_second_round(policy):
+        calls.append(policy)
+        return len(calls) == 2
+
+    run = dict(specs=SPECS, params=params, seeds=np.zeros(2, np.int64), settings=settings)
+    early, _, stats = update_policy(env, old, old_critic, sub, sub_critic, **run, converged=converged_at_second_round)
+    assert stats.rounds == 2 and len(calls) == 2 and calls[-1] is early
+    full, _, all_stats = update_policy(env, old, old_critic, sub, sub_critic, **run)
+    assert all_stats.rounds == 5 and all_stats.env_steps > stats.env_steps > 0
 
 
 def test_episode_beta_keeps_the_margin_and_satisfies_prop_4_6():

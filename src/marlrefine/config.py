@@ -143,7 +143,13 @@ class RefineConfig:
     # (marlrefine.falsify.regions), so it corrects regions, not only points (0: off)
     region_starts: int = 0
     region_probability: float = 0.2
-    update_rounds: int = 10  # Alg. 2: collect-with-π_sub + update-π_old rounds
+    # Round k >= 1's π_sub starts from round k-1's trained π_sub, which already avoids the earlier
+    # counterexamples of the union (false: from sub_init's networks every round)
+    sub_warm_start: bool = True
+    update_rounds: int = 10  # Alg. 2: collect-with-π_sub + update-π_old rounds, at most
+    # Alg. 2 stops after the first round whose π_updated violates none of the recoverable
+    # counterexamples (false: always update_rounds)
+    update_check: bool = True
     update_rollouts: int = 2  # batches of num_envs episodes per round
     type2_iterations: int = 300  # Alg. 3: PPO iterations of π_safe from saddle states
     type2_epsilon: float = 0.2  # Type-2 explores around π_updated with (1-ε)·π + ε·uniform
@@ -231,11 +237,19 @@ class CertifyConfig:
     samples: int = 1000  # rollouts per policy (exact: every valid point instead)
     seed: int = 0
     batch: int = 64  # rollouts vectorised at a time (and the store's crash granularity)
+    # The run's certify phase on a continuous box: π_final's rollouts added in uniform stages of
+    # `samples` until its P(any) interval lies below π_old's, at most this many (0: one
+    # certificate of `samples`, like π_old's; see certify.campaign.Sequential)
+    max_rollouts: int = 0
 
     def __post_init__(self):
         if self.method not in ("auto", "exact", "mc", "is"):
             raise ValueError(f"method must be auto, exact, mc or is, got '{self.method}'")
-        check_ranges(self, {"samples": Range(1, MAX_CERTIFY_SAMPLES), "batch": SIZE})
+        check_ranges(self, {"samples": Range(1, MAX_CERTIFY_SAMPLES), "batch": SIZE,
+                            "max_rollouts": Range(0, MAX_CERTIFY_SAMPLES)})
+        if self.max_rollouts and self.max_rollouts < self.samples:
+            raise ValueError(f"max_rollouts must be 0 (off) or at least samples ({self.samples}), "
+                             f"got {self.max_rollouts}")
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,8 @@ class Distance:
     n: int
     per_episode: np.ndarray
     normalised: dict[str, Any] | None = None  # mean, std of the normalised form (see policy_distance)
+    returns_old: np.ndarray | None = None  # (n,) each start's return under π_old and π_new, from the
+    returns_new: np.ndarray | None = None  # same rollouts (deterministic: what mean_return gives)
 
 
 def _padded_states(ep: Episodes, T: int) -> np.ndarray:
@@ -43,6 +45,7 @@ def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, s
     n = len(params)
     n_nominal = n if n_nominal is None else n_nominal
     per_l, sq_l, steps_l = list[np.ndarray](), list[np.ndarray](), list[np.ndarray]()
+    ret_old, ret_new = list[np.ndarray](), list[np.ndarray]()
     moments: np.ndarray | None = None
     offset = 0  # (count, Σ s, Σ s²) of π_old's visited nominal states; rows done
     for (ea, keep), (eb, _) in zip(rollout_batches(env, old, params, seeds), rollout_batches(env, new, params, seeds)):
@@ -51,6 +54,8 @@ def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, s
         per_l.append(np.sqrt((d ** 2).sum(axis=(1, 2)))[keep])
         sq_l.append((d ** 2).sum(axis=1)[keep])
         steps_l.append(np.full(len(per_l[-1]), T))
+        ret_old.append(ea.returns()[keep])
+        ret_new.append(eb.returns()[keep])
         rows = np.arange(len(ea.lengths))[keep]
         rows = rows[offset + rows < n_nominal]
         offset += len(per_l[-1])
@@ -66,7 +71,8 @@ def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, s
     sigma = np.where(sigma > 1e-8, sigma, 1.0)
     norm = np.sqrt((sq_per_dim / sigma ** 2).sum(axis=1) / (steps * sq_per_dim.shape[1]))
     return Distance(float(per.mean()), float(per.std()), n, per,
-                    {"mean": float(norm.mean()), "std": float(norm.std()), "n": n})
+                    {"mean": float(norm.mean()), "std": float(norm.std()), "n": n},
+                    np.concatenate(ret_old), np.concatenate(ret_new))
 
 
 def mean_return(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray) -> float:

@@ -44,7 +44,7 @@ from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.regions import predicted_violations
 from marlrefine.falsify.store import read_records, store_counts
 from marlrefine.loop import Round, choose_final, recoverable, trained_twice, union
-from marlrefine.metrics import mean_return, policy_distance
+from marlrefine.metrics import policy_distance
 from marlrefine.records import (
     BaselineResult,
     Classes,
@@ -179,6 +179,15 @@ class RoundContext:
         return env_from(self.cfg, max(1, min(64, len(self.counterexamples))))
 
     @cached_property
+    def sub_check_env(self) -> VecEnv:
+        """π_sub's convergence check: the replays of :attr:`eval_env` cut at ``[refine]
+        refine_horizon`` like its training episodes (π_sub only teaches Alg. 2 those first steps;
+        Alg. 2's check and every later one replay the whole horizon)."""
+        horizon = self.cfg.refine.refine_horizon
+        return env_from(self.cfg, max(1, min(64, len(self.counterexamples))), horizon=horizon) if horizon \
+            else self.eval_env
+
+    @cached_property
     def guard_env(self) -> VecEnv:
         """Replays of Type-2's guard starts (up to 64 copies)."""
         return env_from(self.cfg, max(1, min(64, self.cfg.refine.guard_episodes)))
@@ -217,6 +226,40 @@ class RoundContext:
         region = np.concatenate(predicted) if predicted else np.empty((0, space.dim))
         region_seeds = np.random.default_rng(self.seeds.region).integers(0, 2**31 - 1, size=len(region))
         return np.concatenate([params, region]), np.concatenate([seeds, region_seeds]), len(region)
+
+    def still_failing(self, rows: np.ndarray, specs: list[Spec] | None = None,
+                      env: VecEnv | None = None) -> Callable[[Policy], np.ndarray]:
+        """A check for an early stop: which of the counterexamples ``rows`` (positions among them)
+        does a policy still violate, on ``specs`` (default all), replayed in ``env`` (default
+        :attr:`eval_env`)? Each call replays first only those the last call found failing, and all
+        of them only when those pass; none means every one passes."""
+        specs = self.specs if specs is None else specs
+        env = self.eval_env if env is None else env
+        every = np.flatnonzero(rows)
+        failing: np.ndarray = np.arange(len(every))
+
+        def check(policy: Policy) -> np.ndarray:
+            nonlocal failing
+            if len(failing) < len(every):
+                at = every[failing]
+                still: np.ndarray = replay(env, policy, specs, self.params[at], self.seeds_of_cex[at]).violated
+                failing = failing[still]
+                if len(failing):
+                    return failing
+            failing = np.flatnonzero(replay(env, policy, specs, self.params[every], self.seeds_of_cex[every]).violated)
+            return failing
+
+        return check
+
+    def sub_networks(self) -> Networks:
+        """π_sub's first networks: round k-1's π_sub where that one was trained (``[refine]
+        sub_warm_start``, rounds k >= 1), else :meth:`start_networks`."""
+        if self.k > 0 and self.cfg.refine.sub_warm_start:
+            previous = self.run.round_dir(self.k - 1, self.cfg)
+            done = previous.done("type1")
+            if done is not None and done.get("steps_sub", 0) > 0 and (previous.path / "policies" / "sub").exists():
+                return previous.load_policy("sub")
+        return self.start_networks(self.seeds.sub_init)
 
     def anchor_env(self) -> VecEnv:
         return env_from(self.cfg, min(256, self.cfg.refine.anchor_episodes))
@@ -310,21 +353,18 @@ def sub_policy_phase(ctx: RoundContext, rows: np.ndarray, starts: tuple[np.ndarr
                      specs: list[Spec] | None = None, log: str = "sub.csv") -> MAPPOTrainer:
     """Alg. 1: π_sub trained from ``starts`` (params, seeds: the recoverable counterexamples
     ``rows``, and any predicted ones) with the penalty of ``specs`` (default all: φ_X), stopped
-    early once it violates none of them from ``rows``, checked every ``sub_check_every`` iterations."""
+    early once it violates none of them from ``rows`` within ``refine_horizon`` steps, checked every
+    ``sub_check_every`` iterations; between checks half of its starts are the rows it still fails."""
     rc = ctx.cfg.refine
-    specs = ctx.specs if specs is None else specs
-    sub, sub_critic = ctx.start_networks(ctx.seeds.sub_init)
+    sub, sub_critic = ctx.sub_networks()
     sub_cfg = rc.train_config(rc.sub_iterations, ctx.cfg.train)
     if rc.sub_check_every:
         sub_cfg = replace(sub_cfg, checkpoint_every=rc.sub_check_every)
-
-    def converged(policy: Policy) -> bool:
-        return not replay(ctx.eval_env, policy, specs, ctx.params[rows], ctx.seeds_of_cex[rows]).violated.any()
-
-    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=specs, params=starts[0],
-                            seeds=starts[1], train=sub_cfg, shaping=rc.shaping, progress=ctx.progress,
-                            log_path=ctx.dir.path / "logs" / log,
-                            converged=converged if rc.sub_check_every else None, jitter=rc.neighbourhood)
+    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=ctx.specs if specs is None else specs,
+                            params=starts[0], seeds=starts[1], train=sub_cfg, shaping=rc.shaping,
+                            progress=ctx.progress, log_path=ctx.dir.path / "logs" / log,
+                            converged=ctx.still_failing(rows, specs, ctx.sub_check_env) if rc.sub_check_every else None,
+                            jitter=rc.neighbourhood)
 
 
 def ratio_update_settings(ctx: RoundContext, advantage: str) -> PolicyUpdate:
@@ -335,12 +375,13 @@ def ratio_update_settings(ctx: RoundContext, advantage: str) -> PolicyUpdate:
 
 
 def ratio_update_phase(ctx: RoundContext, start: Networks, sub: Networks, starts: tuple[np.ndarray, np.ndarray],
-                       advantage: str = "sub", anchor: Anchor | None = None,
-                       specs: list[Spec] | None = None) -> tuple[Policy, Critic, UpdateStats]:
-    """Alg. 2: ``start`` (π_k) updated towards π_sub from ``starts`` (params, seeds; ``advantage="one"``: Policy B)."""
+                       advantage: str = "sub", anchor: Anchor | None = None, specs: list[Spec] | None = None,
+                       converged: Callable[[Policy], bool] | None = None) -> tuple[Policy, Critic, UpdateStats]:
+    """Alg. 2: ``start`` (π_k) updated towards π_sub from ``starts`` (params, seeds; ``advantage="one"``:
+    Policy B), stopped early once ``converged`` holds."""
     return update_policy(ctx.train_env, *start, *sub, specs=ctx.specs if specs is None else specs,
                          params=starts[0], seeds=starts[1], settings=ratio_update_settings(ctx, advantage),
-                         anchor=anchor)
+                         anchor=anchor, converged=converged)
 
 
 def type1_anchor(ctx: RoundContext) -> Anchor | None:
@@ -365,16 +406,20 @@ def type1_phase(ctx: RoundContext) -> Type1Result:
         starts = (params, seeds)
         trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, recoverable, starts))
         sub, sub_critic = trainer.policy, trainer.critic
+        failing = ctx.still_failing(recoverable)
+        check = (lambda policy: not len(failing(policy))) if ctx.cfg.refine.update_check else None
         (updated, updated_critic, stats), update_seconds = timed(lambda: ratio_update_phase(
-            ctx, ctx.policies["start"], (sub, sub_critic), starts, anchor=anchor))
+            ctx, ctx.policies["start"], (sub, sub_critic), starts, anchor=anchor, converged=check))
         steps = (trainer.env_steps, stats.env_steps, stats.positive, len(trainer.history))
         seconds = {"type1_sub": sub_seconds, "type1_update": update_seconds}
+        update_rounds: int | None = stats.rounds
     else:
         sub, sub_critic = ctx.start_networks(ctx.seeds.sub_init)
-        (updated, updated_critic), steps, seconds = ctx.policies["start"], (0, 0, 0, 0), {}
+        (updated, updated_critic), steps, seconds, update_rounds = ctx.policies["start"], (0, 0, 0, 0), {}, None
     ctx.save_policy("sub", sub, sub_critic, steps=steps[0])
     ctx.save_policy("updated", updated, updated_critic, steps=steps[1])
-    return Type1Result(*steps, seconds=seconds, after=ctx.recheck(updated), region_starts=predicted)
+    return Type1Result(*steps, seconds=seconds, after=ctx.recheck(updated), region_starts=predicted,
+                       update_rounds=update_rounds)
 
 
 # --------------------------------------------------------------------------- #
@@ -543,8 +588,9 @@ def measure_phase(ctx: RoundContext) -> Measurement:
     nominal, nominal_seeds = nominal_draws(env.param_space, cfg.refine.distance_episodes, rng)
     dist = policy_distance(env, old, safe, np.concatenate([nominal, ctx.params]),
                            np.concatenate([nominal_seeds, ctx.seeds_of_cex]), n_nominal=len(nominal))
-    r_old = mean_return(env, old, nominal, nominal_seeds)
-    r_new = mean_return(env, safe, nominal, nominal_seeds)
+    assert dist.returns_old is not None and dist.returns_new is not None
+    # the returns of the same deterministic rollouts (acting is batch-invariant: mean_return's values)
+    r_old, r_new = float(dist.returns_old[:len(nominal)].mean()), float(dist.returns_new[:len(nominal)].mean())
     return Measurement({"mean": dist.mean, "std": dist.std, "n": dist.n, "normalised": dist.normalised}, r_old, r_new,
                        time.perf_counter() - t0)
 
@@ -692,7 +738,7 @@ def certify_phase(ctx: RoundContext) -> PlainRecord:
     """The violation probability of π_old and π_final over the parameter box (``[certify]``), each
     a resumable certification under ``certify/<old|final>/``. Importance sampling starts from the
     lowest points of the campaigns on each policy (π_final's: the campaign of its round) and π_old's."""
-    from marlrefine.certify.campaign import certify_policy, falsification_hints
+    from marlrefine.certify.campaign import Sequential, certify_policy, falsification_hints
 
     t0 = time.perf_counter()
     out, loop = ctx.dir.path, ctx.records["loop"]
@@ -700,10 +746,21 @@ def certify_phase(ctx: RoundContext) -> PlainRecord:
     final_campaign = out / (rows[loop["final_round"]]["campaign"] if loop.get("final_round") in rows else "retest")
     names = ctx.param_space.names
     hints = {"old": falsification_hints(out, names=names), "final": falsification_hints(final_campaign, out, names=names)}
-    certificates = {name: certify_policy(ctx.cfg, policy, out / "certify" / name, progress=ctx.progress,
-                                         hints=hints[name])
-                    for name, policy in (("old", ctx.old[0]), ("final", ctx.policies["final"][0]))}
-    return PlainRecord(**certificates, seconds=time.perf_counter() - t0)
+    old = certify_policy(ctx.cfg, ctx.old[0], out / "certify" / "old", progress=ctx.progress, hints=hints["old"])
+    cfg, sequential = ctx.cfg, None
+    if sequential_certificate(cfg, old):
+        # π_final's rollouts in uniform stages until its interval lies below π_old's
+        cfg = replace(cfg, certify=replace(cfg.certify, method="mc"))
+        sequential = Sequential(old["any"]["low"], cfg.certify.max_rollouts)
+    final = certify_policy(cfg, ctx.policies["final"][0], out / "certify" / "final", progress=ctx.progress,
+                           hints=hints["final"], sequential=sequential)
+    return PlainRecord(old=old, final=final, seconds=time.perf_counter() - t0)
+
+
+def sequential_certificate(cfg: Config, old: dict[str, Any]) -> bool:
+    """Whether π_final is certified sequentially: ``[certify] max_rollouts`` set, a continuous box
+    (a finite one is enumerated exactly) and a π_old that fails somewhere (its lower end above 0)."""
+    return bool(cfg.certify.max_rollouts) and old["any"]["method"] != "exact" and old["any"]["low"] > 0
 
 
 # --------------------------------------------------------------------------- #

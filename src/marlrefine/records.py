@@ -212,6 +212,7 @@ class Type1Result:
     seconds: dict[str, float]  # "type1_sub", "type1_update"
     after: Replay  # π_updated on every counterexample
     region_starts: int = 0  # starts predicted to violate ([refine] region_starts) trained on beside them
+    update_rounds: int | None = None  # Alg. 2's rounds run (fewer than [refine] update_rounds: stopped early)
 
     def to_json(self) -> dict[str, Any]:
         out = {"steps_sub": self.steps_sub, "steps_update": self.steps_update,
@@ -219,12 +220,16 @@ class Type1Result:
                "seconds": dict(self.seconds), "after": self.after.to_json()}
         if self.region_starts:  # absent when off, so that earlier phase files read the same
             out["region_starts"] = self.region_starts
+        if self.update_rounds is not None:
+            out["update_rounds"] = self.update_rounds
         return out
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> Type1Result:
+        rounds = d.get("update_rounds")
         return cls(d["steps_sub"], d["steps_update"], d["positive_samples"], d["sub_iterations"], dict(d["seconds"]),
-                   Replay.from_json(d["after"]), int(d.get("region_starts", 0)))
+                   Replay.from_json(d["after"]), int(d.get("region_starts", 0)),
+                   None if rounds is None else int(rounds))
 
 
 @dataclass

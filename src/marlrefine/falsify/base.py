@@ -26,7 +26,7 @@ class BODefaults:
     candidates: int = 2048  # Sobol candidate set of the acquisition
     exclusion_radius: float = 0.05  # unit-cube ball removed around each counterexample; the dedup distance
     mc_samples: int = 128
-    acquisition: str = "qlogei"
+    acquisition: str = "fast"  # by measurement (BENCHMARKS.md): the recall of "qlogei" at a tenth of its time
 
 
 BO = BODefaults()

@@ -50,7 +50,7 @@ class UpdateStats:
 def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, *, specs: list[Spec], params: np.ndarray,
                      seeds: np.ndarray, train: TrainConfig, shaping: ShapingConfig, progress: bool = True,
                      log_path: str | Path | None = None, label: str = "type-1 sub-policy",
-                     converged: Callable[[Policy], bool] | None = None, jitter: float = 0.0) -> MAPPOTrainer:
+                     converged: Callable[[Policy], np.ndarray] | None = None, jitter: float = 0.0) -> MAPPOTrainer:
     """Alg. 1: train π_sub, V_sub in place from the counterexample starts.
 
     Args:
@@ -60,13 +60,19 @@ def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, *, specs: list
         params, seeds: (n, P) counterexample starts and (n,) their episode seeds.
         train: iterations, copies and PPO settings; ``train.checkpoint_every`` paces ``converged``.
         shaping: β and the penalty (:class:`ShapingConfig`).
-        converged: called on π_sub every ``train.checkpoint_every`` iterations; True stops training.
+        converged: called on π_sub every ``train.checkpoint_every`` iterations, the rows of ``params``
+            it still fails: none stops training, else half of the next starts come from them.
         jitter: also start from the counterexamples' neighbourhood (see :class:`ParamStarts`).
     """
-    trainer = MAPPOTrainer(env, policy, critic, train, ParamStarts(params, seeds, order="random", jitter=jitter),
-                           specs, type1_reward(shaping))
-    trainer.train(log_path, progress=progress, label=label,
-                  on_checkpoint=None if converged is None else (lambda tr: converged(tr.policy)))
+    starts = ParamStarts(params, seeds, order="random", jitter=jitter)
+    trainer = MAPPOTrainer(env, policy, critic, train, starts, specs, type1_reward(shaping))
+
+    def check(tr: MAPPOTrainer) -> bool:
+        assert converged is not None
+        starts.focus = converged(tr.policy)
+        return not len(starts.focus)
+
+    trainer.train(log_path, progress=progress, label=label, on_checkpoint=None if converged is None else check)
     return trainer
 
 
@@ -114,11 +120,14 @@ def trajectory_gate(ep: Episodes, gamma: float) -> torch.Tensor:
 
 def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub_critic: Critic, *,
                   specs: list[Spec], params: np.ndarray, seeds: np.ndarray, settings: PolicyUpdate,
-                  anchor: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[Policy, Critic, UpdateStats]:
+                  anchor: tuple[torch.Tensor, torch.Tensor] | None = None,
+                  converged: Callable[[Policy], bool] | None = None) -> tuple[Policy, Critic, UpdateStats]:
     """Alg. 2 on copies of π_old, V_old: the clipped surrogate with ratio π_old/π_sub (Eq. 4) on
     π_sub's actions from the counterexample starts ``params``/``seeds``; V_old regressed to the
     returns. ``anchor`` (state features, actions) of π_old where it is safe, weighted by
-    ``settings.ppo.anchor_coef``, keeps the update from moving π_old elsewhere (the minimal change)."""
+    ``settings.ppo.anchor_coef``, keeps the update from moving π_old elsewhere (the minimal change).
+    ``converged``, called on the updated policy after each round, stops the update when True: the
+    fewest rounds that fix the counterexamples, the smallest change."""
     s = settings
     policy, critic = copy.deepcopy(old), copy.deepcopy(old_critic)
     ppo = dataclasses.replace(s.ppo, normalize_advantage=False)  # all kept advantages are > 0: keep their sign
@@ -126,8 +135,9 @@ def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub
     rng = np.random.default_rng(s.seed)
     gen = torch.Generator().manual_seed(s.seed)
     start = ParamStarts(params, seeds, order="random", jitter=s.jitter)
-    steps = n_samples = n_positive = 0
+    steps = n_samples = n_positive = rounds = 0
     for _ in range(s.rounds):
+        rounds += 1
         batches = [collect_episodes(env, sub, start, rng, gen, critic=sub_critic, specs=specs,
                                     reward_shaping=type1_reward(s.shaping)) for _ in range(s.rollouts)]
         steps += sum(ep.num_steps for ep in batches)
@@ -147,4 +157,6 @@ def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub
         ppo_update(policy, critic, optimizer, samples, ppo, gen, n_agents=env.n_agents, anchor=anchor)
         policy.eval()
         critic.eval()
-    return policy, critic, UpdateStats(s.rounds, steps, n_samples, n_positive)
+        if converged is not None and converged(policy):
+            break
+    return policy, critic, UpdateStats(rounds, steps, n_samples, n_positive)

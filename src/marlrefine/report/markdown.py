@@ -226,11 +226,19 @@ def certificate_lines(certificate: dict, fig: Path) -> list[str]:
             sep = "separate" if (b["high"] < a["low"] or a["high"] < b["low"]) else "overlap"
         lines.append(f"| {name} | {a['p']:.4g} [{a['low']:.4g}, {a['high']:.4g}] | "
                      f"{b['p']:.4g} [{b['low']:.4g}, {b['high']:.4g}] | {sep} |")
-    some = next(iter(old.values()), None)
-    if some:
+    some, other = next(iter(old.values()), None), final.get("any")
+    if some and other and (some["method"], some["rollouts"]) != (other["method"], other["rollouts"]):
+        lines += ["", f"π_old: method `{some['method']}`, {some['rollouts']:,} rollouts ({some['estimated_from']:,} "
+                      f"in the estimate); π_final: method `{other['method']}`, {other['rollouts']:,} rollouts."]
+    elif some:
         lines += ["", f"Method `{some['method']}`, {some['rollouts']} rollouts per policy "
                       f"({some['estimated_from']} in the estimate). Overlapping intervals mean these rollouts "
                       "cannot tell the two policies apart on that spec: more samples would be needed."]
+    if (seq := final.get("sequential")) is not None:
+        how = sequential_text(seq, final["any"]["rollouts"])
+        lines += ["", f"π_final was certified in uniform stages (`[certify] max_rollouts`), {how}: its intervals "
+                      "are at that level, so that stopping at the first look that separates keeps the 95 % "
+                      "guarantee."]
     if plot_certificate(certificate, fig / "certificate.png"):
         lines += ["", "![certificate](figures/certificate.png)"]
     return lines
@@ -350,7 +358,18 @@ def figures_text(p: dict, name: str) -> str:
     cert = (p.get("certificate") or {}).get("any")
     if cert:
         text += f"; certified P(any spec fails) {cert['p']:.4g} [{cert['low']:.4g}, {cert['high']:.4g}]"
+        if (seq := (p.get("certificate") or {}).get("sequential")) is not None:
+            text += f" ({sequential_text(seq, cert['rollouts'])})"
     return text + "."
+
+
+def sequential_text(seq: dict, rollouts: int) -> str:
+    """Which way a sequential certificate (:class:`marlrefine.certify.campaign.Sequential`) ended."""
+    if seq["stopped"] == "separated":
+        return (f"sequential: below π_old's lower end {seq['below']:.4g} after {rollouts:,} rollouts, "
+                f"{seq['stages']} of {seq['looks']} looks at level {seq['level']:.4g}")
+    return (f"sequential: not below π_old's lower end {seq['below']:.4g} after the {rollouts:,} rollouts of "
+            f"max_rollouts, {seq['looks']} looks at level {seq['level']:.4g}")
 
 
 def classes_text(classes: dict | None) -> str:

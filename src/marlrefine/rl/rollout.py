@@ -78,7 +78,9 @@ class ParamStarts(DrawnStarts):
     ``order="cycle"`` walks the rows in order (evaluation, exhaustive checks);
     ``"random"`` draws rows uniformly with the rollout rng (training). ``jitter > 0`` moves
     half of the drawn rows by up to that fraction of each parameter's range (uniform, kept
-    valid): training on the neighbourhood of each counterexample, not just the point.
+    valid): training on the neighbourhood of each counterexample, not just the point. ``focus``
+    (row indices, set between draws): half of the ``"random"`` draws come from these rows, e.g.
+    the counterexamples a trainer still fails.
     """
 
     params: np.ndarray
@@ -86,6 +88,7 @@ class ParamStarts(DrawnStarts):
     order: str = "random"
     jitter: float = 0.0
     cursor: int = field(default=0, repr=False)  # the next row of a "cycle"
+    focus: np.ndarray | None = None
 
     def __post_init__(self):
         self.params = np.atleast_2d(np.asarray(self.params, dtype=np.float64))
@@ -97,6 +100,8 @@ class ParamStarts(DrawnStarts):
 
     def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
         rows, self.cursor = pick_rows(self.order, self.cursor, len(self.params), k, rng)
+        if self.order == "random" and self.focus is not None and len(self.focus):
+            rows = np.where(rng.random(k) < 0.5, self.focus[rng.integers(0, len(self.focus), size=k)], rows)
         params, seeds = self.params[rows], self.seeds[rows]
         if self.jitter > 0:
             space = env.param_space
