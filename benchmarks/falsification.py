@@ -27,7 +27,7 @@ from marlrefine.config import load_config
 from marlrefine.envs.base import ParamSpace
 from marlrefine.experiment import load_policy
 from marlrefine.falsify import BOFalsifier, make_falsifier
-from marlrefine.falsify.campaign import distinct_counterexamples, exhaustive_counterexamples, run_campaign
+from marlrefine.falsify.campaign import Campaign, distinct_counterexamples, exhaustive_counterexamples, run_campaign
 from marlrefine.falsify.store import EvaluationStore
 from marlrefine.parallel import LocalEvaluator
 
@@ -63,7 +63,8 @@ def main() -> None:
                     fa = falsifier(method, space, seed, f)
                     store = EvaluationStore(Path(tmp) / f"{spec.name}-{method}-{seed}.jsonl", {"seed": seed})
                     t0 = time.perf_counter()
-                    res = run_campaign(LocalEvaluator(env, policy, spec), fa, store, args.budget, args.batch, seed)
+                    res = run_campaign(LocalEvaluator(env, policy, spec),
+                                       Campaign(spec, fa, store, args.budget, args.batch, seed))
                     secs.append(time.perf_counter() - t0)
                     found = {tuple(int(v) for v in r["params"].values())
                              for r in distinct_counterexamples(res.records, space, f.exclusion_radius)}

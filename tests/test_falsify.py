@@ -66,9 +66,10 @@ def test_bo_excludes_a_ball_around_each_counterexample():
     assert f.violated.any()
 
 
-def test_bo_fit_failure_warns_and_falls_back(monkeypatch):
+@pytest.mark.parametrize("acquisition, fit", [("qlogei", "fit_model"), ("fast", "_fit_fast")])
+def test_bo_fit_failure_warns_and_falls_back(monkeypatch, acquisition, fit):
     space = ParamSpace(["a", "b"], [0, 0], [1, 1])
-    f = BOFalsifier(space, seed=0, initial=2)
+    f = BOFalsifier(space, seed=0, initial=2, acquisition=acquisition)
     x = f.ask(2)
     f.tell(x, toy(x))
 
@@ -77,7 +78,7 @@ def test_bo_fit_failure_warns_and_falls_back(monkeypatch):
     def not_psd():
         raise NotPSDError("matrix not positive definite")
 
-    monkeypatch.setattr(f, "fit_model", not_psd)
+    monkeypatch.setattr(f, fit, not_psd)
     with pytest.warns(BOFitWarning, match="space-filling"):
         y = f.ask(4)
     assert len(y) == 4 and f.fallbacks == 1
@@ -85,17 +86,17 @@ def test_bo_fit_failure_warns_and_falls_back(monkeypatch):
     def bug():  # anything but a documented numerical failure is not hidden
         raise AttributeError("a bug")
 
-    monkeypatch.setattr(f, "fit_model", bug)
+    monkeypatch.setattr(f, fit, bug)
     with pytest.raises(AttributeError, match="a bug"):
         f.ask(4)
 
 
 def test_a_fallback_batch_is_marked_in_the_store_and_counted(monkeypatch, tmp_path):
-    from marlrefine.falsify.campaign import run_campaign
+    from marlrefine.falsify.campaign import Campaign, run_campaign
     from marlrefine.falsify.store import EvaluationStore, read_records, store_counts
 
     space = ParamSpace(["a", "b"], [0, 0], [1, 1])
-    f = BOFalsifier(space, seed=0, initial=2)
+    f = BOFalsifier(space, seed=0, initial=2, acquisition="qlogei")
     calls = {"n": 0}
     real = f.fit_model
 
@@ -118,7 +119,7 @@ def test_a_fallback_batch_is_marked_in_the_store_and_counted(monkeypatch, tmp_pa
 
     store = EvaluationStore(tmp_path / "toy.jsonl", {"toy": 1})
     with pytest.warns(BOFitWarning):
-        run_campaign(Toy(), f, store, budget=8, batch=2, seed=0)
+        run_campaign(Toy(), Campaign(Toy.spec, f, store, budget=8, batch=2, seed=0))
     marked = sorted({r["batch"] for r in read_records(tmp_path / "toy.jsonl") if r.get("fallback")})
     assert len(marked) == 1 and store_counts(tmp_path / "toy.jsonl").fallbacks == 1
 
@@ -162,8 +163,9 @@ def test_both_bo_acquisitions_beat_random_are_seeded_and_keep_their_batch_apart(
 
 def test_bo_acquisition_is_validated_and_stays_out_of_old_store_identities(shipped):
     _, cfg = shipped
-    assert "acquisition" not in cfg.falsify.bo_options()  # default: stores made before the option resume
-    assert with_falsify(cfg, acquisition="fast").falsify.bo_options()["acquisition"] == "fast"
+    # "qlogei", the default until the option's default became "fast", stays out: its stores resume
+    assert "acquisition" not in with_falsify(cfg, acquisition="qlogei").falsify.bo_options()
+    assert cfg.falsify.acquisition == "fast" and cfg.falsify.bo_options()["acquisition"] == "fast"
     with pytest.raises(ValueError, match="acquisition must be"):
         BOFalsifier(ParamSpace(["a"], [0], [1]), acquisition="ucb")
     with pytest.raises(ValueError, match="acquisition must be"):

@@ -162,7 +162,7 @@ def test_a_killed_rollout_actor_is_restarted_and_the_campaign_unchanged(ray_clus
     """SIGKILL one Ray rollout actor mid-campaign: Ray restarts it and retries its chunk; the
     store equals the local one (an evaluation is a pure function of params and seed)."""
     from marlrefine.falsify import make_falsifier
-    from marlrefine.falsify.campaign import run_campaign
+    from marlrefine.falsify.campaign import Campaign, run_campaign
     from marlrefine.falsify.store import EvaluationStore
     from marlrefine.parallel import LocalEvaluator, RayEvaluator
 
@@ -174,7 +174,7 @@ def test_a_killed_rollout_actor_is_restarted_and_the_campaign_unchanged(ray_clus
         store = EvaluationStore(tmp_path / f"{name}.jsonl", {"test": 1})
         falsifier = make_falsifier("random", env_from(cfg, 1).param_space, 0)
         if name == "local":
-            run_campaign(LocalEvaluator(env_from(cfg, 4), policy, spec), falsifier, store, 40, 4, 0)
+            run_campaign(LocalEvaluator(env_from(cfg, 4), policy, spec), Campaign(spec, falsifier, store, 40, 4, 0))
         else:
             ev = RayEvaluator(cfg, policy, spec, 4, workers=2)
             import ray
@@ -187,7 +187,7 @@ def test_a_killed_rollout_actor_is_restarted_and_the_campaign_unchanged(ray_clus
                     os.kill(pid, signal.SIGKILL)
                     killed.append(pid)
 
-            run_campaign(ev, falsifier, store, 40, 4, 0, on_batch=kill_once)
+            run_campaign(ev, Campaign(spec, falsifier, store, 40, 4, 0), on_batch=kill_once)
             assert killed and ray.get(ev.actors[1].pid.remote()) != pid  # restarted in a new process
             ev.close()
         stores[name] = store.path.read_bytes()

@@ -29,15 +29,22 @@ from gymnasium import spaces
 
 from marlrefine.builders import env_from, spec_from, specs_from
 from marlrefine.config import Config
-from marlrefine.envs.base import EnvError, VecEnv
+from marlrefine.envs.base import EnvError, ParamSpace, VecEnv
 from marlrefine.experiment import check_policy_fits, require_specs
 from marlrefine.falsify import make_falsifier
-from marlrefine.falsify.campaign import BatchEvaluator, CampaignResult, run_campaign, write_counterexamples
+from marlrefine.falsify.campaign import (
+    BatchEvaluator,
+    Campaign,
+    CampaignResult,
+    run_campaign,
+    run_campaigns_together,
+    write_counterexamples,
+)
 from marlrefine.falsify.store import EvaluationStore
-from marlrefine.parallel import LocalEvaluator, RayEvaluator, ensure_ray
+from marlrefine.parallel import RayEvaluator, ensure_ray
 from marlrefine.progress import progress_bar
 from marlrefine.rl.checkpoint import policy_fingerprint
-from marlrefine.rl.networks import Policy
+from marlrefine.rl.networks import ActingPolicy, Policy
 from marlrefine.rundir import DirectoryLock, check_name, prepare_dir, write_json
 from marlrefine.specs import Spec
 
@@ -58,18 +65,24 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
         return _falsify_locked(cfg, policy, run, specs, progress, plots)
 
 
-def spec_campaign(evaluator: BatchEvaluator, run: Path, identity: dict[str, Any], budget: int, bo_options: dict[str, Any],
-                  progress: bool) -> CampaignResult:
-    """The resumable campaign of ``evaluator.spec`` in ``run/falsify/<spec>.jsonl``, with a progress
-    bar: ``identity`` (method, seed, batch, deterministic, policy, env; in that order) names the store
-    beside the spec, and BO (``bo_options``) composes its GPs by the spec's min / max tree."""
-    spec, method, seed, batch = evaluator.spec, identity["method"], identity["seed"], identity["batch"]
+def open_campaign(spec: Spec, space: ParamSpace, run: Path, identity: dict[str, Any], budget: int,
+                  bo_options: dict[str, Any]) -> Campaign:
+    """The resumable campaign of ``spec`` in ``run/falsify/<spec>.jsonl``: ``identity`` (method,
+    seed, batch, deterministic, policy, env; in that order) names the store beside the spec, and
+    BO (``bo_options``) composes its GPs by the spec's min / max tree."""
+    method, seed, batch = identity["method"], identity["seed"], identity["batch"]
     store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl",
                             {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, **identity,
                              **({"bo": bo_options} if method == "bo" else {})})
     options = {**bo_options, "composition": spec.gp_tree} if method == "bo" else {}
-    falsifier = make_falsifier(method, evaluator.param_space, seed, **options)
-    with progress_bar(f"falsify {spec.name} ({method})", total=budget, enabled=progress) as bar:
+    return Campaign(spec, make_falsifier(method, space, seed, **options), store, budget, batch, seed)
+
+
+def spec_campaign(evaluator: BatchEvaluator, run: Path, identity: dict[str, Any], budget: int, bo_options: dict[str, Any],
+                  progress: bool) -> CampaignResult:
+    """:func:`open_campaign` of ``evaluator.spec`` run to its end by ``evaluator`` (Ray), with a progress bar."""
+    campaign = open_campaign(evaluator.spec, evaluator.param_space, run, identity, budget, bo_options)
+    with progress_bar(f"falsify {evaluator.spec.name} ({identity['method']})", total=budget, enabled=progress) as bar:
         done = [0]
 
         def on_batch(res: CampaignResult) -> None:
@@ -77,7 +90,26 @@ def spec_campaign(evaluator: BatchEvaluator, run: Path, identity: dict[str, Any]
                         n=res.evaluations - done[0])
             done[0] = res.evaluations
 
-        return run_campaign(evaluator, falsifier, store, budget, batch, seed, on_batch)
+        return run_campaign(evaluator, campaign, on_batch)
+
+
+def campaigns_together(env: VecEnv, policy: ActingPolicy, campaigns: list[Campaign], deterministic: bool,
+                       progress: bool) -> dict[str, CampaignResult]:
+    """Every spec's campaign in lock-step on ``env`` (:func:`run_campaigns_together`: one rollout
+    per round for all of them), with one progress bar."""
+    method = campaigns[0].falsifier.method
+    with progress_bar(f"falsify {len(campaigns)} spec{'s' if len(campaigns) > 1 else ''} ({method})",
+                      total=sum(c.budget for c in campaigns), enabled=progress) as bar:
+        done = {c.spec.name: 0 for c in campaigns}
+
+        def on_batch(campaign: Campaign) -> None:
+            res = campaign.result
+            bar.advance("counterexamples " + "  ".join(f"{c.spec.name} {len(c.result.violations)}" for c in campaigns),
+                        n=res.evaluations - done[res.spec])
+            done[res.spec] = res.evaluations
+
+        run_campaigns_together(env, policy, campaigns, deterministic, on_batch)
+    return {c.spec.name: c.result for c in campaigns}
 
 
 def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], progress: bool,
@@ -86,32 +118,35 @@ def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], p
 
     f = cfg.falsify
     local = cfg.parallel.backend == "local"
-    env = env_from(cfg, f.batch) if local else cfg.probe_env  # ray: the actors hold the envs
+    # local: every spec's batch in one rollout; ray: the actors hold the envs
+    env = env_from(cfg, f.batch * len(specs)) if local else cfg.probe_env
     check_policy_fits(cfg, policy, env=env)
     (run / "config.toml").write_text(cfg.to_toml())
-    param = f.plot_param or env.param_space.names[0]
-    fingerprint = policy_fingerprint(policy)
-    evaluator: LocalEvaluator | RayEvaluator
-    if local:
-        evaluator = LocalEvaluator(env, policy, specs[0], f.deterministic)
-    else:
-        ensure_ray(cfg.parallel)
-        evaluator = RayEvaluator(cfg, policy, specs[0], f.batch, f.deterministic, cfg.parallel.workers)
-    results = {}
+    space = env.param_space
+    param = f.plot_param or space.names[0]
+    identity = {"method": f.method, "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic,
+                "policy": policy_fingerprint(policy), "env": {"id": cfg.env.id, **cfg.env.options}}
+    bo_options = f.bo_options() if f.method == "bo" else {}
     try:
-        for spec in specs:
-            identity = {"method": f.method, "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic,
-                        "policy": fingerprint, "env": {"id": cfg.env.id, **cfg.env.options}}
-            results[spec.name] = spec_campaign(evaluator.with_spec(spec), run, identity, f.budget,
-                                               f.bo_options() if f.method == "bo" else {}, progress)
-            if plots and results[spec.name].records:
-                plot_falsification(results[spec.name].records, param, run / "figures" / f"falsify_{spec.name}.png",
-                                   f"{cfg.env.id} / {spec.name}: {f.method}, {results[spec.name].evaluations} evaluations")
+        if local:
+            campaigns = [open_campaign(spec, space, run, identity, f.budget, bo_options) for spec in specs]
+            results = campaigns_together(env, policy, campaigns, f.deterministic, progress)
+        else:
+            ensure_ray(cfg.parallel)
+            evaluator = RayEvaluator(cfg, policy, specs[0], f.batch, f.deterministic, cfg.parallel.workers)
+            try:
+                results = {spec.name: spec_campaign(evaluator.with_spec(spec), run, identity, f.budget, bo_options,
+                                                    progress) for spec in specs}
+            finally:
+                evaluator.close()
     finally:
-        evaluator.close()
-        space = env.param_space
         # forked env workers inherit the store lock's descriptor: stop them while it is held
         env.close()
+    if plots:
+        for name, res in results.items():
+            if res.records:
+                plot_falsification(res.records, param, run / "figures" / f"falsify_{name}.png",
+                                   f"{cfg.env.id} / {name}: {f.method}, {res.evaluations} evaluations")
     write_counterexamples(run, results, space, f.exclusion_radius)
     return results
 
@@ -129,7 +164,7 @@ class CallablePolicy:
         return np.asarray(obs, dtype=np.float32)
 
     def act(self, obs: np.ndarray, deterministic: bool = True, generator: torch.Generator | None = None,
-            epsilon: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+            epsilon: float = 0.0, log_prob: bool = True) -> tuple[np.ndarray, np.ndarray]:
         actions = np.asarray(self.fn(np.asarray(obs)))
         want = np.shape(obs)[:2] + self._shape
         if actions.shape != want:
@@ -154,7 +189,7 @@ def falsify(policy: Callable[[np.ndarray], np.ndarray] | Policy, env: VecEnv | C
         raise ValueError("falsify: give at least one Spec")
     for spec in specs:
         check_name(spec.name, "spec name")
-    vec = env if isinstance(env, VecEnv) else env(batch)
+    vec = env if isinstance(env, VecEnv) else env(batch * len(specs))  # every spec's batch in one rollout
     if not isinstance(vec, VecEnv):
         raise EnvError(f"falsify: env must be a VecEnv or a factory returning one, got {type(vec).__name__}; wrap a "
                        f"PettingZoo ParallelEnv in marlrefine.envs.pettingzoo.ParallelEnvVec")
@@ -170,15 +205,13 @@ def falsify(policy: Callable[[np.ndarray], np.ndarray] | Policy, env: VecEnv | C
         raise TypeError(f"falsify: policy must be a callable obs -> actions or a marlrefine Policy, "
                         f"got {type(policy).__name__}")
     run = prepare_dir(out, "out")
-    results = {}
     with DirectoryLock(run / "falsify", "falsification store"):
         write_json(run / "source.json", {"policy": policy_name, "black_box": not isinstance(policy, Policy),
                                          "env": vec.env_id, "specs": [s.name for s in specs]})
-        evaluator = LocalEvaluator(vec, acting, specs[0], deterministic=True)
-        for spec in specs:
-            identity = {"method": method, "seed": seed, "batch": batch, "deterministic": True, "policy": policy_name,
-                        "env": {"id": vec.env_id, "space": repr(vec.param_space)}}
-            results[spec.name] = spec_campaign(evaluator.with_spec(spec), run, identity, budget, bo_options, progress)
+        identity = {"method": method, "seed": seed, "batch": batch, "deterministic": True, "policy": policy_name,
+                    "env": {"id": vec.env_id, "space": repr(vec.param_space)}}
+        campaigns = [open_campaign(spec, vec.param_space, run, identity, budget, bo_options) for spec in specs]
+        results = campaigns_together(vec, acting, campaigns, True, progress)
         write_counterexamples(run, results, vec.param_space, bo_options.get("exclusion_radius", 0.05))
     return results
 

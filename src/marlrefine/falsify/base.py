@@ -36,6 +36,10 @@ class Falsifier(ABC):
     """Base class: history, de-duplication and validity filtering."""
 
     method: str = "base"
+    # True where ask() depends on the asks before it, not only on what was told (BO's fast
+    # acquisition warm-starts each GP fit from the last): a resumed campaign then asks again for
+    # each stored batch before telling it, so that it continues as the uninterrupted one would
+    history_dependent: bool = False
 
     def __init__(self, space: ParamSpace, seed: int = 0):
         self.space, self.seed = space, int(seed)

@@ -67,6 +67,7 @@ class BOFalsifier(Falsifier):
         if acquisition not in ACQUISITIONS:
             raise ValueError(f"bo: acquisition must be one of {', '.join(ACQUISITIONS)}, got '{acquisition}'")
         self.acquisition = acquisition
+        self.history_dependent = acquisition == "fast"
         self._hypers: list[dict] | None = None  # the last fit's GP hyper-parameters (fast: warm start)
         self.initial, self.n_candidates = int(initial), int(candidates)
         self.exclusion_radius, self.mc_samples = float(exclusion_radius), int(mc_samples)

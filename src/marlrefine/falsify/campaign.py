@@ -5,6 +5,7 @@ a batch evaluator (one vectorised rollout in this process, or split over Ray act
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +19,7 @@ from marlrefine.falsify.base import Falsifier
 from marlrefine.falsify.store import EvaluationStore
 from marlrefine.records import Counterexample, params_array
 from marlrefine.rl.evaluate import SpecOutcome, rollout_outcomes
-from marlrefine.rl.networks import Policy
+from marlrefine.rl.networks import ActingPolicy, Policy
 from marlrefine.specs import Spec
 
 
@@ -60,49 +61,113 @@ class CampaignResult:
         return min((r["robustness"] for r in self.records), default=float("nan"))
 
 
-def run_campaign(evaluator: BatchEvaluator, falsifier: Falsifier, store: EvaluationStore, budget: int, batch: int,
-                 seed: int, on_batch: Callable[[CampaignResult], None] | None = None) -> CampaignResult:
-    """Resume from ``store``, then evaluate until ``budget`` (or the space is exhausted), ``batch``
-    starts at a time (the evaluator's rollout width)."""
-    space: ParamSpace = evaluator.param_space
-    spec = evaluator.spec
-    result = CampaignResult(spec.name, falsifier.method, store.load())
-    if len(result.records) > budget:
-        logging.getLogger("marlrefine").warning(
-            f"note: '{store.path}' already holds {len(result.records)} evaluations, more than the budget of "
-            f"{budget}; nothing new is evaluated and all {len(result.records)} are reported")
-    for group in _batches(result.records):
-        falsifier.tell(params_array(group, space.names)[0],
-                       np.array([r["conjuncts"] for r in group]), np.array([r["violated"] for r in group]))
-    if on_batch is not None and result.records:
-        on_batch(result)
-    while len(result.records) < budget:
-        n = min(batch, budget - len(result.records))
-        fallbacks = getattr(falsifier, "fallbacks", 0)
-        params = falsifier.ask(n)
-        fell_back = getattr(falsifier, "fallbacks", 0) > fallbacks  # BO proposed this batch space-filling
+class Campaign:
+    """One spec's resumable campaign, a batch at a time: :meth:`propose` the next starts (None when
+    the budget is spent or the integer space exhausted), evaluate them anywhere, :meth:`record`
+    the outcome. :func:`run_campaign` drives one; :func:`run_campaigns_together` several in one
+    rollout (the same records: acting and env steps are batch-invariant)."""
+
+    def __init__(self, spec: Spec, falsifier: Falsifier, store: EvaluationStore, budget: int, batch: int, seed: int):
+        self.spec, self.falsifier, self.store = spec, falsifier, store
+        self.budget, self.batch, self.seed = budget, batch, seed
+        self.result = CampaignResult(spec.name, falsifier.method, store.load())
+        if len(self.result.records) > budget:
+            logging.getLogger("marlrefine").warning(
+                f"note: '{store.path}' already holds {len(self.result.records)} evaluations, more than the budget of "
+                f"{budget}; nothing new is evaluated and all {len(self.result.records)} are reported")
+        space = falsifier.space
+        # continuing a history-dependent falsifier: ask for each stored batch again (the same rows,
+        # by determinism) before telling it; stop re-asking at the first batch it would not propose
+        reask = falsifier.history_dependent and len(self.result.records) < budget
+        for group in _batches(self.result.records):
+            params = params_array(group, space.names)[0]
+            if reask:
+                with warnings.catch_warnings():  # a fallback was warned about when the batch was made
+                    warnings.simplefilter("ignore")
+                    reask = np.array_equal(falsifier.ask(len(group)), params)
+            falsifier.tell(params, np.array([r["conjuncts"] for r in group]), np.array([r["violated"] for r in group]))
+        self.done = False
+
+    def propose(self) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """The next batch: (params, episode seeds, whether BO fell back to a space-filling batch)."""
+        if self.done or len(self.result.records) >= self.budget:
+            self.done = True
+            return None
+        n = min(self.batch, self.budget - len(self.result.records))
+        fallbacks = getattr(self.falsifier, "fallbacks", 0)
+        params = self.falsifier.ask(n)
+        fell_back = getattr(self.falsifier, "fallbacks", 0) > fallbacks  # BO proposed this batch space-filling
         if len(params) == 0:
-            break  # the whole (integer) space has been evaluated
-        start = len(result.records)
-        seeds = np.array([evaluation_seed(seed, start + k) for k in range(len(params))])
-        out = evaluator.evaluate(params, seeds)
-        b = result.records[-1]["batch"] + 1 if result.records else 0
+            self.done = True  # the whole (integer) space has been evaluated
+            return None
+        start = len(self.result.records)
+        return params, np.array([evaluation_seed(self.seed, start + k) for k in range(len(params))]), fell_back
+
+    def record(self, params: np.ndarray, seeds: np.ndarray, fell_back: bool, out: SpecOutcome) -> None:
+        """Store the batch's outcome and tell the falsifier."""
+        start = len(self.result.records)
+        b = self.result.records[-1]["batch"] + 1 if self.result.records else 0
         recs = []
-        for k, row in enumerate(space.as_dict(params)):
+        for k, row in enumerate(self.falsifier.space.as_dict(params)):
             recs.append({
-                "index": start + k, "batch": b, "batch_size": len(params), "method": falsifier.method,
+                "index": start + k, "batch": b, "batch_size": len(params), "method": self.falsifier.method,
                 "params": row, "seed": int(seeds[k]), "robustness": float(out.robustness[k]),
                 "conjuncts": [float(v) for v in out.conjuncts[k]], "violated": bool(out.violated[k]),
                 "violation_step": int(out.first_violation[k]), "agents": out.agents[k],
                 **({"steps": int(out.steps[k])} if out.steps is not None else {}),
                 **({"fallback": True} if fell_back else {}),
             })
-        store.append(recs)
-        falsifier.tell(params, out.conjuncts, out.violated)
-        result.records.extend(recs)
+        self.store.append(recs)
+        self.falsifier.tell(params, out.conjuncts, out.violated)
+        self.result.records.extend(recs)
+
+
+def run_campaign(evaluator: BatchEvaluator, campaign: Campaign,
+                 on_batch: Callable[[CampaignResult], None] | None = None) -> CampaignResult:
+    """``campaign`` (resumed from its store) evaluated by ``evaluator`` until its budget is spent
+    (or the integer space exhausted), a batch at a time."""
+    if on_batch is not None and campaign.result.records:
+        on_batch(campaign.result)
+    while (proposal := campaign.propose()) is not None:
+        params, seeds, fell_back = proposal
+        campaign.record(params, seeds, fell_back, evaluator.evaluate(params, seeds))
         if on_batch is not None:
-            on_batch(result)
-    return result
+            on_batch(campaign.result)
+    return campaign.result
+
+
+def rows_of(out: SpecOutcome, rows: slice) -> SpecOutcome:
+    """The outcome of a contiguous block of a batch's rows."""
+    return SpecOutcome(out.robustness[rows], out.conjuncts[rows], out.violated[rows], out.first_violation[rows],
+                       out.agents[rows], None if out.steps is None else out.steps[rows])
+
+
+def run_campaigns_together(env: VecEnv, policy: ActingPolicy, campaigns: Sequence[Campaign], deterministic: bool = True,
+                           on_batch: Callable[[Campaign], None] | None = None) -> None:
+    """Several specs' campaigns in lock-step: each round, every unfinished campaign's batch in one
+    vectorised rollout of ``env`` (at least the sum of their batches wide), each batch scored on
+    its own spec. A campaign's records are those :func:`run_campaign` gives it alone."""
+    for campaign in campaigns:
+        if on_batch is not None and campaign.result.records:
+            on_batch(campaign)
+    while True:
+        proposals: list[tuple[Campaign, tuple[np.ndarray, np.ndarray, bool]]] = []
+        for c in campaigns:
+            if (proposal := c.propose()) is not None:
+                proposals.append((c, proposal))
+        if not proposals:
+            return
+        params = np.concatenate([p[0] for _, p in proposals])
+        seeds = np.concatenate([p[1] for _, p in proposals])
+        specs = list({c.spec.name: c.spec for c, _ in proposals}.values())
+        out = rollout_outcomes(env, policy, specs, params, seeds, deterministic)
+        at = 0
+        for campaign, (p, sd, fell_back) in proposals:
+            rows = slice(at, at + len(p))
+            campaign.record(p, sd, fell_back, rows_of(out.specs[campaign.spec.name], rows))
+            at += len(p)
+            if on_batch is not None:
+                on_batch(campaign)
 
 
 def _batches(records: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:

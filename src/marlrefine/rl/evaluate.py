@@ -6,12 +6,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import torch
 
 from marlrefine.envs.base import VecEnv
-from marlrefine.rl.networks import Policy
+from marlrefine.rl.networks import ActingPolicy, Policy
 from marlrefine.rl.rollout import Episodes, ParamStarts, collect_episodes
 from marlrefine.specs import Spec, SpecError
 
@@ -76,7 +77,7 @@ def non_finite_robustness(spec: Spec, ep: Episodes, lengths: np.ndarray, robustn
                      f"divides by zero or reads a non-finite signal; guard it, e.g. x / max(y, 1e-6)")
 
 
-def rollout_batches(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray,
+def rollout_batches(env: VecEnv, policy: ActingPolicy, params: np.ndarray, seeds: np.ndarray,
                     deterministic: bool = True, generator: torch.Generator | None = None,
                     specs: Sequence[Spec] = ()) -> list[tuple[Episodes, slice]]:
     """One episode per parameter row, ``env.num_envs`` at a time; each batch with the slice
@@ -86,11 +87,12 @@ def rollout_batches(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.n
     n, B = len(params), env.num_envs
     start = ParamStarts(params, seeds, order="cycle")
     rng = np.random.default_rng(0)  # ParamStarts(cycle) draws nothing from it
-    return [(collect_episodes(env, policy, start, rng, generator, deterministic=deterministic, specs=specs),
+    acting = cast(Policy, policy)  # without ε-exploration a rollout reads only ActingPolicy's members
+    return [(collect_episodes(env, acting, start, rng, generator, deterministic=deterministic, specs=specs),
              slice(0, min(B, n - lo))) for lo in range(0, n, B)]
 
 
-def rollout_outcomes(env: VecEnv, policy: Policy, specs: Sequence[Spec], params: np.ndarray, seeds: np.ndarray,
+def rollout_outcomes(env: VecEnv, policy: ActingPolicy, specs: Sequence[Spec], params: np.ndarray, seeds: np.ndarray,
                      deterministic: bool = True, generator: torch.Generator | None = None) -> Outcomes:
     """Roll out one episode per parameter row and evaluate every spec on it."""
     params = env.param_space.check_shape(params)

@@ -135,8 +135,9 @@ class ActingPolicy(Protocol):
         """Actor inputs (…, M, D) for observations (…, M, O)."""
 
     def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None,
-            epsilon: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """Actions (B,M[,A]) and their log-probs (B,M) for observations (B,M,O)."""
+            epsilon: float = 0.0, log_prob: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (B,M[,A]) and their log-probs (B,M) for observations (B,M,O) (zeros when
+        ``log_prob`` is False: evaluation rollouts do not read them)."""
 
 
 class Policy(nn.Module):
@@ -205,8 +206,9 @@ class Policy(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None,
-            epsilon: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """Actions (B,M[,A]) and their log-probs (B,M) under this policy, for obs (B,M,O).
+            epsilon: float = 0.0, log_prob: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (B,M[,A]) and their log-probs (B,M) under this policy, for obs (B,M,O); with
+        ``log_prob`` False the log-probs are not computed (zeros), as evaluation rollouts need.
 
         ``epsilon`` > 0 explores: with probability ε an agent's action is drawn uniformly
         instead. The log-prob returned is still this policy's (the trust region's centre);
@@ -242,6 +244,8 @@ class Policy(nn.Module):
                 uniform = self.low + torch.rand(a.shape, generator=generator) * (self.high - self.low)
             a = torch.where(explore.reshape(explore.shape + (1,) * (a.dim() - 2)), uniform, a)
             a_rows = padded_rows(a.reshape((n,) + a.shape[len(lead):]))
+        if not log_prob:
+            return a.numpy(), np.zeros(tuple(lead), np.float32)
         logp = self._log_prob_of_head(out, a_rows)[:n].reshape(lead)  # the head is a function of x alone
         return a.numpy(), logp.numpy()
 

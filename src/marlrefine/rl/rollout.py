@@ -154,7 +154,7 @@ class Episodes:
     features: np.ndarray  # (B,T+1,M,D) actor inputs
     states: np.ndarray  # (B,T+1,S)
     actions: np.ndarray  # (B,T,M[,A])
-    log_probs: np.ndarray  # (B,T,M) log-probs of the actions under the acting policy
+    log_probs: np.ndarray  # (B,T,M) log-probs of the actions under the acting policy (zeros if deterministic)
     env_rewards: np.ndarray  # (B,T,M) as the env gave them
     rewards: np.ndarray  # (B,T,M) after shaping
     active: np.ndarray  # (B,T+1,M) agent acts at step t
@@ -266,7 +266,8 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     truncated = np.zeros(B, dtype=bool)
     for t in range(env.horizon):
         eps = epsilon if (epsilon_steps <= 0 or t < epsilon_steps) else 0.0
-        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=eps)
+        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=eps,
+                                   log_prob=not deterministic)
         obs, reward, step_done, info = env.step(_env_actions(policy, actions))
         live = ~done
         lengths += live
@@ -301,7 +302,8 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     running = np.ones(B, dtype=bool)
     k = 0
     while running.any():
-        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=epsilon)
+        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=epsilon,
+                                   log_prob=not deterministic)
         obs, reward, step_done, info = env.step(_env_actions(policy, actions))
         k += 1
         stepped += running
