@@ -165,7 +165,10 @@ def test_bo_acquisition_is_validated_and_stays_out_of_old_store_identities(shipp
     _, cfg = shipped
     # "qlogei", the default until the option's default became "fast", stays out: its stores resume
     assert "acquisition" not in with_falsify(cfg, acquisition="qlogei").falsify.bo_options()
-    assert cfg.falsify.acquisition == "fast" and cfg.falsify.bo_options()["acquisition"] == "fast"
+    assert with_falsify(cfg, acquisition="fast").falsify.bo_options()["acquisition"] == "fast"
+    from marlrefine.config import FalsifyConfig
+
+    assert FalsifyConfig().acquisition == "fast"  # the default (the grid world's config keeps qlogei)
     with pytest.raises(ValueError, match="acquisition must be"):
         BOFalsifier(ParamSpace(["a"], [0], [1]), acquisition="ucb")
     with pytest.raises(ValueError, match="acquisition must be"):
@@ -300,3 +303,20 @@ def test_bo_recall_on_an_or_spec_per_predicate_gps_against_one_gp():
                 f.tell(x, y if mode == "split" else y.max(1)[:, None], y.max(1) < 0)
             found[mode] += int(f.violated.sum())
     assert found["split"] >= 0.8 * found["one"] and found["split"] > 3 * found["random"], found
+
+
+@pytest.mark.parametrize("acquisition", ["fast", "qlogei"])
+def test_a_resumed_campaign_continues_as_the_uninterrupted_one(tmp_path, shipped, acquisition):
+    """Stopped after 4 batches and resumed from its store, a BO campaign on the grid world writes
+    the bytes of the uninterrupted one. The fast acquisition warm-starts each GP fit from the last,
+    so the resumed campaign asks for every stored batch again before telling it
+    (Falsifier.history_dependent); without that the fast stores differ."""
+    policy, cfg = shipped
+    c = with_falsify(cfg, method="bo", batch=4, acquisition=acquisition)
+    falsify_policy(with_falsify(c, budget=48), policy, tmp_path / "whole", ["flame"], progress=False)
+    falsify_policy(with_falsify(c, budget=16), policy, tmp_path / "resumed", ["flame"], progress=False)
+    falsify_policy(with_falsify(c, budget=48), policy, tmp_path / "resumed", ["flame"], progress=False)
+    whole, resumed = ((tmp_path / d / "falsify" / "flame.jsonl").read_bytes() for d in ("whole", "resumed"))
+    assert resumed == whole and len(whole.splitlines()) == 1 + 48
+    assert make_falsifier("bo", env_from(cfg, 1).param_space, 0, acquisition=acquisition).history_dependent == (
+        acquisition == "fast")
