@@ -67,13 +67,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--out", default="runs/bench_dl", help="where D's and L's certificates go")
+    ap.add_argument("--steps", type=int, default=0, help="env steps of D and L (default: C's, from metrics.json)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     rows = []
     for run in map(Path, args.runs):
         cfg = load_config(run / "config.toml")
         metrics = json.loads((run / "metrics.json").read_text())
-        budget = int(sum(metrics["cost"]["total"]["refinement_env_steps"]))
+        budget = args.steps or int(sum(metrics["cost"]["total"]["refinement_env_steps"]))
         old, old_critic, _ = load_checkpoint(cfg.run.policy)
         final, _, _ = load_checkpoint(run / "policies" / "final")
         env = env_from(cfg, min(cfg.refine.num_envs * 4, 256))
@@ -92,7 +93,7 @@ def main() -> None:
                 out["L λ"] = lam
         env.close()
         rows.append(out)
-        print(json.dumps(out, default=str), flush=True)
+        print(json.dumps(out, default=str, ensure_ascii=False), flush=True)
     print("\n| run | C's env steps | policy | certified P(any) [95 %] | return kept |")
     print("|---|---|---|---|---|")
     for out in rows:

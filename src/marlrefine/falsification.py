@@ -164,7 +164,7 @@ class CallablePolicy:
         return np.asarray(obs, dtype=np.float32)
 
     def act(self, obs: np.ndarray, deterministic: bool = True, generator: torch.Generator | None = None,
-            epsilon: float = 0.0, log_prob: bool = True) -> tuple[np.ndarray, np.ndarray]:
+            epsilon: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         actions = np.asarray(self.fn(np.asarray(obs)))
         want = np.shape(obs)[:2] + self._shape
         if actions.shape != want:

@@ -135,9 +135,8 @@ class ActingPolicy(Protocol):
         """Actor inputs (…, M, D) for observations (…, M, O)."""
 
     def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None,
-            epsilon: float = 0.0, log_prob: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """Actions (B,M[,A]) and their log-probs (B,M) for observations (B,M,O) (zeros when
-        ``log_prob`` is False: evaluation rollouts do not read them)."""
+            epsilon: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (B,M[,A]) and their log-probs (B,M) for observations (B,M,O)."""
 
 
 class Policy(nn.Module):

@@ -227,6 +227,15 @@ def _move(policy, live, actions, logp, reward, eps: float, mixture_log_prob: boo
     return move
 
 
+def _act(policy: Policy, obs: np.ndarray, deterministic: bool, generator: torch.Generator | None,
+         epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+    """One step's actions and log-probs; a :class:`Policy` skips the log-probs of a deterministic
+    (evaluation) rollout, which nothing reads (zeros). Any other ActingPolicy is called as is."""
+    if deterministic and isinstance(policy, Policy):
+        return policy.act(obs, deterministic=True, generator=generator, epsilon=epsilon, log_prob=False)
+    return policy.act(obs, deterministic=deterministic, generator=generator, epsilon=epsilon)
+
+
 def _env_actions(policy: Policy, actions: np.ndarray) -> np.ndarray:
     return actions.astype(np.int64) if policy.action_kind == "discrete" else actions
 
@@ -266,8 +275,7 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     truncated = np.zeros(B, dtype=bool)
     for t in range(env.horizon):
         eps = epsilon if (epsilon_steps <= 0 or t < epsilon_steps) else 0.0
-        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=eps,
-                                   log_prob=not deterministic)
+        actions, logp = _act(policy, obs, deterministic, generator, eps)
         obs, reward, step_done, info = env.step(_env_actions(policy, actions))
         live = ~done
         lengths += live
@@ -302,8 +310,7 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     running = np.ones(B, dtype=bool)
     k = 0
     while running.any():
-        actions, logp = policy.act(obs, deterministic=deterministic, generator=generator, epsilon=epsilon,
-                                   log_prob=not deterministic)
+        actions, logp = _act(policy, obs, deterministic, generator, epsilon)
         obs, reward, step_done, info = env.step(_env_actions(policy, actions))
         k += 1
         stepped += running
