@@ -168,7 +168,7 @@ def test_bo_acquisition_is_validated_and_stays_out_of_old_store_identities(shipp
     assert with_falsify(cfg, acquisition="fast").falsify.bo_options()["acquisition"] == "fast"
     from marlrefine.config import FalsifyConfig
 
-    assert FalsifyConfig().acquisition == "fast"  # the default (the grid world's config keeps qlogei)
+    assert FalsifyConfig().acquisition == "fast"  # the default
     with pytest.raises(ValueError, match="acquisition must be"):
         BOFalsifier(ParamSpace(["a"], [0], [1]), acquisition="ucb")
     with pytest.raises(ValueError, match="acquisition must be"):
