@@ -320,3 +320,29 @@ def test_a_resumed_campaign_continues_as_the_uninterrupted_one(tmp_path, shipped
     assert resumed == whole and len(whole.splitlines()) == 1 + 48
     assert make_falsifier("bo", env_from(cfg, 1).param_space, 0, acquisition=acquisition).history_dependent == (
         acquisition == "fast")
+
+
+def test_campaigns_run_together_write_the_stores_they_write_alone(tmp_path, shipped):
+    """run_campaigns_together (every spec's batch in one rollout, what falsify and run do) gives
+    each spec the bytes run_campaign gives it alone in an env of its own batch width."""
+    from marlrefine.falsification import open_campaign
+    from marlrefine.falsify.campaign import run_campaign, run_campaigns_together
+    from marlrefine.parallel import LocalEvaluator
+
+    policy, cfg = shipped
+    specs = specs_from(cfg)
+    identity = {"method": "bo", "seed": 2, "batch": 4, "deterministic": True, "policy": "p", "env": {"id": "grid"}}
+    options = with_falsify(cfg, acquisition="fast").falsify.bo_options()
+    for side in ("alone", "together"):
+        (tmp_path / side / "falsify").mkdir(parents=True)
+        env = env_from(cfg, 4 if side == "alone" else 4 * len(specs))
+        campaigns = [open_campaign(s, env.param_space, tmp_path / side, identity, 18, options) for s in specs]
+        if side == "alone":
+            for spec, campaign in zip(specs, campaigns, strict=True):
+                run_campaign(LocalEvaluator(env, policy, spec), campaign)
+        else:
+            run_campaigns_together(env, policy, campaigns)
+    for spec in specs:
+        alone = (tmp_path / "alone" / "falsify" / f"{spec.name}.jsonl").read_bytes()
+        assert alone == (tmp_path / "together" / "falsify" / f"{spec.name}.jsonl").read_bytes()
+        assert len(alone.splitlines()) == 1 + 18  # the last batch holds 2
