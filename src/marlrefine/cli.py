@@ -236,10 +236,9 @@ def cmd_certify(args: argparse.Namespace) -> int:
                                             if c["estimated_from"] != c["rollouts"] else ""), c["method"])
     Console().print(table)
     if stop is not None:
-        how = ("separated: P(any)'s upper bound lies below" if stop["stopped"] == "separated"
-               else "not separated: --max-samples spent, P(any)'s upper bound is not below")
-        print(f"sequential: {how} {stop['below']:.4g} after {stop['stages']} stage(s); intervals at level "
-              f"{stop['level']:.4f} (95 % over the {stop['looks']} looks planned)")
+        from marlrefine.report.markdown import sequential_text
+
+        print(f"{sequential_text(stop, cert['any']['rollouts'])} (95 % over the looks planned)")
     print(f"certificate: {args.out}/certificate.json; rollouts: {args.out}/certify/rollouts.jsonl")
     return 0
 

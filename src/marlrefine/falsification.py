@@ -12,9 +12,9 @@
   ONNX session. Refinement changes a policy's weights, so it needs a marlrefine checkpoint;
   :func:`require_refinable` says so in one line.
 
-Both run one resumable campaign per spec (:func:`spec_campaign`) and write the same files: the
-stores under ``RUN/falsify/``, ``RUN/counterexamples.json`` (the distinct counterexamples) and,
-for a config's policy, the Fig. 4 plots under ``RUN/figures/``.
+Both run one resumable campaign per spec (:func:`open_campaign`, :func:`campaigns_with_progress`)
+and write the same files: the stores under ``RUN/falsify/``, ``RUN/counterexamples.json`` (the
+distinct counterexamples) and, for a config's policy, the Fig. 4 plots under ``RUN/figures/``.
 """
 
 from __future__ import annotations
@@ -33,18 +33,18 @@ from marlrefine.envs.base import EnvError, ParamSpace, VecEnv
 from marlrefine.experiment import check_policy_fits, require_specs
 from marlrefine.falsify import make_falsifier
 from marlrefine.falsify.campaign import (
-    BatchEvaluator,
     Campaign,
     CampaignResult,
-    run_campaign,
-    run_campaigns_together,
+    Evaluate,
+    one_rollout,
+    run_campaigns,
     write_counterexamples,
 )
 from marlrefine.falsify.store import EvaluationStore
 from marlrefine.parallel import RayEvaluator, ensure_ray
 from marlrefine.progress import progress_bar
 from marlrefine.rl.checkpoint import policy_fingerprint
-from marlrefine.rl.networks import ActingPolicy, Policy
+from marlrefine.rl.networks import Policy
 from marlrefine.rundir import DirectoryLock, check_name, prepare_dir, write_json
 from marlrefine.specs import Spec
 
@@ -78,37 +78,20 @@ def open_campaign(spec: Spec, space: ParamSpace, run: Path, identity: dict[str, 
     return Campaign(spec, make_falsifier(method, space, seed, **options), store, budget, batch, seed)
 
 
-def spec_campaign(evaluator: BatchEvaluator, run: Path, identity: dict[str, Any], budget: int, bo_options: dict[str, Any],
-                  progress: bool) -> CampaignResult:
-    """:func:`open_campaign` of ``evaluator.spec`` run to its end by ``evaluator`` (Ray), with a progress bar."""
-    campaign = open_campaign(evaluator.spec, evaluator.param_space, run, identity, budget, bo_options)
-    with progress_bar(f"falsify {evaluator.spec.name} ({identity['method']})", total=budget, enabled=progress) as bar:
-        done = [0]
-
-        def on_batch(res: CampaignResult) -> None:
-            bar.advance(f"counterexamples {len(res.violations)}  lowest {res.lowest_robustness:.3g}",
-                        n=res.evaluations - done[0])
-            done[0] = res.evaluations
-
-        return run_campaign(evaluator, campaign, on_batch)
-
-
-def campaigns_together(env: VecEnv, policy: ActingPolicy, campaigns: list[Campaign], deterministic: bool,
-                       progress: bool) -> dict[str, CampaignResult]:
-    """Every spec's campaign in lock-step on ``env`` (:func:`run_campaigns_together`: one rollout
-    per round for all of them), with one progress bar."""
+def campaigns_with_progress(campaigns: list[Campaign], evaluate: Evaluate, progress: bool) -> dict[str, CampaignResult]:
+    """Every spec's campaign run to its end by :func:`run_campaigns` (each round's batches scored
+    by ``evaluate``), with one progress bar; the results by spec."""
     method = campaigns[0].falsifier.method
     with progress_bar(f"falsify {len(campaigns)} spec{'s' if len(campaigns) > 1 else ''} ({method})",
                       total=sum(c.budget for c in campaigns), enabled=progress) as bar:
         done = {c.spec.name: 0 for c in campaigns}
 
-        def on_batch(campaign: Campaign) -> None:
-            res = campaign.result
+        def on_batch(res: CampaignResult) -> None:
             bar.advance("counterexamples " + "  ".join(f"{c.spec.name} {len(c.result.violations)}" for c in campaigns),
                         n=res.evaluations - done[res.spec])
             done[res.spec] = res.evaluations
 
-        run_campaigns_together(env, policy, campaigns, deterministic, on_batch)
+        run_campaigns(campaigns, evaluate, on_batch)
     return {c.spec.name: c.result for c in campaigns}
 
 
@@ -127,18 +110,19 @@ def _falsify_locked(cfg: Config, policy: Policy, run: Path, specs: list[Spec], p
     identity = {"method": f.method, "seed": f.seed, "batch": f.batch, "deterministic": f.deterministic,
                 "policy": policy_fingerprint(policy), "env": {"id": cfg.env.id, **cfg.env.options}}
     bo_options = f.bo_options() if f.method == "bo" else {}
+    campaigns = [open_campaign(spec, space, run, identity, f.budget, bo_options) for spec in specs]
     try:
         if local:
-            campaigns = [open_campaign(spec, space, run, identity, f.budget, bo_options) for spec in specs]
-            results = campaigns_together(env, policy, campaigns, f.deterministic, progress)
+            results = campaigns_with_progress(campaigns, one_rollout(env, policy, f.deterministic), progress)
         else:
             ensure_ray(cfg.parallel)
-            evaluator = RayEvaluator(cfg, policy, specs[0], f.batch, f.deterministic, cfg.parallel.workers)
-            try:
-                results = {spec.name: spec_campaign(evaluator.with_spec(spec), run, identity, f.budget, bo_options,
-                                                    progress) for spec in specs}
+            actors = RayEvaluator(cfg, policy, specs[0], f.batch, f.deterministic, cfg.parallel.workers)
+            by_spec = {spec.name: actors.with_spec(spec) for spec in specs}
+            try:  # each batch split over the actors
+                results = campaigns_with_progress(
+                    campaigns, lambda batches: [by_spec[c.spec.name].evaluate(p, sd) for c, p, sd in batches], progress)
             finally:
-                evaluator.close()
+                actors.close()
     finally:
         # forked env workers inherit the store lock's descriptor: stop them while it is held
         env.close()
@@ -211,7 +195,7 @@ def falsify(policy: Callable[[np.ndarray], np.ndarray] | Policy, env: VecEnv | C
         identity = {"method": method, "seed": seed, "batch": batch, "deterministic": True, "policy": policy_name,
                     "env": {"id": vec.env_id, "space": repr(vec.param_space)}}
         campaigns = [open_campaign(spec, vec.param_space, run, identity, budget, bo_options) for spec in specs]
-        results = campaigns_together(vec, acting, campaigns, True, progress)
+        results = campaigns_with_progress(campaigns, one_rollout(vec, acting), progress)
         write_counterexamples(run, results, vec.param_space, bo_options.get("exclusion_radius", 0.05))
     return results
 

@@ -19,9 +19,9 @@ class Distance:
     std: float
     n: int
     per_episode: np.ndarray
+    returns_old: np.ndarray  # (n,) each start's return under π_old and π_new, from the same
+    returns_new: np.ndarray  # rollouts (deterministic, batch-invariant: what mean_return gives)
     normalised: dict[str, Any] | None = None  # mean, std of the normalised form (see policy_distance)
-    returns_old: np.ndarray | None = None  # (n,) each start's return under π_old and π_new, from the
-    returns_new: np.ndarray | None = None  # same rollouts (deterministic: what mean_return gives)
 
 
 def _padded_states(ep: Episodes, T: int) -> np.ndarray:
@@ -70,9 +70,8 @@ def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, s
     sigma = np.sqrt(np.maximum(var, 0.0))
     sigma = np.where(sigma > 1e-8, sigma, 1.0)
     norm = np.sqrt((sq_per_dim / sigma ** 2).sum(axis=1) / (steps * sq_per_dim.shape[1]))
-    return Distance(float(per.mean()), float(per.std()), n, per,
-                    {"mean": float(norm.mean()), "std": float(norm.std()), "n": n},
-                    np.concatenate(ret_old), np.concatenate(ret_new))
+    return Distance(float(per.mean()), float(per.std()), n, per, np.concatenate(ret_old), np.concatenate(ret_new),
+                    {"mean": float(norm.mean()), "std": float(norm.std()), "n": n})
 
 
 def mean_return(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray) -> float:

@@ -184,8 +184,7 @@ class RoundContext:
         refine_horizon`` like its training episodes (π_sub only teaches Alg. 2 those first steps;
         Alg. 2's check and every later one replay the whole horizon)."""
         horizon = self.cfg.refine.refine_horizon
-        return env_from(self.cfg, max(1, min(64, len(self.counterexamples))), horizon=horizon) if horizon \
-            else self.eval_env
+        return env_from(self.cfg, self.eval_env.num_envs, horizon=horizon) if horizon else self.eval_env
 
     @cached_property
     def guard_env(self) -> VecEnv:
@@ -300,9 +299,10 @@ def run_phase(ctx: RoundContext, phase: Phase) -> Any:
     return record
 
 
-def timed(fn: Callable[[], R]) -> tuple[R, float]:
+def timed(fn: Callable[..., R], *args: Any) -> tuple[R, float]:
+    """``fn(*args)`` and the seconds it took."""
     t0 = time.perf_counter()
-    out = fn()
+    out = fn(*args)
     return out, time.perf_counter() - t0
 
 
@@ -588,8 +588,6 @@ def measure_phase(ctx: RoundContext) -> Measurement:
     nominal, nominal_seeds = nominal_draws(env.param_space, cfg.refine.distance_episodes, rng)
     dist = policy_distance(env, old, safe, np.concatenate([nominal, ctx.params]),
                            np.concatenate([nominal_seeds, ctx.seeds_of_cex]), n_nominal=len(nominal))
-    assert dist.returns_old is not None and dist.returns_new is not None
-    # the returns of the same deterministic rollouts (acting is batch-invariant: mean_return's values)
     r_old, r_new = float(dist.returns_old[:len(nominal)].mean()), float(dist.returns_new[:len(nominal)].mean())
     return Measurement({"mean": dist.mean, "std": dist.std, "n": dist.n, "normalised": dist.normalised}, r_old, r_new,
                        time.perf_counter() - t0)
@@ -628,9 +626,8 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         rounds.append(row)
         if not new:
             confirm_dir = ctx.dir.path / "confirm"
-            t_confirm = time.perf_counter()
-            campaign(cfg, policy[0], confirm_dir, lc.confirm_method, cfg.falsify.seed + k, ctx.progress)
-            confirm_seconds = time.perf_counter() - t_confirm
+            _, confirm_seconds = timed(campaign, cfg, policy[0], confirm_dir, lc.confirm_method,
+                                       cfg.falsify.seed + k, ctx.progress)
             new = recoverable(cfg, policy[0], ctx.specs, read_counterexamples(confirm_dir / "counterexamples.json"))
             row.confirm = {"campaign": confirm_dir.relative_to(run.path).as_posix(), "method": lc.confirm_method,
                            "found": _found(confirm_dir, cfg), "recoverable": len(new), "seconds": confirm_seconds}

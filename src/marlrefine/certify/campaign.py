@@ -199,10 +199,12 @@ def _sequential_stages(rollouts: Rollouts, sampler: Sampler, samples: int,
     uniform) until P(any)'s upper bound at the Bonferroni level lies below ``sequential.below``:
     the records, and "separated" or "max_samples"."""
     records: list[dict] = []
+    k = 0  # rollouts so far that violate a spec
     for stage in range(sequential.looks(samples)):
         n = min(samples, sequential.max_samples - len(records))
-        records += rollouts.stage(sampler.uniform(n, stage), stage, 0)
-        k = sum(any(r["violated"].values()) for r in records)
+        new = rollouts.stage(sampler.uniform(n, stage), stage, 0)
+        records += new
+        k += sum(any(r["violated"].values()) for r in new)
         if clopper_pearson(k, len(records), sequential.level(samples))[1] < sequential.below:
             return records, "separated"
     return records, "max_samples"

@@ -64,8 +64,7 @@ class CampaignResult:
 class Campaign:
     """One spec's resumable campaign, a batch at a time: :meth:`propose` the next starts (None when
     the budget is spent or the integer space exhausted), evaluate them anywhere, :meth:`record`
-    the outcome. :func:`run_campaign` drives one; :func:`run_campaigns_together` several in one
-    rollout (the same records: acting and env steps are batch-invariant)."""
+    the outcome. :func:`run_campaigns` drives any number of them."""
 
     def __init__(self, spec: Spec, falsifier: Falsifier, store: EvaluationStore, budget: int, batch: int, seed: int):
         self.spec, self.falsifier, self.store = spec, falsifier, store
@@ -122,34 +121,18 @@ class Campaign:
         self.result.records.extend(recs)
 
 
-def run_campaign(evaluator: BatchEvaluator, campaign: Campaign,
-                 on_batch: Callable[[CampaignResult], None] | None = None) -> CampaignResult:
-    """``campaign`` (resumed from its store) evaluated by ``evaluator`` until its budget is spent
-    (or the integer space exhausted), a batch at a time."""
-    if on_batch is not None and campaign.result.records:
-        on_batch(campaign.result)
-    while (proposal := campaign.propose()) is not None:
-        params, seeds, fell_back = proposal
-        campaign.record(params, seeds, fell_back, evaluator.evaluate(params, seeds))
-        if on_batch is not None:
-            on_batch(campaign.result)
-    return campaign.result
+# A round's batches, (campaign, params, seeds) each, to their outcomes (one per batch, in order)
+Evaluate = Callable[[list[tuple[Campaign, np.ndarray, np.ndarray]]], list[SpecOutcome]]
 
 
-def rows_of(out: SpecOutcome, rows: slice) -> SpecOutcome:
-    """The outcome of a contiguous block of a batch's rows."""
-    return SpecOutcome(out.robustness[rows], out.conjuncts[rows], out.violated[rows], out.first_violation[rows],
-                       out.agents[rows], None if out.steps is None else out.steps[rows])
-
-
-def run_campaigns_together(env: VecEnv, policy: ActingPolicy, campaigns: Sequence[Campaign], deterministic: bool = True,
-                           on_batch: Callable[[Campaign], None] | None = None) -> None:
-    """Several specs' campaigns in lock-step: each round, every unfinished campaign's batch in one
-    vectorised rollout of ``env`` (at least the sum of their batches wide), each batch scored on
-    its own spec. A campaign's records are those :func:`run_campaign` gives it alone."""
+def run_campaigns(campaigns: Sequence[Campaign], evaluate: Evaluate,
+                  on_batch: Callable[[CampaignResult], None] | None = None) -> None:
+    """The one campaign loop: each round, every unfinished campaign proposes its next batch,
+    ``evaluate`` scores the round's batches, each is recorded; until every budget is spent (or
+    the integer space exhausted)."""
     for campaign in campaigns:
         if on_batch is not None and campaign.result.records:
-            on_batch(campaign)
+            on_batch(campaign.result)
     while True:
         proposals: list[tuple[Campaign, tuple[np.ndarray, np.ndarray, bool]]] = []
         for c in campaigns:
@@ -157,17 +140,38 @@ def run_campaigns_together(env: VecEnv, policy: ActingPolicy, campaigns: Sequenc
                 proposals.append((c, proposal))
         if not proposals:
             return
-        params = np.concatenate([p[0] for _, p in proposals])
-        seeds = np.concatenate([p[1] for _, p in proposals])
-        specs = list({c.spec.name: c.spec for c, _ in proposals}.values())
-        out = rollout_outcomes(env, policy, specs, params, seeds, deterministic)
-        at = 0
-        for campaign, (p, sd, fell_back) in proposals:
-            rows = slice(at, at + len(p))
-            campaign.record(p, sd, fell_back, rows_of(out.specs[campaign.spec.name], rows))
-            at += len(p)
+        outcomes = evaluate([(c, params, seeds) for c, (params, seeds, _) in proposals])
+        for (campaign, (params, seeds, fell_back)), out in zip(proposals, outcomes, strict=True):
+            campaign.record(params, seeds, fell_back, out)
             if on_batch is not None:
-                on_batch(campaign)
+                on_batch(campaign.result)
+
+
+def run_campaign(evaluator: BatchEvaluator, campaign: Campaign,
+                 on_batch: Callable[[CampaignResult], None] | None = None) -> CampaignResult:
+    """``campaign`` (resumed from its store) evaluated by ``evaluator``, a batch at a time."""
+    run_campaigns([campaign], lambda batches: [evaluator.evaluate(p, s) for _, p, s in batches], on_batch)
+    return campaign.result
+
+
+def one_rollout(env: VecEnv, policy: ActingPolicy, deterministic: bool = True) -> Evaluate:
+    """Evaluates a round's batches as one vectorised rollout of ``env`` (at least the sum of the
+    batches wide), each batch scored on its own campaign's spec: the same outcomes as alone,
+    since acting and env steps are batch-invariant."""
+    def evaluate(batches: list[tuple[Campaign, np.ndarray, np.ndarray]]) -> list[SpecOutcome]:
+        specs = list({c.spec.name: c.spec for c, _, _ in batches}.values())
+        out = rollout_outcomes(env, policy, specs, np.concatenate([p for _, p, _ in batches]),
+                               np.concatenate([s for _, _, s in batches]), deterministic)
+        ends = np.cumsum([len(p) for _, p, _ in batches])
+        return [out.specs[c.spec.name].rows(slice(end - len(p), end)) for (c, p, _), end in zip(batches, ends)]
+    return evaluate
+
+
+def run_campaigns_together(env: VecEnv, policy: ActingPolicy, campaigns: Sequence[Campaign], deterministic: bool = True,
+                           on_batch: Callable[[CampaignResult], None] | None = None) -> None:
+    """Several specs' campaigns in lock-step, each round's batches in :func:`one_rollout`. A
+    campaign's records are those :func:`run_campaign` gives it alone."""
+    run_campaigns(campaigns, one_rollout(env, policy, deterministic), on_batch)
 
 
 def _batches(records: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:

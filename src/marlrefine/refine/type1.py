@@ -136,8 +136,7 @@ def update_policy(env: VecEnv, old: Policy, old_critic: Critic, sub: Policy, sub
     gen = torch.Generator().manual_seed(s.seed)
     start = ParamStarts(params, seeds, order="random", jitter=s.jitter)
     steps = n_samples = n_positive = rounds = 0
-    for _ in range(s.rounds):
-        rounds += 1
+    for rounds in range(1, s.rounds + 1):  # noqa: B007 - the rounds run are reported
         batches = [collect_episodes(env, sub, start, rng, gen, critic=sub_critic, specs=specs,
                                     reward_shaping=type1_reward(s.shaping)) for _ in range(s.rollouts)]
         steps += sum(ep.num_steps for ep in batches)

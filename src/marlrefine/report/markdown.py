@@ -236,9 +236,9 @@ def certificate_lines(certificate: dict, fig: Path) -> list[str]:
                       "cannot tell the two policies apart on that spec: more samples would be needed."]
     if (seq := final.get("sequential")) is not None:
         how = sequential_text(seq, final["any"]["rollouts"])
-        lines += ["", f"π_final was certified in uniform stages (`[certify] max_rollouts`), {how}: its intervals "
-                      "are at that level, so that stopping at the first look that separates keeps the 95 % "
-                      "guarantee."]
+        lines += ["", f"π_final was certified in uniform stages (`[certify] max_rollouts`) until its interval lay "
+                      f"below π_old's lower end, {how}: its intervals are at that level, so that stopping at the "
+                      "first look that separates keeps the 95 % guarantee."]
     if plot_certificate(certificate, fig / "certificate.png"):
         lines += ["", "![certificate](figures/certificate.png)"]
     return lines
@@ -364,12 +364,13 @@ def figures_text(p: dict, name: str) -> str:
 
 
 def sequential_text(seq: dict, rollouts: int) -> str:
-    """Which way a sequential certificate (:class:`marlrefine.certify.campaign.Sequential`) ended."""
+    """Which way a sequential certificate (:class:`marlrefine.certify.campaign.Sequential`) ended
+    (the report's and ``marlrefine certify``'s line)."""
     if seq["stopped"] == "separated":
-        return (f"sequential: below π_old's lower end {seq['below']:.4g} after {rollouts:,} rollouts, "
-                f"{seq['stages']} of {seq['looks']} looks at level {seq['level']:.4g}")
-    return (f"sequential: not below π_old's lower end {seq['below']:.4g} after the {rollouts:,} rollouts of "
-            f"max_rollouts, {seq['looks']} looks at level {seq['level']:.4g}")
+        return (f"sequential: separated, P(any)'s upper bound below {seq['below']:.4g} after {rollouts:,} "
+                f"rollouts, {seq['stages']} of {seq['looks']} looks at level {seq['level']:.4g}")
+    return (f"sequential: not separated, P(any)'s upper bound not below {seq['below']:.4g} after all "
+            f"{rollouts:,} rollouts, {seq['looks']} looks at level {seq['level']:.4g}")
 
 
 def classes_text(classes: dict | None) -> str:

@@ -26,6 +26,12 @@ class SpecOutcome:
     agents: list[list[int]]  # per episode, the agents the violation is attributed to
     steps: np.ndarray | None = None  # (n,) env steps of each episode (the evaluation's cost)
 
+    def rows(self, index: slice) -> SpecOutcome:
+        """The outcome of a contiguous block of the episodes."""
+        return SpecOutcome(self.robustness[index], self.conjuncts[index], self.violated[index],
+                           self.first_violation[index], self.agents[index],
+                           None if self.steps is None else self.steps[index])
+
 
 @dataclass
 class Outcomes:
