@@ -228,3 +228,97 @@ def test_the_runs_certificate_of_pi_final_adds_stages_until_it_lies_below_pi_old
     assert "π_final was certified in uniform stages" in report and m["final"]["certificate"] == final
     with pytest.raises(ValueError, match="max_rollouts must be 0"):
         grid_config(certify={"samples": 50, "max_rollouts": 20})
+
+
+def test_rule_starts_are_failures_of_pi_k_inside_its_failure_rules(tmp_path):
+    """[refine] rule_starts: draws inside the failure rules fitted on the campaign on π_k; the
+    ones returned are exactly those π_k violates after the initial state (an independent replay
+    in another batch size agrees), all inside the rule's box; a finite space draws none."""
+    import numpy as np
+
+    from marlrefine.builders import env_from
+    from marlrefine.config import load_config
+    from marlrefine.phases import RoundContext
+    from marlrefine.refine.classify import replay
+    from marlrefine.run_store import RunDir
+
+    base = load_config("configs/cacc.toml")
+    cfg = parse_config({**base.to_dict(), "refine": {**base.to_dict()["refine"], "rule_starts": 48}}, "t.toml")
+    space = cfg.probe_env.param_space
+    rng = np.random.default_rng(0)
+    params = np.concatenate([space.sample(200, rng), space.low + (space.high - space.low) * np.column_stack(
+        [rng.uniform(0.98, 1, 40), rng.random(40), rng.uniform(0.95, 1, 40), rng.random(40)])])
+    corner = (params[:, 0] >= 4.9) & (params[:, 2] >= 0.9)  # mid_offset, mid_speed: where CACC collides
+    store = tmp_path / "falsify" / "collision.jsonl"
+    store.parent.mkdir(parents=True)
+    lines = [json.dumps({"header": True})] + [json.dumps({
+        "index": k, "batch": k // 8, "batch_size": 8, "params": dict(zip(space.names, map(float, p))), "seed": k,
+        "robustness": -0.1 if bad else 1.0, "conjuncts": [-0.1 if bad else 1.0], "violated": bool(bad),
+        "violation_step": 10 if bad else -1}) for k, (p, bad) in enumerate(zip(params, corner))]
+    store.write_text("\n".join(lines) + "\n")
+    policy = load_checkpoint("policies/cacc")
+    rules = RoundContext(RunDir(tmp_path, cfg, False), 0, [], {"old": policy, "start": policy}).rule_failures
+    assert rules.rules >= 1 and rules.drawn >= 48 - rules.rules
+    assert 0 < len(rules.params) < rules.drawn  # π_old passes most of the box it fails in
+    assert (rules.params[:, 0] >= 4.5).all() and (rules.params[:, 2] >= 0.5).all()  # inside the corner's box
+    again = replay(env_from(cfg, 7), policy[0], specs_from(cfg), rules.params, rules.seeds)
+    assert again.recoverable.all()
+    grid = grid_config(refine={"rule_starts": 48})
+    assert not len(RoundContext(RunDir(tmp_path / "g", grid, False), 0, [], {}).rule_failures.params)
+
+
+def test_margin_and_rule_starts_are_type1_inputs_and_off_by_default():
+    """[refine] margin and rule_starts change Type-1's inputs, not the campaign's; off, they are
+    left out of the digests so that earlier runs still match."""
+    from marlrefine.phases import PHASES
+    from marlrefine.run_store import phase_inputs
+
+    off = phase_inputs(grid_config(), PHASES)
+    for option in ({"margin": 0.5}, {"rule_starts": 8}):
+        on = phase_inputs(grid_config(refine=option), PHASES)
+        assert on["type1"] != off["type1"] and on["falsify"] == off["falsify"]
+    assert phase_inputs(grid_config(refine={"margin": 0.0, "rule_starts": 0}), PHASES) == off
+    with pytest.raises(ValueError, match=r"refine.margin must be in \[0, "):
+        grid_config(refine={"margin": -1.0})
+
+
+def test_the_round_certificate_keeps_a_round_only_if_it_is_no_worse(tmp_path):
+    """[loop] certificate_rollouts on the grid world: each round's certificate is exact (every
+    valid start) for π_old, the policy refined and the refined one; the refined one is kept only
+    if its P(any) is no higher, and the next campaign falsifies whichever was kept."""
+    import numpy as np
+
+    from marlrefine.experiment import evaluate_policy
+
+    cfg = grid_config(loop={"max_rounds": 3, "certificate_rollouts": 1}, falsify={"budget": 24})
+    path = tmp_path / "run"
+    m = run_pipeline(cfg, path, progress=False)
+    loop = m["loop"]
+    points = cfg.probe_env.param_space.grid(limit=10_000)
+    specs = specs_from(cfg)
+
+    def where(policy):  # a row's checkpoint: inside the run, or π_old's own directory (absolute)
+        return path / policy if not policy.startswith("/") else type(path)(policy)
+
+    def p_any(checkpoint):
+        out = evaluate_policy(cfg, load_checkpoint(checkpoint)[0], params=points, seed=0, specs=specs)
+        return float(np.mean(np.any([out.specs[s.name].violated for s in specs], axis=0)))
+
+    rows, certs = loop["rounds"], loop["certificates"]
+    assert len(certs) == loop["refinement_rounds"]
+    old = p_any(POLICY)
+    tested = type(path)(POLICY).resolve()
+    for k, cert in enumerate(certs):
+        made = path / ("policies" if k == 0 else f"rounds/{k}/policies") / "safe"
+        assert cert["method"] == "exact" and cert["old"]["p"] == old
+        assert cert["start"]["p"] == p_any(tested) and cert["new"]["p"] == p_any(made)
+        assert cert["kept"] == (cert["new"]["p"] <= cert["start"]["p"])
+        tested = made if cert["kept"] else tested
+        if k < len(rows):  # the campaign after round k falsified the policy kept
+            assert where(rows[k]["policy"]) == tested and rows[k]["certificate"]["kept"] == cert["kept"]
+    chosen = where(rows[loop["final_round"] - 1]["policy"])
+    assert (path / "policies" / "final" / "actor.pt").read_bytes() == (chosen / "actor.pt").read_bytes()
+    report = (path / "report.md").read_text()
+    assert "Round certificates" in report and f"| 0 | 625 | exact | {100 * old:.3g} % [" in report
+    again = run_pipeline(cfg, path, progress=False)  # a rerun recomputes nothing: the same record
+    assert without_seconds(again["loop"]) == without_seconds(loop)

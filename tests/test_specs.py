@@ -123,3 +123,29 @@ def test_index_misuse_against_signal_shapes():
 def test_bad_signal_shapes_and_lengths(signals, lengths, match):
     with pytest.raises(SpecError, match=match):
         Spec("s", "global", "always(x + y > 0)").robustness(signals, lengths)
+
+
+@pytest.mark.parametrize("scope,formula,signal", [
+    ("mutual", "always(gap[i,j] > 0)", "gap"),
+    ("local", "always(err[i] < 0.5)", "err"),
+    ("global", "always(implies(g > 0, v > 0))", None),
+])
+def test_a_tightened_spec_must_hold_by_its_margin(scope, formula, signal):
+    """[refine] margin: robustness r - m, satisfied exactly where r >= m, per step, per agent and
+    per conjunct; margin 0 is the spec itself."""
+    rng = np.random.default_rng(0)
+    signals = ({"gap": rng.normal(0.3, 0.2, (16, 6, 3, 3))} if signal == "gap" else
+               {"err": rng.normal(0.25, 0.08, (16, 6, 3))} if signal == "err" else
+               {"g": rng.normal(0.2, 0.3, (16, 6)), "v": rng.normal(0.45, 0.15, (16, 6))})
+    spec = Spec("s", scope, formula)
+    tight = spec.tightened(0.1)
+    assert spec.tightened(0.0) is spec
+    np.testing.assert_allclose(tight.step_robustness(signals), spec.step_robustness(signals) - 0.1)
+    np.testing.assert_array_equal(tight.satisfied(signals), spec.robustness(signals) >= 0.1)
+    np.testing.assert_array_equal(tight.step_satisfied(signals), spec.step_robustness(signals) >= 0.1)
+    np.testing.assert_allclose(tight.conjunct_robustness(signals), spec.conjunct_robustness(signals) - 0.1)
+    kw = {"n_agents": 3} if scope == "global" else {}
+    np.testing.assert_array_equal(tight.agent_satisfied(signals, **kw), spec.agent_robustness(signals, **kw) >= 0.1)
+    assert 0 < (spec.satisfied(signals) & ~tight.satisfied(signals)).sum()  # the margin bites somewhere
+    with pytest.raises(SpecError, match="margin must be a finite number > 0"):
+        spec.tightened(-0.1)

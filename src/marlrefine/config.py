@@ -143,6 +143,16 @@ class RefineConfig:
     # (marlrefine.falsify.regions), so it corrects regions, not only points (0: off)
     region_starts: int = 0
     region_probability: float = 0.2
+    # Beyond the paper (issue 28): this many uniform draws inside each spec's failure rules
+    # (marlrefine.explain's boxes, fitted on the campaign of π_k), replayed under π_k; the ones it
+    # fails are trained on and checked beside the counterexamples, so a round fixes the failure
+    # region and not only its points (0: off; a finite space keeps its exact starts)
+    rule_starts: int = 0
+    # Beyond the paper (issue 28): Type-1 (Alg. 1 and 2) trains against every spec tightened by this
+    # robustness margin (in each spec's own units), so a fix holds by that much and does not sit on
+    # the boundary where the next campaign finds it again; every check replays the specs as
+    # written (0: off, the paper)
+    margin: float = 0.0
     # Round k >= 1's π_sub starts from round k-1's trained π_sub, which already avoids the earlier
     # counterexamples of the union (false: from sub_init's networks every round)
     sub_warm_start: bool = True
@@ -186,6 +196,7 @@ class RefineConfig:
         # 0 means off (or "the env's horizon") where COUNT0 allows it
         check_ranges(self, {"num_envs": SIZE, "sub_iterations": COUNT0, "sub_check_every": COUNT0,
                             "neighbourhood": FRACTION, "refine_horizon": COUNT0, "region_starts": Range(0, MAX_COPIES),
+                            "rule_starts": Range(0, MAX_COPIES), "margin": Range(0, 1e6),
                             "region_probability": PROBABILITY, "update_rounds": Range(1, 10_000),
                             "update_rollouts": Range(1, 10_000), "type2_iterations": COUNT0,
                             "type2_epsilon": Range(0, 1, high_open=True), "type2_rounds": Range(1, 10_000),
@@ -217,13 +228,23 @@ class LoopConfig:
 
     max_rounds: int = 4  # refinement rounds at most (1: one pass, then the retest)
     confirm_method: str = "sobol"  # the confirmation campaign's method (same budget as [falsify])
+    # Steer the loop by a certificate (issue 28): after each refinement round, π_old, π_k and
+    # π_{k+1} are certified on the same this-many draws, focused on every counterexample so far
+    # (every valid point on a finite space); π_{k+1} is kept only if its P(any) is no higher than
+    # π_k's, and the kept policy's failures there join the next round's counterexamples (0: off)
+    certificate_rollouts: int = 0
+    # of the kept policy's failures in that certificate, the lowest-robustness this many at most
+    # join the next round (a focused certificate fails hundreds of times where π_old does)
+    certificate_counterexamples: int = 16
 
     def __post_init__(self):
-        check_ranges(self, {"max_rounds": Range(1, 100)})
+        check_ranges(self, {"max_rounds": Range(1, 100), "certificate_rollouts": Range(0, 1_000_000),
+                            "certificate_counterexamples": Range(0, 65_536)})
         if self.confirm_method not in METHODS:
             raise ValueError(f"confirm_method must be bo, random or sobol, got '{self.confirm_method}'")
 
 
+CERTIFY_METHODS = ("auto", "exact", "mc", "is", "focused")
 MAX_CERTIFY_SAMPLES = 1_000_000  # rollouts per policy (their parameters and outcomes are held in memory)
 
 
@@ -233,7 +254,9 @@ class CertifyConfig:
     uniform distribution on the parameter box, with 95 % intervals (:mod:`marlrefine.certify`)."""
 
     enabled: bool = True  # the run's certify phase (π_old and π_final); the command ignores it
-    method: str = "auto"  # auto (exact on finite spaces, else is) | exact | mc | is
+    # auto (exact on finite spaces, else is) | exact | mc | is | focused (one stage from a fixed
+    # defensive mixture on the hints: the counterexamples, the same draws for every policy)
+    method: str = "auto"
     samples: int = 1000  # rollouts per policy (exact: every valid point instead)
     seed: int = 0
     batch: int = 64  # rollouts vectorised at a time (and the store's crash granularity)
@@ -243,8 +266,8 @@ class CertifyConfig:
     max_rollouts: int = 0
 
     def __post_init__(self):
-        if self.method not in ("auto", "exact", "mc", "is"):
-            raise ValueError(f"method must be auto, exact, mc or is, got '{self.method}'")
+        if self.method not in CERTIFY_METHODS:
+            raise ValueError(f"method must be {', '.join(CERTIFY_METHODS)}, got '{self.method}'")
         check_ranges(self, {"samples": Range(1, MAX_CERTIFY_SAMPLES), "batch": SIZE,
                             "max_rollouts": Range(0, MAX_CERTIFY_SAMPLES)})
         if self.max_rollouts and self.max_rollouts < self.samples:

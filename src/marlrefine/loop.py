@@ -75,14 +75,20 @@ class Round:
     return_kept: float | None = None  # of π_{k+1}, against π_old's nominal return
     return_new: float | None = None  # π_{k+1}'s nominal return
     classes: dict[str, int] | None = None  # the classes of the union under π_{k+1}
+    policy: str | None = None  # the checkpoint the campaign falsified (relative to the run)
+    # [loop] certificate_rollouts: P(any) of π_old, π_{k-1} and π_k on the round certificate's
+    # draws, whether π_k was kept, and how many of its failures are recoverable counterexamples
+    certificate: dict[str, Any] | None = None
 
     @property
     def score(self) -> int:
-        """Recoverable counterexamples that the campaigns on π_k found (the confirmation's too)."""
-        return self.recoverable + (self.confirm["recoverable"] if self.confirm else 0)
+        """Recoverable counterexamples that the campaigns on π_k found (the confirmation's and the
+        round certificate's too)."""
+        return (self.recoverable + (self.confirm["recoverable"] if self.confirm else 0)
+                + (self.certificate["recoverable"] if self.certificate else 0))
 
     def to_json(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+        return {k: v for k, v in self.__dict__.items() if v is not None or k not in ("policy", "certificate")}
 
 
 def choose_final(rounds: Sequence[Round]) -> int | None:

@@ -75,6 +75,19 @@ Networks = tuple[Policy, Critic]
 Anchor = tuple[torch.Tensor, torch.Tensor]  # (state features, actions) of a policy where it is safe
 
 
+FINITE_STARTS = 100_000  # a parameter space with at most this many valid points keeps its exact starts
+
+
+@dataclass(frozen=True)
+class RuleFailures:
+    """The failures of π_k drawn inside its failure rules (:attr:`RoundContext.rule_failures`)."""
+
+    params: np.ndarray  # (n, P) the draws π_k violates after the initial state
+    seeds: np.ndarray  # (n,) their episode seeds
+    drawn: int  # draws replayed
+    rules: int  # rules drawn in
+
+
 @dataclass(frozen=True)
 class SeedStreams:
     """The named seeds of one refinement, all derived from ``[refine] seed`` in this one place.
@@ -127,6 +140,14 @@ class SeedStreams:
     def guard(self) -> int:  # the nominal starts of Type-2's guard
         return self.root + 9
 
+    @property
+    def certificate(self) -> int:  # the draws and episode seeds of the round certificate
+        return self.root + 12
+
+    @property
+    def rules(self) -> int:  # the draws inside the failure rules' boxes and their episode seeds
+        return self.root + 11  # (type2_round takes the multiples of 10)
+
     def type2_round(self, k: int) -> int:  # round k of Type-2 training
         return self.root + 10 * k
 
@@ -150,6 +171,8 @@ class RoundContext:
         self.campaign = self.dir.path if campaign is None else Path(campaign)
         self.progress = run.progress
         self.specs: list[Spec] = specs_from(self.cfg)
+        # what Type-1 trains against: the specs tightened by [refine] margin (the checks use self.specs)
+        self.train_specs: list[Spec] = [s.tightened(self.cfg.refine.margin) for s in self.specs]
         self.seeds = SeedStreams(self.cfg.refine.seed).for_round(k)
         self.policies: dict[str, Networks] = dict(policies)
         self.records: dict[str, Any] = {}
@@ -175,8 +198,8 @@ class RoundContext:
 
     @cached_property
     def eval_env(self) -> VecEnv:
-        """Replays of the counterexamples (up to 64 copies)."""
-        return env_from(self.cfg, max(1, min(64, len(self.counterexamples))))
+        """Replays of the counterexamples and the rule draws (up to 64 copies)."""
+        return env_from(self.cfg, max(1, min(64, len(self.counterexamples) + self.cfg.refine.rule_starts)))
 
     @cached_property
     def sub_check_env(self) -> VecEnv:
@@ -204,20 +227,20 @@ class RoundContext:
         return replay(self.eval_env, policy, self.specs, self.params[rows], self.seeds_of_cex[rows])
 
     def type1_starts(self, recoverable: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-        """Type-1's starts: the recoverable counterexamples ``recoverable`` and, with ``[refine]
+        """Type-1's starts: the checked ones (:meth:`checked_starts`: the recoverable
+        counterexamples ``recoverable``, then the rule failures) and, with ``[refine]
         region_starts``, up to that many points per spec that the campaign's GP model predicts to
         violate (fresh episode seeds); (params, seeds, how many were predicted)."""
         rc = self.cfg.refine
-        params, seeds = self.params[recoverable], self.seeds_of_cex[recoverable]
+        params, seeds = self.checked_starts(recoverable)
         if not rc.region_starts:
             return params, seeds, 0
         space = self.param_space
         predicted = []
         for spec in self.specs:
-            store = self.campaign / "falsify" / f"{spec.name}.jsonl"
-            if not store.exists():
+            recs = self.campaign_records(spec)
+            if not recs:
                 continue
-            recs = read_records(store)
             Y = np.array([r["conjuncts"] for r in recs], dtype=np.float64)
             predicted.append(predicted_violations(space, params_array(recs, space.names)[0], Y, rc.region_starts,
                                                   threshold=rc.region_probability, seed=self.seeds.region,
@@ -226,26 +249,69 @@ class RoundContext:
         region_seeds = np.random.default_rng(self.seeds.region).integers(0, 2**31 - 1, size=len(region))
         return np.concatenate([params, region]), np.concatenate([seeds, region_seeds]), len(region)
 
-    def still_failing(self, rows: np.ndarray, specs: list[Spec] | None = None,
+    def campaign_records(self, spec: Spec) -> list[dict[str, Any]]:
+        """The evaluations of ``spec`` by the campaign on π_k (none when it has no store)."""
+        store = self.campaign / "falsify" / f"{spec.name}.jsonl"
+        return read_records(store) if store.exists() else []
+
+    def checked_starts(self, recoverable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The starts Type-1 trains on and must fix (params, seeds): the recoverable
+        counterexamples ``recoverable``, then the :attr:`rule_failures`."""
+        rules = self.rule_failures
+        return (np.concatenate([self.params[recoverable], rules.params]),
+                np.concatenate([self.seeds_of_cex[recoverable], rules.seeds]))
+
+    @cached_property
+    def rule_failures(self) -> RuleFailures:
+        """Failures of π_k in its failure modes (``[refine] rule_starts``, a continuous box only).
+
+        For each spec, the failure rules of :mod:`marlrefine.explain` (a shallow tree's boxes) are
+        fitted on the evaluations of the campaign on π_k; ``rule_starts`` uniform draws are
+        shared among the rules by the failures each holds, with fresh episode seeds, and replayed
+        under π_k: the ones it violates after the initial state are the region's failures."""
+        from marlrefine.explain import Evaluations, box_space, fit_rules
+
+        n, space = self.cfg.refine.rule_starts, self.param_space
+        empty = RuleFailures(np.empty((0, space.dim)), np.empty(0, np.int64), 0, 0)
+        if n == 0 or space.grid(limit=FINITE_STARTS) is not None:  # a finite space keeps its exact starts
+            return empty
+        rules = []
+        for spec in self.specs:
+            recs = self.campaign_records(spec)
+            violated = np.array([bool(r["violated"]) for r in recs])
+            if not violated.any():
+                continue
+            ev = Evaluations(params_array(recs, space.names)[0], violated, np.ones(len(recs)),
+                             np.full(len(recs), "campaign"))
+            rules += [(rule, rule.failures_share * violated.sum()) for rule in fit_rules(space, spec.name, ev)]
+        if not rules:
+            return empty
+        held = np.array([h for _, h in rules], dtype=np.float64)
+        counts = np.maximum(1, np.floor(n * held / held.sum())).astype(int)
+        rng = np.random.default_rng(self.seeds.rules)
+        params = np.concatenate([box_space(space, rule).sample(int(c), rng) for (rule, _), c in zip(rules, counts)])
+        seeds = rng.integers(0, 2**31 - 1, size=len(params))
+        r = replay(self.eval_env, self.policies["start"][0], self.specs, params, seeds)
+        return RuleFailures(params[r.recoverable], seeds[r.recoverable], len(params), len(rules))
+
+    def still_failing(self, params: np.ndarray, seeds: np.ndarray, specs: list[Spec] | None = None,
                       env: VecEnv | None = None) -> Callable[[Policy], np.ndarray]:
-        """A check for an early stop: which of the counterexamples ``rows`` (positions among them)
+        """A check for an early stop: which of the starts ``params``, ``seeds`` (their positions)
         does a policy still violate, on ``specs`` (default all), replayed in ``env`` (default
         :attr:`eval_env`)? Each call replays first only those the last call found failing, and all
         of them only when those pass; none means every one passes."""
         specs = self.specs if specs is None else specs
         env = self.eval_env if env is None else env
-        every = np.flatnonzero(rows)
-        failing: np.ndarray = np.arange(len(every))
+        failing: np.ndarray = np.arange(len(params))
 
         def check(policy: Policy) -> np.ndarray:
             nonlocal failing
-            if len(failing) < len(every):
-                at = every[failing]
-                still: np.ndarray = replay(env, policy, specs, self.params[at], self.seeds_of_cex[at]).violated
+            if len(failing) < len(params):
+                still: np.ndarray = replay(env, policy, specs, params[failing], seeds[failing]).violated
                 failing = failing[still]
                 if len(failing):
                     return failing
-            failing = np.flatnonzero(replay(env, policy, specs, self.params[every], self.seeds_of_cex[every]).violated)
+            failing = np.flatnonzero(replay(env, policy, specs, params, seeds).violated)
             return failing
 
         return check
@@ -349,21 +415,22 @@ def initial_phase(ctx: RoundContext) -> Replay:
     return ctx.recheck(ctx.policies["start"][0])
 
 
-def sub_policy_phase(ctx: RoundContext, rows: np.ndarray, starts: tuple[np.ndarray, np.ndarray],
+def sub_policy_phase(ctx: RoundContext, checked: tuple[np.ndarray, np.ndarray], starts: tuple[np.ndarray, np.ndarray],
                      specs: list[Spec] | None = None, log: str = "sub.csv") -> MAPPOTrainer:
-    """Alg. 1: π_sub trained from ``starts`` (params, seeds: the recoverable counterexamples
-    ``rows``, and any predicted ones) with the penalty of ``specs`` (default all: φ_X), stopped
-    early once it violates none of them from ``rows`` within ``refine_horizon`` steps, checked every
-    ``sub_check_every`` iterations; between checks half of its starts are the rows it still fails."""
+    """Alg. 1: π_sub trained from ``starts`` (params, seeds: the ``checked`` ones first, i.e. the
+    recoverable counterexamples and the rule failures, then any predicted ones) with the penalty
+    of ``specs`` (default all: φ_X), stopped early once it violates none of ``checked`` within
+    ``refine_horizon`` steps, checked every ``sub_check_every`` iterations; between checks half of
+    its starts are the ones it still fails."""
     rc = ctx.cfg.refine
     sub, sub_critic = ctx.sub_networks()
     sub_cfg = rc.train_config(rc.sub_iterations, ctx.cfg.train)
     if rc.sub_check_every:
         sub_cfg = replace(sub_cfg, checkpoint_every=rc.sub_check_every)
-    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=ctx.specs if specs is None else specs,
+    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=ctx.train_specs if specs is None else specs,
                             params=starts[0], seeds=starts[1], train=sub_cfg, shaping=rc.shaping,
                             progress=ctx.progress, log_path=ctx.dir.path / "logs" / log,
-                            converged=ctx.still_failing(rows, specs, ctx.sub_check_env) if rc.sub_check_every else None,
+                            converged=ctx.still_failing(*checked, specs, ctx.sub_check_env) if rc.sub_check_every else None,
                             jitter=rc.neighbourhood)
 
 
@@ -379,7 +446,7 @@ def ratio_update_phase(ctx: RoundContext, start: Networks, sub: Networks, starts
                        converged: Callable[[Policy], bool] | None = None) -> tuple[Policy, Critic, UpdateStats]:
     """Alg. 2: ``start`` (π_k) updated towards π_sub from ``starts`` (params, seeds; ``advantage="one"``:
     Policy B), stopped early once ``converged`` holds."""
-    return update_policy(ctx.train_env, *start, *sub, specs=ctx.specs if specs is None else specs,
+    return update_policy(ctx.train_env, *start, *sub, specs=ctx.train_specs if specs is None else specs,
                          params=starts[0], seeds=starts[1], settings=ratio_update_settings(ctx, advantage),
                          anchor=anchor, converged=converged)
 
@@ -403,10 +470,10 @@ def type1_phase(ctx: RoundContext) -> Type1Result:
     if recoverable.any():
         anchor = type1_anchor(ctx)
         params, seeds, predicted = ctx.type1_starts(recoverable)
-        starts = (params, seeds)
-        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, recoverable, starts))
+        starts, checked = (params, seeds), ctx.checked_starts(recoverable)
+        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, checked, starts))
         sub, sub_critic = trainer.policy, trainer.critic
-        failing = ctx.still_failing(recoverable)
+        failing = ctx.still_failing(*checked)
         check = (lambda policy: not len(failing(policy))) if ctx.cfg.refine.update_check else None
         (updated, updated_critic, stats), update_seconds = timed(lambda: ratio_update_phase(
             ctx, ctx.policies["start"], (sub, sub_critic), starts, anchor=anchor, converged=check))
@@ -418,8 +485,11 @@ def type1_phase(ctx: RoundContext) -> Type1Result:
         (updated, updated_critic), steps, seconds, update_rounds = ctx.policies["start"], (0, 0, 0, 0), {}, None
     ctx.save_policy("sub", sub, sub_critic, steps=steps[0])
     ctx.save_policy("updated", updated, updated_critic, steps=steps[1])
+    rules = ctx.rule_failures
     return Type1Result(*steps, seconds=seconds, after=ctx.recheck(updated), region_starts=predicted,
-                       update_rounds=update_rounds)
+                       update_rounds=update_rounds,
+                       rule_starts={"drawn": rules.drawn, "failing": len(rules.params), "rules": rules.rules}
+                       if rules.drawn else None)
 
 
 # --------------------------------------------------------------------------- #
@@ -541,7 +611,7 @@ def baseline_b(ctx: RoundContext) -> BaselineResult:
         if not rows.any():
             continue
         starts = (ctx.params[rows], ctx.seeds_of_cex[rows])
-        trainer = sub_policy_phase(ctx, rows, starts, specs=[spec], log=f"baseline_b_{spec.name}.csv")
+        trainer = sub_policy_phase(ctx, starts, starts, specs=[spec], log=f"baseline_b_{spec.name}.csv")
         policy_b, critic_b, stats = ratio_update_phase(ctx, pol_b, (trainer.policy, trainer.critic), starts,
                                                        advantage="one", anchor=anchor, specs=[spec])
         pol_b = (policy_b, critic_b)
@@ -600,6 +670,42 @@ def refine_round(ctx: RoundContext) -> None:
         run_phase(ctx, phase)
 
 
+def round_certificate(ctx: RoundContext, union: list[Counterexample]) -> dict[str, Any]:
+    """The certificate that steers the loop (``[loop] certificate_rollouts``, issue 28): π_old, π_k
+    (the policy round k refined) and π_{k+1} certified on the same draws and episode seeds, from a
+    fixed defensive mixture focused on every counterexample found so far (method ``focused``;
+    every valid point on a finite space), under ``ROUND/certify_round/<old|start|new>/``.
+
+    π_{k+1} is kept when its P(any) is no higher than π_k's; ``failures``: the draws that the kept
+    policy violates, the ``[loop] certificate_counterexamples`` of lowest robustness (candidate
+    counterexamples for the next round)."""
+    from marlrefine.certify.campaign import FINITE_LIMIT, certify_policy, rollout_problem
+
+    cfg, space, n = ctx.cfg, ctx.param_space, ctx.cfg.loop.certificate_rollouts
+    method = "exact" if space.grid(limit=FINITE_LIMIT) is not None else "focused"
+    settings = replace(cfg.certify, method=method, samples=n, seed=ctx.seeds.certificate, max_rollouts=0)
+    names = space.names
+    hints = {spec.name: params_array([c for c in union if c.spec == spec.name], names)[0] for spec in ctx.specs}
+    policies = {"old": ctx.old[0], "start": ctx.policies["start"][0], "new": ctx.policies["safe"][0]}
+    if ctx.k == 0:  # round 0 refines π_old itself
+        policies.pop("start")
+    out = ctx.dir.path / "certify_round"
+    certs = {name: certify_policy(cfg, policy, out / name, settings, progress=ctx.progress, hints=hints)
+             for name, policy in policies.items()}
+    certs.setdefault("start", certs["old"])
+    kept = certs["new"]["any"]["p"] <= certs["start"]["any"]["p"]
+    store = out / ("new" if kept else "start" if ctx.k else "old") / "certify" / "rollouts.jsonl"
+    failures = [Counterexample(next(k for k, v in r["violated"].items() if v), r["params"], r["seed"],
+                               min(v for v in r["robustness"].values() if v is not None), [], -1, None,
+                               "certificate", r["index"])
+                for r in read_records(store, rollout_problem) if any(r["violated"].values())]
+    failures = sorted(failures, key=lambda c: (c.robustness, c.index))[:cfg.loop.certificate_counterexamples]
+    return {"round": ctx.k, "method": method, "rollouts": n,
+            **{name: certs[name]["any"] for name in ("old", "start", "new")}, "kept": bool(kept),
+            "separated": certs["new"]["any"]["high"] < certs["old"]["any"]["low"],
+            "failures": [c.to_json() for c in failures]}
+
+
 def loop_phase(ctx: RoundContext) -> PlainRecord:
     """The counterexample-guided loop (:mod:`marlrefine.loop`) after round 0 (``ctx``, refined).
 
@@ -615,15 +721,38 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
     union_so_far = list(ctx.counterexamples)
     trained_rounds = {c.key: 1 for c in union_so_far}  # refinement rounds each was trained in
     rounds: list[Round] = []
+    certificates: list[dict[str, Any]] = []
     clean = False
+    # the checkpoint each campaign falsifies: round k's π_safe, or the policy kept instead of it
+    tested = Path(cfg.run.policy).resolve() if cfg.run.policy else run.path / "policies" / "old"
+
+    def steer(ctx: RoundContext) -> None:
+        """The round certificate (``[loop] certificate_rollouts``): a policy no better than the one
+        it was refined from is dropped, and the next campaign falsifies that one again."""
+        nonlocal tested
+        if lc.certificate_rollouts:
+            certificates.append(round_certificate(ctx, union_so_far))
+            if not certificates[-1]["kept"]:
+                ctx.policies["safe"] = ctx.policies["start"]
+                return
+        tested = ctx.dir.path / "policies" / "safe"
+
+    steer(ctx)
     # one pass without its retest ([refine] retest = false) asks for no further campaign
     for k in range(1, lc.max_rounds + 1 if (cfg.refine.retest or lc.max_rounds > 1) else 1):
         policy = ctx.policies["safe"]
         run_phase(ctx, RETEST)
         found_dir = ctx.dir.path / "retest"
         new = recoverable(cfg, policy[0], ctx.specs, read_counterexamples(found_dir / "counterexamples.json"))
-        row = Round(k, found_dir.relative_to(run.path).as_posix(), _found(found_dir, cfg), len(new))
+        row = Round(k, found_dir.relative_to(run.path).as_posix(), _found(found_dir, cfg), len(new),
+                    policy=_relative(tested, run.path))
         rounds.append(row)
+        if certificates:  # the certificate's failures of this policy count as the campaign's do
+            from_certificate = recoverable(cfg, policy[0], ctx.specs,
+                                           [Counterexample.from_json(c) for c in certificates[-1]["failures"]])
+            row.certificate = {key: certificates[-1][key] for key in ("old", "start", "new", "kept", "separated")}
+            row.certificate["recoverable"] = len(from_certificate)
+            new = union(new, from_certificate)
         if not new:
             confirm_dir = ctx.dir.path / "confirm"
             _, confirm_seconds = timed(campaign, cfg, policy[0], confirm_dir, lc.confirm_method,
@@ -648,10 +777,10 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         row.return_kept = (m.return_new / nominal_return) if nominal_return else None
         row.return_new = m.return_new
         row.classes = ctx.records["classify"].count()
+        steer(ctx)
     best = choose_final(rounds)
-    # π_k is the π_safe of the round whose retest/ falsified it (the run's own for k = 1)
-    source = (run.path / rounds[best].campaign).parent if best is not None else run.path
-    source = source / "policies" / "safe"
+    # π_final: the checkpoint that the chosen round's campaign falsified (the run's π_safe without one)
+    source = run.path / "policies" / "safe" if best is None else _absolute(rounds[best].policy, run.path)
     final = run.path / "policies" / "final"
     if final.exists():
         shutil.rmtree(final)
@@ -663,7 +792,22 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         rounds=[r.to_json() for r in rounds], clean=clean if rounds else None, max_rounds=lc.max_rounds,
         refinement_rounds=1 + sum(r.refined_on is not None for r in rounds),
         final=final.relative_to(run.path).as_posix(), final_round=None if best is None else rounds[best].round,
-        unresolved=[c.to_json() for c in unresolved], seconds=time.perf_counter() - t0)
+        unresolved=[c.to_json() for c in unresolved], seconds=time.perf_counter() - t0,
+        **({"certificates": [{k: v for k, v in c.items() if k != "failures"} | {"failures": len(c["failures"])}
+                             for c in certificates]} if certificates else {}))
+
+
+def _relative(path: Path, root: Path) -> str:
+    """``path`` relative to the run ``root`` where it lies inside it (else as given)."""
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return path.as_posix()
+
+
+def _absolute(path: str, root: Path) -> Path:
+    p = Path(path)
+    return p if p.is_absolute() else root / p
 
 
 def next_round(ctx: RoundContext, counterexamples: list[Counterexample], campaign_dir: Path) -> RoundContext:
@@ -782,7 +926,7 @@ RETEST = Phase("retest", PlainRecord, ("retest", "phases/retest.json"), reads=("
                inputs=("refine retest", "falsify"), compute=retest_phase)
 MEASURE = Phase("measure", Measurement, ("phases/measure.json",), reads=("type1",), inputs=("refine measure",),
                 compute=measure_phase)
-LOOP = Phase("loop", LoopRecord, ("rounds", "confirm", "policies/final", "phases/loop.json"),
+LOOP = Phase("loop", LoopRecord, ("rounds", "confirm", "certify_round", "policies/final", "phases/loop.json"),
              reads=("retest", "measure"), inputs=("loop",), compute=loop_phase, policies=("final",))
 REPLAYS = Phase("replays", PlainRecord, ("figures/replay_*.gif", "figures/unresolved_*.gif", "phases/replays.json"),
                 reads=("type1",), inputs=("replays", "loop"), compute=replays_phase, silent=True)

@@ -213,6 +213,9 @@ class Type1Result:
     after: Replay  # π_updated on every counterexample
     region_starts: int = 0  # starts predicted to violate ([refine] region_starts) trained on beside them
     update_rounds: int | None = None  # Alg. 2's rounds run (fewer than [refine] update_rounds: stopped early)
+    # [refine] rule_starts: draws inside the failure rules, how many π_k failed (trained on and
+    # checked beside the counterexamples), and the rules drawn in
+    rule_starts: dict[str, int] | None = None
 
     def to_json(self) -> dict[str, Any]:
         out = {"steps_sub": self.steps_sub, "steps_update": self.steps_update,
@@ -222,6 +225,8 @@ class Type1Result:
             out["region_starts"] = self.region_starts
         if self.update_rounds is not None:
             out["update_rounds"] = self.update_rounds
+        if self.rule_starts is not None:
+            out["rule_starts"] = dict(self.rule_starts)
         return out
 
     @classmethod
@@ -229,7 +234,8 @@ class Type1Result:
         rounds = d.get("update_rounds")
         return cls(d["steps_sub"], d["steps_update"], d["positive_samples"], d["sub_iterations"], dict(d["seconds"]),
                    Replay.from_json(d["after"]), int(d.get("region_starts", 0)),
-                   None if rounds is None else int(rounds))
+                   None if rounds is None else int(rounds),
+                   None if d.get("rule_starts") is None else {k: int(v) for k, v in d["rule_starts"].items()})
 
 
 @dataclass

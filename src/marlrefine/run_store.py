@@ -50,7 +50,9 @@ _LOOP_RECORD = ("policies/final", "phases/loop.json")
 # options added after runs were first recorded: left out of the digests while off, so that runs
 # made before them still match ({section: {option: (its off value, the options that come with it)}})
 _ADDED_OFF: dict[str, dict[str, tuple[Any, tuple[str, ...]]]] = {"falsify": {"acquisition": ("qlogei", ())},
-              "refine": {"region_starts": (0, ("region_probability",)), "guard_episodes": (0, ())}}
+              "loop": {"certificate_rollouts": (0, ("certificate_counterexamples",))},
+              "refine": {"region_starts": (0, ("region_probability",)), "guard_episodes": (0, ()),
+                         "rule_starts": (0, ()), "margin": (0.0, ())}}
 # refinement options that only one phase reads (the rest of [refine] is every refinement phase's)
 REFINE_OWN = {"baselines": ("baseline_a_iterations", "baseline_a_init"), "retest": ("retest",),
               "measure": ("distance_episodes",)}
@@ -124,7 +126,7 @@ def input_groups(cfg: Config, policy_identity: str | None = None, given: str | N
         "refine": {"[policy]": digest(asdict(cfg.policy)),
                    "[train] gamma, lam": digest([cfg.train.gamma, cfg.train.lam]),
                    "[refine]": digest({k: v for k, v in refine_all.items() if k not in own})},
-        "loop": {"[loop]": digest({k: v for k, v in asdict(cfg.loop).items() if k != "max_rounds"}),
+        "loop": {"[loop]": digest({k: v for k, v in _recorded(asdict(cfg.loop), "loop").items() if k != "max_rounds"}),
                  "[loop] max_rounds": digest(cfg.loop.max_rounds)},
         "replays": {"[run] replay_every": digest(cfg.run.replay_every)},
         "certify": {"[certify]": digest(asdict(cfg.certify))},

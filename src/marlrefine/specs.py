@@ -29,6 +29,7 @@ agents.
 from __future__ import annotations
 
 import ast
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, is_dataclass
 
@@ -714,9 +715,34 @@ class Spec:
         neg = ~self.step_satisfied(signals, lengths)
         return np.where(neg.any(axis=1), neg.argmax(axis=1), -1)
 
+    def tightened(self, margin: float) -> Spec:
+        """This spec with a robustness margin: violated wherever its robustness is below
+        ``margin`` (> 0), robustness shifted down by it (what refinement trains against with
+        ``[refine] margin``, so a fix is not left on the boundary)."""
+        return self if margin == 0 else TightenedSpec(self, margin)
+
     def check_signals(self, known: Sequence[str]) -> None:
         """Raise if the formula names a signal not in ``known`` (config-time check)."""
         unknown = sorted(self.signal_names - set(known))
         if unknown:
             raise SpecError(f"spec '{self.name}': unknown signal '{unknown[0]}' in '{self.formula}'; "
                             f"known signals: {', '.join(sorted(known))}")
+
+
+class TightenedSpec(Spec):
+    """A :class:`Spec` whose every state valuation must hold by ``margin``: robustness r - margin,
+    satisfied where r >= margin (:meth:`Spec.tightened`)."""
+
+    def __init__(self, spec: Spec, margin: float):
+        if not (math.isfinite(margin) and margin > 0):
+            raise SpecError(f"spec '{spec.name}': a margin must be a finite number > 0, got {margin!r}")
+        super().__init__(spec.name, spec.scope, spec.formula)
+        self.margin = float(margin)
+
+    def __repr__(self) -> str:
+        return f"{super().__repr__()}.tightened({self.margin!r})"
+
+    def _term_values(self, signals, lengths, boolean: bool = False, terms: tuple[Conjunct, ...] | None = None):
+        values, B, T, M = super()._term_values(signals, lengths, False, terms)
+        shifted = [v >= self.margin if boolean else v - self.margin for v in values]
+        return shifted, B, T, M

@@ -77,8 +77,8 @@ def resolve_method(method: str, space: ParamSpace, points: np.ndarray | None) ->
     if method == "exact" and points is None:
         raise ConfigError(f"certify method 'exact' needs a finite parameter space (all-integer, at most "
                           f"{FINITE_LIMIT} points); this one is {space}: use --method is or mc")
-    if method == "is" and space.constraint is not None and points is None:
-        raise ConfigError("certify method 'is' needs a plain box (this env's parameter space has a validity "
+    if method in ("is", "focused") and space.constraint is not None and points is None:
+        raise ConfigError(f"certify method '{method}' needs a plain box (this env's parameter space has a validity "
                           "constraint, whose volume the weights would need): use --method mc")
     return method
 
@@ -187,6 +187,11 @@ def _robustness(recs: list[dict], spec: str) -> np.ndarray:
     return np.array([np.inf if r["robustness"][spec] is None else r["robustness"][spec] for r in recs])
 
 
+def hint_proposal(space: ParamSpace, rows: np.ndarray) -> Proposal:
+    """The defensive proposal fitted to ``rows`` (params where a spec is known to fail or nearly)."""
+    return cross_entropy_fit(space.to_unit(rows), np.zeros(len(rows)), np.ones(len(rows)), min_elite=len(rows))
+
+
 def _fit(space: ParamSpace, chain: list[dict], spec: str) -> Proposal:
     """The cross-entropy proposal from a chain's weighted draws."""
     return cross_entropy_fit(space.to_unit(params_array(chain, space.names)[0]), _robustness(chain, spec),
@@ -216,7 +221,7 @@ def _estimate(recs: list[dict], target, method: str, rollouts: int, level: float
     n, k = len(recs), int(hits.sum())
     weights = np.array([r["weight"] for r in recs])
     # "is" whose final stage was uniform (no chain found a violation) is plain Monte Carlo
-    if method == "is" and not (weights == 1.0).all():
+    if method in ("is", "focused") and not (weights == 1.0).all():
         p, low, high = weighted_interval(weights, hits)
     else:
         p = k / n if n else 0.0
@@ -292,10 +297,11 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
     if sequential is not None and not (0 < sequential.below <= 1 and sequential.max_samples >= total):
         raise ConfigError(f"certify: --below must be a probability in (0, 1] and --max-samples at least --samples "
                           f"({total}), got {sequential.below} and {sequential.max_samples}")
-    hints = {k: v for k, v in (hints or {}).items() if k in {x.name for x in specs}} if method == "is" else {}
+    hints = ({k: v for k, v in (hints or {}).items() if k in {x.name for x in specs} and len(v)}
+             if method in ("is", "focused") else {})
     identity = {"method": method, "samples": total, "seed": s.seed, "policy": policy_fingerprint(policy),
                 "env": {"id": cfg.env.id, **cfg.env.options}, "specs": [[x.name, x.scope, x.formula] for x in specs],
-                **({"sampler": SAMPLER_SETTINGS} if method == "is" else {}),
+                **({"sampler": SAMPLER_SETTINGS} if method in ("is", "focused") else {}),
                 **({"hints": {k: v.tolist() for k, v in sorted(hints.items())}} if hints else {}),
                 **({"sequential": {"below": sequential.below, "max_samples": sequential.max_samples}}
                    if sequential else {})}
@@ -334,10 +340,14 @@ def _run_stages(rollouts: Rollouts, sampler: Sampler, specs, method: str, total:
         pts = sampler.points
         assert pts is not None  # resolve_method gives "exact" only on a finite space
         return rollouts.stage(Draws(pts, np.ones(len(pts))), 0, 0)
-    if method == "mc":
+    if method == "mc" or (method == "focused" and not hints):
         return rollouts.stage(sampler.uniform(total, 0), 0, 0)
-    per = stage_size(total, len(specs))
     space = sampler.space
+    if method == "focused":  # one fixed stage from the hints' proposals: the same draws for every policy
+        focus = [hint_proposal(space, rows) for _, rows in sorted((hints or {}).items())]
+        share, extra = divmod(total, len(focus))
+        return rollouts.stage(sampler.draw(focus, [share + (j < extra) for j in range(len(focus))], 0), 0, 0)
+    per = stage_size(total, len(specs))
     uniform = rollouts.stage(sampler.uniform(per, 0), 0, 0)
     used, stage = per, 1
     proposals, found = [], []
@@ -348,8 +358,7 @@ def _run_stages(rollouts: Rollouts, sampler: Sampler, specs, method: str, total:
         for _ in range(REFITS):
             if q is None and seed_rows is not None and len(seed_rows):
                 # the first proposal from the falsifier's lowest-robustness points (not in the estimate)
-                q = cross_entropy_fit(space.to_unit(seed_rows), np.zeros(len(seed_rows)), np.ones(len(seed_rows)),
-                                      min_elite=len(seed_rows))
+                q = hint_proposal(space, seed_rows)
             else:
                 q = _fit(space, chain, spec.name)
             recs = rollouts.stage(sampler.draw([q], [per], stage), stage, c)

@@ -141,7 +141,10 @@ def plot_loop(loop: dict, path: Path) -> Path | None:
     rounds = loop.get("rounds") or []
     if not rounds:
         return None
-    fig, ax = plt.subplots(figsize=(5.5, 3.2), dpi=120)
+    certificates = loop.get("certificates") or []
+    fig, axes = plt.subplots(1, 2 if certificates else 1, figsize=(10 if certificates else 5.5, 3.2), dpi=120,
+                             squeeze=False)
+    ax = axes[0, 0]
     ks = [r["round"] for r in rounds]
     for spec in rounds[0]["found"]:
         ax.plot(ks, [r["found"][spec] for r in rounds], "-o", label=spec)
@@ -152,6 +155,23 @@ def plot_loop(loop: dict, path: Path) -> Path | None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title("the loop: fresh campaign on each refined policy")
+    if certificates:  # each round's certificate: the refined policy against the one it was refined from
+        ax = axes[0, 1]
+        for offset, (key, colour, label) in enumerate((("start", "tab:red", "π_k (refined from)"),
+                                                       ("new", "tab:green", "π_k+1 (refined)"))):
+            x = np.array([c["round"] for c in certificates]) + (offset - 0.5) * 0.2
+            p = np.array([c[key]["p"] for c in certificates])
+            err = np.array([[c[key]["p"] - c[key]["low"], c[key]["high"] - c[key]["p"]] for c in certificates]).T
+            ax.errorbar(x, p, yerr=err, fmt="o", color=colour, capsize=3, label=label)
+        for c in certificates:
+            if not c["kept"]:
+                ax.annotate("not kept", (c["round"], c["new"]["high"]), fontsize=7, ha="center", va="bottom")
+        ax.set_xticks([c["round"] for c in certificates])
+        ax.set_xlabel("refinement round k")
+        ax.set_ylabel("certified P(any) on the round's draws")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        ax.set_title("round certificates (95 %)")
     return save_figure(fig, path)
 
 
@@ -177,12 +197,31 @@ def loop_lines(loop: dict, fig: Path) -> list[str]:
         lines.append(f"| π_{r['round']} | {found} | {r['recoverable']} | {confirm} | "
                      f"{'–' if r.get('refined_on') is None else r['refined_on']} | "
                      f"{'–' if r.get('still_failing') is None else r['still_failing']} | {dv} | {kept} |")
+    if loop.get("certificates"):
+        lines += certificate_round_lines(loop["certificates"])
     if loop.get("unresolved"):
         lines += ["", f"Unresolved (trained on in two rounds or more, still failing under π_final): "
                       f"{len(loop['unresolved'])}: " + "; ".join(
                           f"{c['spec']} {c['params']} seed {c['seed']}" for c in loop["unresolved"][:10])]
     if plot_loop(loop, fig / "loop_rounds.png"):
         lines += ["", "![loop](figures/loop_rounds.png)"]
+    return lines
+
+
+def certificate_round_lines(certificates: list[dict]) -> list[str]:
+    """The round certificates (``[loop] certificate_rollouts``) as a table of ``report.md``."""
+    def cell(c: dict) -> str:
+        return f"{100 * c['p']:.3g} % [{100 * c['low']:.3g}, {100 * c['high']:.3g}]"
+
+    lines = ["", "Round certificates: π_old, the policy refined and the refined one on the same draws, focused on "
+                 "every counterexample so far (exact on a finite space); the refined one is kept only if its "
+                 "P(any) is no higher.", "",
+             "| round k | rollouts | method | π_old | π_k (refined from) | π_k+1 | kept | below π_old | failures fed |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for c in certificates:
+        lines.append(f"| {c['round']} | {c['old']['rollouts']} | {c['method']} | {cell(c['old'])} | "
+                     f"{cell(c['start'])} | {cell(c['new'])} | {'yes' if c['kept'] else '**no**'} | "
+                     f"{'yes' if c['separated'] else 'no'} | {c['failures']} |")
     return lines
 
 
