@@ -702,7 +702,6 @@ def round_certificate(ctx: RoundContext, union: list[Counterexample]) -> dict[st
     failures = sorted(failures, key=lambda c: (c.robustness, c.index))[:cfg.loop.certificate_counterexamples]
     return {"round": ctx.k, "method": method, "rollouts": n,
             **{name: certs[name]["any"] for name in ("old", "start", "new")}, "kept": bool(kept),
-            "separated": certs["new"]["any"]["high"] < certs["old"]["any"]["low"],
             "failures": [c.to_json() for c in failures]}
 
 
@@ -750,7 +749,7 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         if certificates:  # the certificate's failures of this policy count as the campaign's do
             from_certificate = recoverable(cfg, policy[0], ctx.specs,
                                            [Counterexample.from_json(c) for c in certificates[-1]["failures"]])
-            row.certificate = {key: certificates[-1][key] for key in ("old", "start", "new", "kept", "separated")}
+            row.certificate = {key: certificates[-1][key] for key in ("old", "start", "new", "kept")}
             row.certificate["recoverable"] = len(from_certificate)
             new = union(new, from_certificate)
         if not new:

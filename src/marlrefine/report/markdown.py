@@ -215,13 +215,14 @@ def certificate_round_lines(certificates: list[dict]) -> list[str]:
 
     lines = ["", "Round certificates: π_old, the policy refined and the refined one on the same draws, focused on "
                  "every counterexample so far (exact on a finite space); the refined one is kept only if its "
-                 "P(any) is no higher.", "",
-             "| round k | rollouts | method | π_old | π_k (refined from) | π_k+1 | kept | below π_old | failures fed |",
-             "|---|---|---|---|---|---|---|---|---|"]
+                 "P(any) is no higher. The intervals are normal ones on the weighted indicators: with a few "
+                 "failures they understate the upper end, and with none the bound is the defensive share's "
+                 "-ln(0.05) / (0.2 n); whether π_final lies below π_old is the certify phase's to say.", "",
+             "| round k | rollouts | method | π_old | π_k (refined from) | π_k+1 | kept | failures fed |",
+             "|---|---|---|---|---|---|---|---|"]
     for c in certificates:
         lines.append(f"| {c['round']} | {c['old']['rollouts']} | {c['method']} | {cell(c['old'])} | "
-                     f"{cell(c['start'])} | {cell(c['new'])} | {'yes' if c['kept'] else '**no**'} | "
-                     f"{'yes' if c['separated'] else 'no'} | {c['failures']} |")
+                     f"{cell(c['start'])} | {cell(c['new'])} | {'yes' if c['kept'] else '**no**'} | {c['failures']} |")
     return lines
 
 
