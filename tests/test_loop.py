@@ -320,5 +320,6 @@ def test_the_round_certificate_keeps_a_round_only_if_it_is_no_worse(tmp_path):
     assert (path / "policies" / "final" / "actor.pt").read_bytes() == (chosen / "actor.pt").read_bytes()
     report = (path / "report.md").read_text()
     assert "Round certificates" in report and f"| 0 | 625 | exact | {100 * old:.3g} % [" in report
+    assert [r["round"] for r in m["cost"]["rounds"] if "round_certificate" in r["phases"]] == list(range(len(certs)))
     again = run_pipeline(cfg, path, progress=False)  # a rerun recomputes nothing: the same record
     assert without_seconds(again["loop"]) == without_seconds(loop)

@@ -215,3 +215,18 @@ def test_an_unreachable_cluster_address_fails_fast_in_one_line():
         _check_reachable("127.0.0.1:1", timeout=2.0)
     with pytest.raises(ParallelError, match="must be auto or HOST:PORT"):
         _check_reachable("nonsense")
+
+
+def test_sweep_counts_the_rounds_its_certificates_kept():
+    """sweep --refine with [loop] certificate_rollouts: per seed, how many rounds were kept."""
+    from marlrefine.sweep import aggregate, markdown_table
+
+    def run(seed, kept):
+        return {"kind": "refine", "seed": seed, "specs": {}, "distance": 1.0, "return_kept": 1.0,
+                "distance_normalised": None, "certified_any": {}, "corrected": {}, "corrected_all": {}, "steps": {},
+                "clean": True, "refinement_rounds": len(kept), "cost": None, "inputs": "",
+                **({"rounds_kept": kept} if kept else {})}
+
+    agg = aggregate({"a": run(0, [True, False, True]), "b": run(1, [True]), "c": run(2, [])})
+    assert agg["refine"]["rounds_kept_per_seed"] == [[True, False, True], [True], None]
+    assert "refinement rounds whose policy was kept, per seed: 2 of 3, 1 of 1, –." in markdown_table(agg, {})

@@ -4,7 +4,8 @@
 Read from a finished run directory. Seconds come from the phase records. Env steps are counted
 for the trainers (π_sub, Alg. 2, Type-2, baselines A and B) and for the campaigns (each
 evaluation record's ``steps``; stores written before they were counted give 0). D_v, the
-replays and the certificate roll out too, but their steps are not counted (None).
+replays, the round certificates and the certificate roll out too, but their steps are not
+counted (None).
 """
 
 from __future__ import annotations
@@ -33,9 +34,11 @@ def _campaign(directory: Path, specs: list[str], seconds: float | None) -> dict[
     return {"seconds": seconds, "env_steps": sum(store_counts(p).env_steps for p in stores if p.exists())}
 
 
-def round_cost(directory: Path, specs: list[str], k: int, loop_rows: dict[int, dict[str, Any]]) -> dict[str, Any]:
+def round_cost(directory: Path, specs: list[str], k: int, loop_rows: dict[int, dict[str, Any]],
+               certificates: dict[int, dict[str, Any]] | None = None) -> dict[str, Any]:
     """Refinement round ``k`` in ``directory`` (the run's for k = 0, else ``rounds/<k>``): its
-    phases, then the campaign on the policy it made (and the confirmation, when one ran)."""
+    phases, its round certificate (``[loop] certificate_rollouts``), then the campaign on the
+    policy it made (and the confirmation, when one ran)."""
     phases: dict[str, dict[str, Any]] = {}
     if k == 0:
         falsify = _campaign(directory, specs, _record(directory, "falsify").get("seconds"))
@@ -53,6 +56,8 @@ def round_cost(directory: Path, specs: list[str], k: int, loop_rows: dict[int, d
             phases[f"baseline_{key}"] = {"seconds": baselines[key]["seconds"], "env_steps": baselines[key]["steps"]}
     if (measure := _record(directory, "measure")):
         phases["measure"] = {"seconds": measure["seconds"], "env_steps": None}
+    if (certificate := (certificates or {}).get(k)) is not None:
+        phases["round_certificate"] = {"seconds": certificate.get("seconds"), "env_steps": None}
     retest = _campaign(directory / "retest", specs, _record(directory, "retest").get("seconds"))
     if retest is not None:
         phases["campaign"] = retest
@@ -69,10 +74,11 @@ def run_cost(run: Path, specs: list[str], loop: dict[str, Any], seconds: dict[st
     """Every round's cost (:func:`round_cost`), the run's own phases (replays, certificate) and
     the totals (seconds, counted env steps, and the refinement's env steps per round)."""
     rows = {r["round"]: r for r in loop.get("rounds", [])}
-    rounds = [round_cost(run, specs, 0, rows)]
+    certificates = {c["round"]: c for c in loop.get("certificates", [])}
+    rounds = [round_cost(run, specs, 0, rows, certificates)]
     k = 1
     while (run / "rounds" / str(k) / "phases").is_dir():
-        rounds.append(round_cost(run / "rounds" / str(k), specs, k, rows))
+        rounds.append(round_cost(run / "rounds" / str(k), specs, k, rows, certificates))
         k += 1
     other = {name: {"seconds": seconds[name], "env_steps": None} for name in ("replays", "certify") if name in seconds}
     every = [p for r in rounds for p in r["phases"].values()] + list(other.values())

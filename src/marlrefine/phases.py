@@ -23,6 +23,7 @@ and how to add a phase.
 from __future__ import annotations
 
 import copy
+import math
 import shutil
 import time
 import warnings
@@ -36,6 +37,7 @@ import numpy as np
 import torch
 
 from marlrefine.builders import env_from, specs_from
+from marlrefine.certify.campaign import FINITE_LIMIT
 from marlrefine.config import Config
 from marlrefine.envs.base import ParamSpace, VecEnv
 from marlrefine.errors import RunDirError
@@ -73,9 +75,6 @@ from marlrefine.specs import Spec
 R = TypeVar("R")
 Networks = tuple[Policy, Critic]
 Anchor = tuple[torch.Tensor, torch.Tensor]  # (state features, actions) of a policy where it is safe
-
-
-FINITE_STARTS = 100_000  # a parameter space with at most this many valid points keeps its exact starts
 
 
 @dataclass(frozen=True)
@@ -273,7 +272,7 @@ class RoundContext:
 
         n, space = self.cfg.refine.rule_starts, self.param_space
         empty = RuleFailures(np.empty((0, space.dim)), np.empty(0, np.int64), 0, 0)
-        if n == 0 or space.grid(limit=FINITE_STARTS) is not None:  # a finite space keeps its exact starts
+        if n == 0 or space.grid(limit=FINITE_LIMIT) is not None:  # a finite space keeps its exact starts
             return empty
         rules = []
         for spec in self.specs:
@@ -679,8 +678,9 @@ def round_certificate(ctx: RoundContext, union: list[Counterexample]) -> dict[st
     π_{k+1} is kept when its P(any) is no higher than π_k's; ``failures``: the draws that the kept
     policy violates, the ``[loop] certificate_counterexamples`` of lowest robustness (candidate
     counterexamples for the next round)."""
-    from marlrefine.certify.campaign import FINITE_LIMIT, certify_policy, rollout_problem
+    from marlrefine.certify.campaign import certify_policy, rollout_problem
 
+    t0 = time.perf_counter()
     cfg, space, n = ctx.cfg, ctx.param_space, ctx.cfg.loop.certificate_rollouts
     method = "exact" if space.grid(limit=FINITE_LIMIT) is not None else "focused"
     settings = replace(cfg.certify, method=method, samples=n, seed=ctx.seeds.certificate, max_rollouts=0)
@@ -695,14 +695,18 @@ def round_certificate(ctx: RoundContext, union: list[Counterexample]) -> dict[st
     certs.setdefault("start", certs["old"])
     kept = certs["new"]["any"]["p"] <= certs["start"]["any"]["p"]
     store = out / ("new" if kept else "start" if ctx.k else "old") / "certify" / "rollouts.jsonl"
-    failures = [Counterexample(next(k for k, v in r["violated"].items() if v), r["params"], r["seed"],
-                               min(v for v in r["robustness"].values() if v is not None), [], -1, None,
-                               "certificate", r["index"])
-                for r in read_records(store, rollout_problem) if any(r["violated"].values())]
+    failures = []
+    for r in read_records(store, rollout_problem):
+        violated = [name for name, v in r["violated"].items() if v]
+        if violated:
+            lowest = min((r["robustness"][name] for name in violated if r["robustness"][name] is not None),
+                         default=-math.inf)
+            failures.append(Counterexample(violated[0], r["params"], r["seed"], lowest, [], -1, None, "certificate",
+                                           r["index"]))
     failures = sorted(failures, key=lambda c: (c.robustness, c.index))[:cfg.loop.certificate_counterexamples]
     return {"round": ctx.k, "method": method, "rollouts": n,
             **{name: certs[name]["any"] for name in ("old", "start", "new")}, "kept": bool(kept),
-            "failures": [c.to_json() for c in failures]}
+            "failures": [c.to_json() for c in failures], "seconds": time.perf_counter() - t0}
 
 
 def loop_phase(ctx: RoundContext) -> PlainRecord:
@@ -726,8 +730,8 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
     tested = Path(cfg.run.policy).resolve() if cfg.run.policy else run.path / "policies" / "old"
 
     def steer(ctx: RoundContext) -> None:
-        """The round certificate (``[loop] certificate_rollouts``): a policy no better than the one
-        it was refined from is dropped, and the next campaign falsifies that one again."""
+        """The round certificate (``[loop] certificate_rollouts``): a policy worse than the one it
+        was refined from is dropped, and the next campaign falsifies that one again."""
         nonlocal tested
         if lc.certificate_rollouts:
             certificates.append(round_certificate(ctx, union_so_far))

@@ -91,7 +91,9 @@ def refine_task(config: dict, policy: str, seed: int, out: str, inputs: str = ""
                "corrected_all": {k: v.get("corrected_pct_all") for k, v in m.get("baselines", {}).items()},
                "steps": {k: v["steps"] for k, v in m.get("baselines", {}).items()},
                "clean": loop.get("clean"), "refinement_rounds": loop.get("refinement_rounds"),
-               "cost": (m.get("cost") or {}).get("total"), "inputs": inputs}
+               "cost": (m.get("cost") or {}).get("total"), "inputs": inputs,
+               # [loop] certificate_rollouts: per refinement round, whether its policy was kept
+               **({"rounds_kept": [bool(c["kept"]) for c in loop["certificates"]]} if loop.get("certificates") else {})}
     write_json(out_dir / "result.json", summary)
     return summary
 
@@ -180,6 +182,7 @@ def aggregate(results: dict[str, dict]) -> dict:
             "clean": sum(bool(r.get("clean")) for r in runs),
             "refinement_rounds_per_seed": [r.get("refinement_rounds") for r in sorted(runs, key=lambda r: r["seed"])],
             "clean_per_seed": [r.get("clean") for r in sorted(runs, key=lambda r: r["seed"])],
+            "rounds_kept_per_seed": [r.get("rounds_kept") for r in sorted(runs, key=lambda r: r["seed"])],
             # π_final's certified P(any spec fails), and in how many seeds its interval lies below π_old's
             "certified_any_final": _stats([r["certified_any"]["final"] for r in runs
                                            if (r.get("certified_any") or {}).get("final") is not None]),
@@ -229,6 +232,10 @@ def markdown_table(agg: dict, failures: dict[str, str]) -> str:
             lines += ["", f"The loop came back clean in {r['clean']} of {r['seeds']} seeds (per seed: "
                           f"{r.get('clean_per_seed')}, refinement rounds {r.get('refinement_rounds_per_seed')}); "
                           f"refinement rounds to clean {_pm(r['rounds_to_clean'])}."]
+        if any(k is not None for k in r.get("rounds_kept_per_seed", [])):
+            lines += ["", "Round certificates: refinement rounds whose policy was kept, per seed: "
+                          + ", ".join("–" if k is None else f"{sum(k)} of {len(k)}" for k in r["rounds_kept_per_seed"])
+                          + "."]
         if r.get("cost_seconds", {}).get("n"):
             lines += ["", f"Cost per run: {_pm(r['cost_seconds'])} s, {_pm(r['cost_env_steps'], 0)} env steps counted; "
                           f"refinement env steps per round {_pm(r['refinement_env_steps_per_round'], 0)}."]
