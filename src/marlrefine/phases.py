@@ -714,9 +714,13 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
 
     Round k+1's campaign (the ``retest`` phase of round k) falsifies π_{k+1}; its recoverable
     counterexamples (none: a confirmation campaign with ``[loop] confirm_method``) decide whether
-    round k+1 refines it, on the union of every counterexample found so far. The loop stops clean,
-    or after ``[loop] max_rounds`` refinement rounds; π_final is chosen by
-    :func:`marlrefine.loop.choose_final` and copied to ``policies/final``.
+    round k+1 refines it, on the union of every counterexample found so far. With ``[loop]
+    certificate_rollouts`` each round is certified (:func:`round_certificate`): a refined policy
+    worse than the one it came from is dropped (the next campaign falsifies that one again), and
+    the kept policy's failures there count as its counterexamples. The loop stops clean, or after
+    ``[loop] max_rounds`` refinement rounds; π_final is chosen by
+    :func:`marlrefine.loop.choose_final` and copied to ``policies/final`` from the checkpoint its
+    campaign falsified.
     """
     t0 = time.perf_counter()
     root, run, cfg, lc = ctx, ctx.run, ctx.cfg, ctx.cfg.loop
