@@ -787,7 +787,8 @@ def loop_phase(ctx: RoundContext) -> PlainRecord:
         steer(ctx)
     best = choose_final(rounds)
     # π_final: the checkpoint that the chosen round's campaign falsified (the run's π_safe without one)
-    source = run.path / "policies" / "safe" if best is None else _absolute(rounds[best].policy, run.path)
+    chosen = None if best is None else rounds[best].policy
+    source = run.path / "policies" / "safe" if chosen is None else _absolute(chosen, run.path)
     final = run.path / "policies" / "final"
     if final.exists():
         shutil.rmtree(final)
