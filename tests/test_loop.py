@@ -323,3 +323,23 @@ def test_the_round_certificate_keeps_a_round_only_if_it_is_no_worse(tmp_path):
     assert [r["round"] for r in m["cost"]["rounds"] if "round_certificate" in r["phases"]] == list(range(len(certs)))
     again = run_pipeline(cfg, path, progress=False)  # a rerun recomputes nothing: the same record
     assert without_seconds(again["loop"]) == without_seconds(loop)
+
+
+def test_a_final_policy_certified_worse_than_pi_old_is_flagged():
+    """The report's and the CLI's warning: an interval of π_final wholly above π_old's (or an exact
+    rate above it), per spec and for any; overlapping intervals or a better π_final say nothing."""
+    from marlrefine.report.markdown import worse_than_old_text
+
+    def est(p, low, high, method="mc"):
+        return {"p": p, "low": low, "high": high, "method": method, "rollouts": 800}
+
+    # the multiwalker run of 2026-12-18: falls 5.38 % [3.92, 7.17] -> 9.75 % [7.78, 12.02]
+    certificate = {"old": {"fall": est(0.0538, 0.0392, 0.0717), "package": est(0.0525, 0.0381, 0.0703)},
+                   "final": {"fall": est(0.0975, 0.0778, 0.1202), "package": est(0.0462, 0.0328, 0.0632)}}
+    warning = worse_than_old_text(certificate)
+    assert warning is not None and "fall 0.0538 → 0.0975" in warning and "package" not in warning
+    overlapping = {"old": {"fall": est(0.05, 0.04, 0.07)}, "final": {"fall": est(0.07, 0.06, 0.09)}}
+    assert worse_than_old_text(overlapping) is None and worse_than_old_text(None) is None
+    exact = {"old": {"any": est(0.1168, 0.1168, 0.1168, "exact")}, "final": {"any": est(0.12, 0.12, 0.12, "exact")}}
+    assert "any 0.1168 → 0.12" in worse_than_old_text(exact)
+    assert worse_than_old_text({"old": exact["final"], "final": exact["old"]}) is None

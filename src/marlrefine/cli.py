@@ -247,7 +247,7 @@ def _print_summary(metrics: dict, run: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from marlrefine.report.markdown import figures_text
+    from marlrefine.report.markdown import figures_text, worse_than_old_text
 
     first, final = metrics["first_pass"], metrics["final"]
     table = Table(title=f"{metrics['env']}: first pass, counterexamples of π_old before and after round 0 (π_1)")
@@ -272,6 +272,8 @@ def _print_summary(metrics: dict, run: Path) -> None:
               f"(π_{loop.get('final_round')})"
               + (f"; {len(loop['unresolved'])} unresolved" if loop.get("unresolved") else ""))
     print(f"π_final = π_{final['index']} ({run}/{final['policy']}): {figures_text(final, 'π_final')}")
+    if (warning := worse_than_old_text(metrics.get("certificate"))) is not None:
+        print(warning)
     print(f"report: {run}/report.md  metrics: {run}/metrics.json  counterexamples: {run}/counterexamples.json")
 
 

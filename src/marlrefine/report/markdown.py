@@ -404,6 +404,23 @@ def figures_text(p: dict, name: str) -> str:
     return text + "."
 
 
+def worse_than_old_text(certificate: dict | None) -> str | None:
+    """A warning when the certificate shows π_final failing more often than π_old: an exact rate
+    above π_old's, or an interval wholly above π_old's (None otherwise; the report's and the CLI's)."""
+    old, final = (certificate or {}).get("old") or {}, (certificate or {}).get("final") or {}
+    worse = []
+    for name, a in old.items():
+        b = final.get(name)
+        if not isinstance(a, dict) or not isinstance(b, dict) or "p" not in a or "p" not in b:
+            continue
+        if (b["p"] > a["p"]) if a["method"] == "exact" else (b["low"] > a["high"]):
+            worse.append(f"{name} {a['p']:.4g} → {b['p']:.4g}")
+    if not worse:
+        return None
+    return ("WARNING: π_final is certified to fail more often than π_old (" + "; ".join(worse)
+            + "): π_old is the safer policy on these specs; do not deploy π_final in its place.")
+
+
 def sequential_text(seq: dict, rollouts: int) -> str:
     """Which way a sequential certificate (:class:`marlrefine.certify.campaign.Sequential`) ended
     (the report's and ``marlrefine certify``'s line)."""
@@ -441,6 +458,8 @@ def write_report(run: str | Path) -> Path:
              f"## π_final = π_{final['index']} (`{final['policy']}`, after {final['index']} refinement round(s))", "",
              figures_text(final, "π_final"), "",
              f"Classes of the counterexamples it was refined on: {classes_text(final['classes'])}."]
+    if (warning := worse_than_old_text(metrics.get("certificate"))) is not None:
+        lines += ["", f"**{warning}**"]
     lines += ["", "## First pass: the first campaign and round 0, π_old → π_1 (paper Table 1)", "",
               "| spec | found | distinct | after T1 | after T2 | irrecoverable | retest of π_1 found (recoverable) |",
               "|---|---|---|---|---|---|---|"]
