@@ -249,9 +249,14 @@ class RoundContext:
         return np.concatenate([params, region]), np.concatenate([seeds, region_seeds]), len(region)
 
     def campaign_records(self, spec: Spec) -> list[dict[str, Any]]:
-        """The evaluations of ``spec`` by the campaign on π_k (none when it has no store)."""
-        store = self.campaign / "falsify" / f"{spec.name}.jsonl"
-        return read_records(store) if store.exists() else []
+        """The evaluations of ``spec`` by the campaign on π_k (none when it has no store), read once
+        for the GP region and the rule starts."""
+        return self.campaign_evaluations[spec.name]
+
+    @cached_property
+    def campaign_evaluations(self) -> dict[str, list[dict[str, Any]]]:
+        stores = {spec.name: self.campaign / "falsify" / f"{spec.name}.jsonl" for spec in self.specs}
+        return {name: read_records(store) if store.exists() else [] for name, store in stores.items()}
 
     def checked_starts(self, recoverable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The starts Type-1 trains on and must fix (params, seeds): the recoverable

@@ -263,7 +263,7 @@ def certificate_lines(certificate: dict, fig: Path) -> list[str]:
         if a["method"] == "exact":
             sep = "equal (exact rates)" if a["p"] == b["p"] else "differ (exact rates)"
         else:
-            sep = "separate" if (b["high"] < a["low"] or a["high"] < b["low"]) else "overlap"
+            sep = "separate" if (lies_above(a, b) or lies_above(b, a)) else "overlap"
         lines.append(f"| {name} | {a['p']:.4g} [{a['low']:.4g}, {a['high']:.4g}] | "
                      f"{b['p']:.4g} [{b['low']:.4g}, {b['high']:.4g}] | {sep} |")
     some, other = next(iter(old.values()), None), final.get("any")
@@ -404,6 +404,11 @@ def figures_text(p: dict, name: str) -> str:
     return text + "."
 
 
+def lies_above(b: dict, a: dict) -> bool:
+    """Whether estimate ``b``'s 95 % interval lies wholly above ``a``'s."""
+    return bool(b["low"] > a["high"])
+
+
 def worse_than_old_text(certificate: dict | None) -> str | None:
     """A warning when the certificate shows π_final failing more often than π_old: an exact rate
     above π_old's, or an interval wholly above π_old's (None otherwise; the report's and the CLI's)."""
@@ -413,7 +418,7 @@ def worse_than_old_text(certificate: dict | None) -> str | None:
         b = final.get(name)
         if not isinstance(a, dict) or not isinstance(b, dict) or "p" not in a or "p" not in b:
             continue
-        if (b["p"] > a["p"]) if a["method"] == "exact" else (b["low"] > a["high"]):
+        if (b["p"] > a["p"]) if a["method"] == "exact" else lies_above(b, a):
             worse.append(f"{name} {a['p']:.4g} → {b['p']:.4g}")
     if not worse:
         return None
