@@ -69,7 +69,8 @@ def test_non_utf8_toml_is_one_line(tmp_path, capsys):
 @pytest.mark.parametrize("section,key,value", [
     ("refine", "num_envs", 0), ("refine", "sub_iterations", -1), ("refine", "distance_episodes", 0),
     ("refine", "distance_episodes", -1), ("refine", "type2_check_every", 0), ("refine", "update_rounds", 0),
-    ("refine", "type2_rounds", 0), ("refine", "type2_epsilon", -1.0), ("refine", "anchor_episodes", -3),
+    ("refine", "type2_rounds", 0), ("refine", "type2_patience", -1), ("refine", "type2_epsilon", -1.0),
+    ("refine", "anchor_episodes", -3),
     ("refine", "num_envs", 10_000_000), ("train", "num_envs", 10_000_000), ("falsify", "batch", 10_000_000),
     ("ppo", "epochs", -1), ("ppo", "minibatch_size", 0), ("ppo", "gamma", -0.5), ("ppo", "lam", -0.1),
     ("ppo", "lr", -1e-3), ("ppo", "clip", -0.2), ("ppo", "gamma", 1.5),

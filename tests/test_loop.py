@@ -4,6 +4,7 @@ confirmation campaign, the union of counterexamples, resume mid-round."""
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from conftest import POLICY, grid_config, grid_data, without_seconds
@@ -195,6 +196,25 @@ def test_guard_starts_are_nominal_starts_the_policy_passes(tmp_path):
     assert len(guard_starts(RoundContext(RunDir(tmp_path, off, False), 0, [], {}), policy)[0]) == 0
 
 
+def test_a_finite_space_guards_every_valid_start_the_policy_passes_once(tmp_path):
+    """With guard_episodes >= the box's points, the grid world's guard is exact: each valid start
+    on which π_old violates nothing and reaches the goal, once (ground truth: all 625 replayed)."""
+    from marlrefine.builders import env_from
+    from marlrefine.phases import RoundContext, guard_starts
+    from marlrefine.refine.classify import replay
+    from marlrefine.run_store import RunDir
+
+    policy = load_checkpoint(POLICY)[0]
+    cfg = grid_config(refine={"guard_episodes": 1000})  # the box holds 6 x 5 x 6 x 5 = 900 points
+    params, _ = guard_starts(RoundContext(RunDir(tmp_path, cfg, False), 0, [], {}), policy)
+    space = env_from(cfg, 1).param_space
+    every = space.enumerate()
+    r = replay(env_from(cfg, 64), policy, specs_from(cfg), every, np.zeros(len(every), np.int64))
+    passed = every[~r.violated & r.success]
+    assert len(every) == 625 and len(np.unique(params, axis=0)) == len(params)
+    assert sorted(map(tuple, params)) == sorted(map(tuple, passed))
+
+
 def test_region_starts_join_type1_and_leave_the_default_inputs_alone(tmp_path):
     """[refine] region_starts: Type-1 also trains from GP-predicted violations, and the option is
     part of Type-1's inputs (not of the campaign's)."""
@@ -343,3 +363,47 @@ def test_a_final_policy_certified_worse_than_pi_old_is_flagged():
     exact = {"old": {"any": est(0.1168, 0.1168, 0.1168, "exact")}, "final": {"any": est(0.12, 0.12, 0.12, "exact")}}
     assert "any 0.1168 → 0.12" in worse_than_old_text(exact)
     assert worse_than_old_text({"old": exact["final"], "final": exact["old"]}) is None
+
+
+def test_type2_stops_after_a_round_that_keeps_no_iterate(tmp_path):
+    """[refine] type2_patience: with 1 (the default) Type-2 stops after its first round that
+    kept no iterate; with 0 it runs every type2_round. Such a round leaves π_safe as it was, so
+    both give π_updated back here (the tiny budget keeps nothing)."""
+    import torch
+
+    records, safe = {}, {}
+    for patience in (0, 1):
+        run = tmp_path / f"patience{patience}"
+        run_pipeline(grid_config(refine={"type2_rounds": 2, "type2_patience": patience}), run, progress=False)
+        records[patience] = json.loads((run / "phases" / "type2.json").read_text())["rounds"]
+        safe[patience] = torch.load(run / "policies" / "safe" / "actor.pt", weights_only=True)
+    assert [r["kept_iteration"] for r in records[0]] == [0, 0]
+    assert records[1] == records[0][:1]
+    updated = torch.load(tmp_path / "patience1" / "policies" / "updated" / "actor.pt", weights_only=True)
+    for name, tensor in safe[0].items():
+        assert torch.equal(tensor, safe[1][name]) and torch.equal(tensor, updated[name])
+
+
+def test_the_anchor_of_a_finite_space_is_each_valid_start_once():
+    """safe_behaviour with episodes >= the box's points rolls out each valid start once (the last
+    batch keeps only the points not yet seen): its (features, actions) are those of one replay of
+    all 625 starts, for every agent that violates nothing."""
+    import torch
+
+    from marlrefine.builders import env_from
+    from marlrefine.refine.type2 import safe_behaviour
+    from marlrefine.rl.rollout import ParamStarts, collect_episodes
+
+    policy = load_checkpoint(POLICY)[0]
+    cfg = grid_config()
+    specs = specs_from(cfg)
+    feats, acts = safe_behaviour(env_from(cfg, 64), policy, specs, 1000, seed=0)
+    every = env_from(cfg, 1).param_space.enumerate()
+    ep = collect_episodes(env_from(cfg, len(every)), policy, ParamStarts(every, order="cycle"),
+                          np.random.default_rng(1), deterministic=True, specs=specs)
+    safe = np.all([ep.satisfied[s.name].all(axis=1) for s in specs], axis=0)
+    T = ep.actions.shape[1]
+    mask = ep.active[:, :T] & safe[:, None, :]
+    expected = sorted(map(tuple, np.concatenate([ep.features[:, :T][mask], ep.actions[mask][:, None]], axis=1)))
+    got = sorted(map(tuple, torch.cat([feats, acts[:, None].to(feats.dtype)], dim=1).numpy()))
+    assert len(got) == int(mask.sum()) > 0 and got == expected

@@ -164,6 +164,9 @@ class RefineConfig:
     type2_iterations: int = 300  # Alg. 3: PPO iterations of π_safe from saddle states
     type2_epsilon: float = 0.2  # Type-2 explores around π_updated with (1-ε)·π + ε·uniform
     type2_rounds: int = 5  # repeat Alg. 3 on what still fails (new saddle states, earlier ones kept)
+    # stop Type-2 after this many rounds in a row that kept no iterate (each left π_safe as it was;
+    # in 16 recorded Type-2 phases no round after such a round kept one); 0: run all type2_rounds
+    type2_patience: int = 1
     type2_check_every: int = 10  # replay the counterexamples every k iterations; keep the best iterate
     # Beyond the paper: that check also replays this many nominal starts on which π_updated is safe
     # and succeeds, and counts each one the iterate breaks (violates, or no longer succeeds from)
@@ -200,6 +203,7 @@ class RefineConfig:
                             "region_probability": PROBABILITY, "update_rounds": Range(1, 10_000),
                             "update_rollouts": Range(1, 10_000), "type2_iterations": COUNT0,
                             "type2_epsilon": Range(0, 1, high_open=True), "type2_rounds": Range(1, 10_000),
+                            "type2_patience": COUNT0,
                             "type2_check_every": COUNT, "guard_episodes": Range(0, MAX_COPIES * 16),
                             "anchor_episodes": Range(0, MAX_COPIES * 16), "baseline_a_iterations": COUNT0,
                             "distance_episodes": Range(1, MAX_COPIES * 16)})

@@ -68,7 +68,7 @@ from marlrefine.refine.type1 import PolicyUpdate, UpdateStats, train_sub_policy,
 from marlrefine.refine.type2 import find_saddle_states, safe_behaviour, train_type2
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.networks import Critic, Policy
-from marlrefine.rl.rollout import MixedStarts, nominal_draws
+from marlrefine.rl.rollout import MixedStarts, every_start, nominal_draws
 from marlrefine.run_store import Phase, RunDir, counterexample_digest
 from marlrefine.specs import Spec
 
@@ -509,7 +509,7 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
     if rc.type2_critic == "fresh":
         safe_critic = new_networks(ctx.run.arch, ctx.seeds.type2_critic)[1]
     anchor = saddles = None
-    steps, rounds, current = 0, [], after1
+    steps, rounds, current, stalled = 0, [], after1, 0
     completed = ~after1.violated[recoverable] & after1.success[recoverable]
     guard: tuple[np.ndarray, np.ndarray] | None = None  # the nominal starts a Type-2 iterate must not
     # break: drawn with the first saddles
@@ -548,6 +548,9 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
         steps += trainer.env_steps
         current = ctx.recheck(safe)
         rounds.append(Type2Round(int(len(found)), int((current.violated & recoverable).sum()), kept))
+        stalled = stalled + 1 if kept == 0 else 0
+        if rc.type2_patience and stalled >= rc.type2_patience:
+            break  # π_safe is the policy this round started from: more rounds of the same saddles
     seconds = time.perf_counter() - t0
     ctx.save_policy("safe", safe, safe_critic, steps=steps)
     return Type2Result(steps, rounds, seconds, [] if saddles is None else saddles.times.tolist(), ctx.recheck(safe))
@@ -555,11 +558,13 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
 
 def guard_starts(ctx: RoundContext, updated: Policy) -> tuple[np.ndarray, np.ndarray]:
     """``[refine] guard_episodes`` nominal starts (params, seeds) from which ``updated`` violates
-    no spec and succeeds: what a Type-2 iterate must not break (empty when off)."""
+    no spec and succeeds: what a Type-2 iterate must not break (empty when off). A finite space
+    whose box holds at most that many points gives every valid point once, not draws."""
     n = ctx.cfg.refine.guard_episodes
     if n == 0:
         return np.empty((0, ctx.param_space.dim)), np.empty(0, np.int64)
-    params, seeds = nominal_draws(ctx.param_space, n, np.random.default_rng(ctx.seeds.guard))
+    rng = np.random.default_rng(ctx.seeds.guard)
+    params, seeds = every_start(ctx.param_space, n, rng) or nominal_draws(ctx.param_space, n, rng)
     r = replay(ctx.guard_env, updated, ctx.specs, params, seeds)
     keep = ~r.violated & r.success
     return params[keep], seeds[keep]

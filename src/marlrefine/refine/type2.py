@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -17,7 +18,7 @@ from marlrefine.refine.shaping import ShapingConfig, type2_reward
 from marlrefine.rl.evaluate import spec_outcome
 from marlrefine.rl.mappo import MAPPOTrainer, TrainConfig
 from marlrefine.rl.networks import Critic, Policy
-from marlrefine.rl.rollout import NominalStarts, ParamStarts, SnapshotStarts, collect_episodes
+from marlrefine.rl.rollout import NominalStarts, ParamStarts, SnapshotStarts, collect_episodes, every_start
 from marlrefine.specs import Spec, earliest_violation
 
 
@@ -77,21 +78,30 @@ def safe_behaviour(env: VecEnv, policy: Policy, specs: list[Spec], episodes: int
                    extra_params: np.ndarray | None = None, extra_seeds: np.ndarray | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """(features, actions) of ``policy`` (deterministic) for every agent along the episodes in
-    which that agent violates no spec: ``episodes`` nominal ones plus those from
-    ``extra_params`` (the counterexamples). Where it is already safe, π_safe is anchored to it."""
+    which that agent violates no spec: ``episodes`` nominal ones (a finite space of at most that
+    many points: each valid point once, :func:`every_start`) plus those from ``extra_params``
+    (the counterexamples). Where it is already safe, π_safe is anchored to it."""
     rng = np.random.default_rng(seed)
-    starts = [NominalStarts()] * max(1, -(-episodes // env.num_envs))
+    B = env.num_envs
+    exact = every_start(env.param_space, episodes, rng)
+    batches: list[tuple[Any, int]] = []  # (start provider, rows of the batch kept)
+    if exact is not None:  # the last batch keeps only the points not yet rolled out
+        every = ParamStarts(*exact, order="cycle")
+        batches += [(every, min(B, len(exact[0]) - k)) for k in range(0, len(exact[0]), B)]
+    else:
+        batches += [(NominalStarts(), B)] * max(1, -(-episodes // B))
     if extra_params is not None and len(extra_params):
         cycle = ParamStarts(extra_params, extra_seeds, order="cycle")
-        starts += [cycle] * -(-len(extra_params) // env.num_envs)
+        batches += [(cycle, B)] * -(-len(extra_params) // B)
     feats, acts = [], []
-    for start in starts:
+    for start, rows in batches:
         ep = collect_episodes(env, policy, start, rng, deterministic=True, specs=specs)
         # per agent: an agent that violates nothing in an episode is safe there, whatever the others do
         safe = np.all([ep.satisfied[s.name].all(axis=1) for s in specs], axis=0) if specs else \
             np.ones(ep.active.shape[::2], bool)
         T = ep.actions.shape[1]
         mask = ep.active[:, :T] & safe[:, None, :]
+        mask[rows:] = False
         feats.append(ep.features[:, :T][mask])
         acts.append(ep.actions[mask])
     return torch.as_tensor(np.concatenate(feats)), torch.as_tensor(np.concatenate(acts))

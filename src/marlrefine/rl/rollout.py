@@ -61,6 +61,13 @@ def nominal_draws(space, n: int, rng: np.random.Generator) -> tuple[np.ndarray, 
     return params, rng.integers(0, 2**31 - 1, size=len(params))
 
 
+def every_start(space, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+    """Each valid point of a finite space whose box holds at most ``n`` points, once, with an
+    episode seed from ``rng``: the exact stand-in for ``n`` nominal draws (None: not such a space)."""
+    grid = space.grid(limit=n) if n > 0 else None
+    return None if grid is None else (grid, rng.integers(0, 2**31 - 1, size=len(grid)))
+
+
 @dataclass
 class NominalStarts(DrawnStarts):
     """Uncertain parameters drawn from the env's ParamSpace, one seed per copy."""
