@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 
 from conftest import POLICY, grid_config, one_line_error
-from marlrefine.builders import env_from
+from marlrefine.builders import env_from, specs_from
 from marlrefine.certify.campaign import certify_policy
 from marlrefine.certify.estimate import Proposal, clopper_pearson, cross_entropy_fit
 from marlrefine.cli import main
 from marlrefine.config import CertifyConfig
+from marlrefine.envs.gridworld import solve_gridworld
+from marlrefine.errors import ConfigError
 from marlrefine.experiment import evaluate_policy
 from marlrefine.rl.checkpoint import load_checkpoint
 
@@ -23,6 +25,8 @@ def grid():
     ev = evaluate_policy(cfg, policy, params=env_from(cfg, 1).param_space.enumerate())
     truth = {name: float(v.mean()) for name, v in ev.violated.items()}
     truth["any"] = float(np.any(list(ev.violated.values()), axis=0).mean())
+    # the floor from the exact solver, not from rollouts: the starts where a spec fails at s_0
+    truth["floor"] = float((solve_gridworld(specs_from(cfg)).label == "irrecoverable").mean())
     return cfg, policy, truth
 
 
@@ -33,6 +37,21 @@ def test_exact_enumerates_every_start(grid, tmp_path):
         c = cert[name]
         assert c["method"] == "exact" and c["rollouts"] == 625 and c["p"] == c["low"] == c["high"] == p
     assert json.loads((tmp_path / "certificate.json").read_text()) == cert
+    assert cert["floor"]["violations"] == 73  # the paper layout's irrecoverable starts
+
+
+def test_the_floor_is_the_boxs_not_the_policys(grid, tmp_path):
+    """Two different policies get the same floor on the same draws (uniform MC), and it lies
+    within the any-spec rate; a spec may not be named like a certificate row."""
+    cfg, policy, truth = grid
+    other = load_checkpoint("policies/gridworld_b")[0]  # another layout's policy: same shapes
+    settings = CertifyConfig(method="mc", samples=200, seed=3)
+    a = certify_policy(cfg, policy, tmp_path / "a", settings, progress=False)
+    b = certify_policy(cfg, other, tmp_path / "b", settings, progress=False)
+    assert a["floor"] == b["floor"] and a["flame"] != b["flame"]  # the same draws, other outcomes
+    assert a["floor"]["low"] <= truth["floor"] <= a["floor"]["high"] and a["floor"]["p"] <= a["any"]["p"]
+    with pytest.raises(ConfigError, match="spec name 'floor' is reserved"):
+        grid_config(specs=[{"name": "floor", "scope": "local", "formula": "always(reward[i] + 2 >= 0)"}])
 
 
 @pytest.mark.parametrize("method", ["mc", "is"])
@@ -95,9 +114,9 @@ def test_certify_cli_table_and_errors(tmp_path, capsys):
     assert main(["certify", "--policy", POLICY, "--method", "mc", "--samples", "64", "--out", str(tmp_path / "c"),
                  "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "collision" in out and "any" in out and "64" in out
+    assert "collision" in out and "any" in out and "64" in out and "floor: the share of the box" in out
     cert = json.loads((tmp_path / "c" / "certificate.json").read_text())
-    assert set(cert) == {"flame", "collision", "any"} and cert["any"]["method"] == "mc"
+    assert set(cert) == {"flame", "collision", "any", "floor"} and cert["any"]["method"] == "mc"
     one_line_error(capsys, ["certify", "--policy", POLICY, "--method", "is", "--samples", "100",
                             "--out", str(tmp_path / "c")], "made with method = 'mc'")
     one_line_error(capsys, ["certify", "--policy", POLICY, "--method", "is", "--samples", "5",

@@ -201,6 +201,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
 
     from marlrefine.certify.campaign import certify_policy
     from marlrefine.experiment import load_policy
+    from marlrefine.report.markdown import FLOOR_TEXT
 
     policy, _, trained_cfg, _ = load_policy(args.policy)
     _positive("--samples", args.samples)
@@ -235,6 +236,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
                       f"{c['rollouts']}" + (f" ({c['estimated_from']} in the estimate)"
                                             if c["estimated_from"] != c["rollouts"] else ""), c["method"])
     Console().print(table)
+    if "floor" in cert:
+        print(f"floor: {FLOOR_TEXT}")
     if stop is not None:
         from marlrefine.report.markdown import sequential_text
 

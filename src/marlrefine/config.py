@@ -116,6 +116,11 @@ def _type2_ppo() -> PPOConfig:
     return PPOConfig(lr=1e-3, epochs=4, minibatch_size=512, clip=0.2, ent_coef=0.0, surrogate="log", anchor_coef=1.0)
 
 
+# a certificate's rows beside its specs: any spec fails, and the floor (a spec fails at the
+# initial state); no spec may take these names
+CERTIFICATE_KEYS = ("any", "floor")
+
+
 @dataclass(frozen=True)
 class RefineConfig:
     """Refinement options (paper §4, Alg. 1-3) and the baselines of Fig. 5."""
@@ -419,6 +424,9 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
         raise ConfigError(f"{source}: duplicate spec names in {names}")
+    if reserved := [n for n in names if n in CERTIFICATE_KEYS]:
+        raise ConfigError(f"{source}: spec name '{reserved[0]}' is reserved (a certificate's "
+                          f"{' and '.join(repr(k) for k in CERTIFICATE_KEYS)} rows); rename the spec")
     cfg = Config(env_cfg, tuple(specs), _build(PolicyConfig, data.get("policy", {}), "policy"),
                  _build(TrainConfig, data.get("train", {}), "train"),
                  _build(FalsifyConfig, data.get("falsify", {}), "falsify"),

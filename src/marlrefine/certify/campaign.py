@@ -168,6 +168,7 @@ class Rollouts:
             recs = [{"index": start + j, "batch": batch, "batch_size": m, "stage": stage, "chain": chain,
                      "params": row, "seed": int(seeds[j]), "weight": float(draws.weight[k + j]),
                      "violated": {s.name: bool(res.specs[s.name].violated[j]) for s in self.specs},
+                     "at_start": any(bool(res.specs[s.name].first_violation[j] == 0) for s in self.specs),
                      "robustness": {s.name: _finite_or_none(res.specs[s.name].robustness[j]) for s in self.specs}}
                     for j, row in enumerate(drawn[k:k + m])]
             self.store.append(recs)
@@ -325,6 +326,8 @@ def certify_policy(cfg: Config, policy: Policy, out: str | Path, settings: Certi
     spent = len(final) if sequential else total
     certificate = {x.name: _estimate(final, lambda r, n=x.name: r["violated"][n], method, spent, level) for x in specs}
     certificate["any"] = _estimate(final, lambda r: any(r["violated"].values()), method, spent, level)
+    if all("at_start" in r for r in final):  # stores written before the field have no floor
+        certificate["floor"] = _estimate(final, lambda r: r["at_start"], method, spent, level)
     if sequential is not None:
         certificate["sequential"] = {"below": sequential.below, "max_samples": sequential.max_samples,
                                      "stages": len(final) // total, "looks": sequential.looks(total), "level": level,

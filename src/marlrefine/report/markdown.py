@@ -241,7 +241,7 @@ def plot_certificate(certificate: dict, path: Path) -> Path | None:
         lo, hi = np.array([cert[n]["low"] for n in names]), np.array([cert[n]["high"] for n in names])
         ax.errorbar(p, y, xerr=[p - lo, hi - p], fmt="o", color=colour, capsize=3,
                     label=f"π_{policy} ({cert[names[0]]['method']}, {cert[names[0]]['rollouts']} rollouts)")
-    ax.set_yticks(np.arange(len(names)), names)
+    ax.set_yticks(np.arange(len(names)), [certificate_row_name(n) for n in names])
     ax.set_xlabel("P(violation), initial conditions uniform on the box (95 % interval)")
     top = max(c[n]["high"] for c in certificate.values() for n in names)
     if 0 < top < 0.05:
@@ -264,7 +264,7 @@ def certificate_lines(certificate: dict, fig: Path) -> list[str]:
             sep = "equal (exact rates)" if a["p"] == b["p"] else "differ (exact rates)"
         else:
             sep = "separate" if (lies_above(a, b) or lies_above(b, a)) else "overlap"
-        lines.append(f"| {name} | {a['p']:.4g} [{a['low']:.4g}, {a['high']:.4g}] | "
+        lines.append(f"| {certificate_row_name(name)} | {a['p']:.4g} [{a['low']:.4g}, {a['high']:.4g}] | "
                      f"{b['p']:.4g} [{b['low']:.4g}, {b['high']:.4g}] | {sep} |")
     some, other = next(iter(old.values()), None), final.get("any")
     if some and other and (some["method"], some["rollouts"]) != (other["method"], other["rollouts"]):
@@ -274,6 +274,8 @@ def certificate_lines(certificate: dict, fig: Path) -> list[str]:
         lines += ["", f"Method `{some['method']}`, {some['rollouts']} rollouts per policy "
                       f"({some['estimated_from']} in the estimate). Overlapping intervals mean these rollouts "
                       "cannot tell the two policies apart on that spec: more samples would be needed."]
+    if "floor" in old:
+        lines += ["", f"The {FLOOR_LABEL} row is {FLOOR_TEXT}."]
     if (seq := final.get("sequential")) is not None:
         how = sequential_text(seq, final["any"]["rollouts"])
         lines += ["", f"π_final was certified in uniform stages (`[certify] max_rollouts`) until its interval lay "
@@ -404,6 +406,16 @@ def figures_text(p: dict, name: str) -> str:
     return text + "."
 
 
+FLOOR_LABEL = "floor: fails at s_0"  # the certificate's "floor" row: no policy goes below it
+FLOOR_TEXT = ("the share of the box where a spec already fails at the initial state: no policy can go below it "
+              "(the same for every policy, up to its draws)")
+
+
+def certificate_row_name(name: str) -> str:
+    """How a certificate row is labelled in tables and plots (the floor says what it is)."""
+    return FLOOR_LABEL if name == "floor" else name
+
+
 def lies_above(b: dict, a: dict) -> bool:
     """Whether estimate ``b``'s 95 % interval lies wholly above ``a``'s."""
     return bool(b["low"] > a["high"])
@@ -416,8 +428,8 @@ def worse_than_old_text(certificate: dict | None) -> str | None:
     worse = []
     for name, a in old.items():
         b = final.get(name)
-        if not isinstance(a, dict) or not isinstance(b, dict) or "p" not in a or "p" not in b:
-            continue
+        if name == "floor" or not isinstance(a, dict) or not isinstance(b, dict) or "p" not in a or "p" not in b:
+            continue  # the floor is the box's, not the policy's
         if (b["p"] > a["p"]) if a["method"] == "exact" else lies_above(b, a):
             worse.append(f"{name} {a['p']:.4g} → {b['p']:.4g}")
     if not worse:
