@@ -237,7 +237,7 @@ class RoundContext:
         space = self.param_space
         predicted = []
         for spec in self.specs:
-            recs = self.campaign_records(spec)
+            recs = self.campaign_evaluations[spec.name]
             if not recs:
                 continue
             Y = np.array([r["conjuncts"] for r in recs], dtype=np.float64)
@@ -248,13 +248,10 @@ class RoundContext:
         region_seeds = np.random.default_rng(self.seeds.region).integers(0, 2**31 - 1, size=len(region))
         return np.concatenate([params, region]), np.concatenate([seeds, region_seeds]), len(region)
 
-    def campaign_records(self, spec: Spec) -> list[dict[str, Any]]:
-        """The evaluations of ``spec`` by the campaign on π_k (none when it has no store), read once
-        for the GP region and the rule starts."""
-        return self.campaign_evaluations[spec.name]
-
     @cached_property
     def campaign_evaluations(self) -> dict[str, list[dict[str, Any]]]:
+        """Per spec, the evaluations of the campaign on π_k (none when it has no store), read once
+        for the GP region and the rule starts."""
         stores = {spec.name: self.campaign / "falsify" / f"{spec.name}.jsonl" for spec in self.specs}
         return {name: read_records(store) if store.exists() else [] for name, store in stores.items()}
 
@@ -281,7 +278,7 @@ class RoundContext:
             return empty
         rules = []
         for spec in self.specs:
-            recs = self.campaign_records(spec)
+            recs = self.campaign_evaluations[spec.name]
             violated = np.array([bool(r["violated"]) for r in recs])
             if not violated.any():
                 continue

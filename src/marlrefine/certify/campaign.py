@@ -44,6 +44,7 @@ from marlrefine.rl.checkpoint import policy_fingerprint
 from marlrefine.rl.evaluate import rollout_outcomes
 from marlrefine.rl.networks import Policy
 from marlrefine.rundir import DirectoryLock, prepare_dir, write_json
+from marlrefine.specs import earliest_violation
 
 FORMAT = "marlrefine-certify/1"
 FINITE_LIMIT = 100_000  # a finite space up to this many valid points is enumerated by "exact"
@@ -164,11 +165,13 @@ class Rollouts:
             params = draws.params[k:k + m]
             seeds = np.array([evaluation_seed(self.seed, start + j) for j in range(m)])
             res = rollout_outcomes(self.env, self.policy, self.specs, params, seeds)
+            # some spec fails at the initial state (the certificate's floor; Replay.irrecoverable)
+            at_start = earliest_violation(res.specs[s.name].first_violation for s in self.specs) == 0
             batch = self.records[-1]["batch"] + 1 if self.records else 0
             recs = [{"index": start + j, "batch": batch, "batch_size": m, "stage": stage, "chain": chain,
                      "params": row, "seed": int(seeds[j]), "weight": float(draws.weight[k + j]),
                      "violated": {s.name: bool(res.specs[s.name].violated[j]) for s in self.specs},
-                     "at_start": any(bool(res.specs[s.name].first_violation[j] == 0) for s in self.specs),
+                     "at_start": bool(at_start[j]),
                      "robustness": {s.name: _finite_or_none(res.specs[s.name].robustness[j]) for s in self.specs}}
                     for j, row in enumerate(drawn[k:k + m])]
             self.store.append(recs)

@@ -8,7 +8,6 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
@@ -18,7 +17,7 @@ from marlrefine.refine.shaping import ShapingConfig, type2_reward
 from marlrefine.rl.evaluate import spec_outcome
 from marlrefine.rl.mappo import MAPPOTrainer, TrainConfig
 from marlrefine.rl.networks import Critic, Policy
-from marlrefine.rl.rollout import NominalStarts, ParamStarts, SnapshotStarts, collect_episodes, every_start
+from marlrefine.rl.rollout import DrawnStarts, NominalStarts, ParamStarts, SnapshotStarts, collect_episodes, every_start
 from marlrefine.specs import Spec, earliest_violation
 
 
@@ -84,12 +83,12 @@ def safe_behaviour(env: VecEnv, policy: Policy, specs: list[Spec], episodes: int
     rng = np.random.default_rng(seed)
     B = env.num_envs
     exact = every_start(env.param_space, episodes, rng)
-    batches: list[tuple[Any, int]] = []  # (start provider, rows of the batch kept)
+    batches: list[tuple[DrawnStarts, int]]  # (start provider, rows of the batch kept)
     if exact is not None:  # the last batch keeps only the points not yet rolled out
         every = ParamStarts(*exact, order="cycle")
-        batches += [(every, min(B, len(exact[0]) - k)) for k in range(0, len(exact[0]), B)]
+        batches = [(every, min(B, len(exact[0]) - k)) for k in range(0, len(exact[0]), B)]
     else:
-        batches += [(NominalStarts(), B)] * max(1, -(-episodes // B))
+        batches = [(NominalStarts(), B)] * max(1, -(-episodes // B))
     if extra_params is not None and len(extra_params):
         cycle = ParamStarts(extra_params, extra_seeds, order="cycle")
         batches += [(cycle, B)] * -(-len(extra_params) // B)
