@@ -65,3 +65,26 @@ def test_every_stored_record_replays_alone_and_in_shuffled_batches(env_id, budge
     order = np.random.default_rng(0).permutation(len(records))
     shuffled = np.concatenate([replayed(part, 3) for part in np.array_split(order, int(np.ceil(len(order) / 3)))])
     assert np.array_equal(shuffled, stored[order]), np.abs(shuffled - stored[order]).max()
+
+
+def test_an_episodes_values_are_the_same_collected_alone_or_in_an_odd_batch():
+    """V(s_t) of s_0..s_len comes from the states alone, not from the batch they were collected in:
+    7 CACC episodes of 22 steps together (a (7, 23, 3) value tensor, whose last values would take
+    the elementwise ops' scalar tail) and each alone give the same bits."""
+    from marlrefine.experiment import load_policy
+    from marlrefine.rl.rollout import ParamStarts, collect_episodes
+
+    policy, critic, cfg, _ = load_policy("policies/cacc")
+    env = env_from(cfg, 7, horizon=22)
+    params = env.param_space.sample(7, np.random.default_rng(3))
+    seeds = np.arange(7)
+    together = collect_episodes(env, policy, ParamStarts(params, seeds, order="cycle"), np.random.default_rng(0),
+                                deterministic=True, critic=critic)
+    for k in range(7):
+        one = ParamStarts(params[k:k + 1], seeds[k:k + 1], order="cycle")
+        alone = collect_episodes(env_from(cfg, 1, horizon=22), policy, one, np.random.default_rng(0),
+                                 deterministic=True, critic=critic)
+        n = alone.lengths[0]
+        assert together.lengths[k] == n
+        assert np.array_equal(together.values[k, : n + 1], alone.values[0, : n + 1]), k
+        assert (together.values[k, n + 1:] == together.values[k, n]).all()  # frozen after the end

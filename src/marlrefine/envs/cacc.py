@@ -151,6 +151,7 @@ class CACC(VecEnv):
         self._t = np.zeros(B, dtype=np.int64)
         self._collided = np.zeros(B, dtype=bool)
         self._reward = np.zeros((B, 3))
+        self._measure()
         self._current_obs = self._obs()  # state() before the first reset: the all-zero state's
 
     # -- geometry ------------------------------------------------------------ #
@@ -173,6 +174,11 @@ class CACC(VecEnv):
         dx, dy = (self._car[..., 0] - p[..., 0]), (self._car[..., 1] - p[..., 1])
         return self._idx * PATH_STEP + np.cos(h) * dx + np.sin(h) * dy
 
+    def _measure(self) -> None:
+        """The gaps (B,3,3) and signed lateral errors (B,3) of the state just reached (reset, step,
+        restore), computed once for the step's reward, the observations and the signals."""
+        self._gap, self._lateral_error = self._gaps(), self._lateral()
+
     def _gaps(self) -> np.ndarray:
         s = self._arc()
         g = np.abs(s[:, :, None] - s[:, None, :]) - CAR_LENGTH
@@ -192,9 +198,10 @@ class CACC(VecEnv):
         self._car = np.concatenate([xy, self.path_heading[below][..., None], v[..., None]], axis=-1)
         self._idx = below
         self._nearest()
+        self._measure()
         self._actuator = np.zeros((self.num_envs, 3, 2))
         self._t = np.zeros(self.num_envs, dtype=np.int64)
-        self._collided = (self._gaps() <= 0).any(axis=(1, 2))
+        self._collided = (self._gap <= 0).any(axis=(1, 2))
         self._reward = np.zeros((self.num_envs, 3))
         return self._observe()
 
@@ -212,11 +219,12 @@ class CACC(VecEnv):
         self._car = np.where(live[:, None, None], new, self._car)
         self._actuator = np.where(live[:, None, None], acting, self._actuator)
         self._nearest()
+        self._measure()
         self._t = self._t + live
-        gaps = self._gaps()
+        gaps = self._gap
         hit = (gaps <= 0).any(axis=(1, 2)) & live
         self._collided |= hit
-        lat = np.abs(self._lateral())
+        lat = np.abs(self._lateral_error)
         v = self._car[..., 3]
         ahead, behind = self._neighbour_gaps(gaps)
         reward = (-lat - 0.1 * np.abs(self.v_target - v)
@@ -239,18 +247,18 @@ class CACC(VecEnv):
         return np.repeat(~self.episode_done()[:, None], 3, axis=1)
 
     def signals(self) -> dict[str, np.ndarray]:
-        gaps = self._gaps()
+        gaps = self._gap
         finite = np.where(np.isinf(gaps), np.nan, gaps)
         speed = self._car[..., 3].copy()
-        return {"path_error": np.abs(self._lateral()), "gap": np.where(np.isinf(gaps), 1e3, gaps),
+        return {"path_error": np.abs(self._lateral_error), "gap": np.where(np.isinf(gaps), 1e3, gaps),
                 "speed": speed, "min_gap": np.nanmin(finite.reshape(self.num_envs, -1), axis=1),
                 "min_speed": speed.min(axis=1)}
 
     def _obs(self) -> np.ndarray:
-        lat = self._lateral()
+        lat = self._lateral_error
         head_err = wrap(self._car[..., 2] - self.path_heading[self._idx])
         v = self._car[..., 3]
-        ahead, behind = self._neighbour_gaps(self._gaps())
+        ahead, behind = self._neighbour_gaps(self._gap)
         v_ahead = np.stack([v[:, 0], v[:, 0], v[:, 1]], axis=1)
         v_behind = np.stack([v[:, 1], v[:, 2], v[:, 2]], axis=1)
         la = np.clip(self._idx + int(LOOKAHEAD / PATH_STEP), 0, len(self.path) - 1)
@@ -288,6 +296,7 @@ class CACC(VecEnv):
         self._car, self._idx, self._t = car.copy(), idx.copy(), t.copy()
         self._actuator = actuator.copy()
         self._collided, self._reward = collided.copy(), reward.copy()
+        self._measure()
         return self._observe()
 
     # -- rendering ------------------------------------------------------------ #
@@ -309,7 +318,7 @@ class CACC(VecEnv):
         ax.set_xlim(centre[0] - half_width, centre[0] + half_width)
         ax.set_ylim(centre[1] - half_width, centre[1] + half_width)
         ax.set_aspect("equal")
-        gap = self._gaps()[index]
+        gap = self._gap[index]
         ax.set_title(f"t = {self._t[index] * DT:.1f} s   gaps {gap[1, 0]:.2f} / {gap[2, 1]:.2f} m"
                      + ("   COLLISION" if self._collided[index] else ""), fontsize=8)
         ax.axis("off")

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from marlrefine.envs.base import VecEnv
-from marlrefine.rl.networks import Critic, Policy
+from marlrefine.rl.networks import Critic, Policy, padded_rows
 from marlrefine.specs import Spec
 
 
@@ -382,9 +382,23 @@ def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs
             raise ValueError(f"reward_shaping returned shape {shaped.shape}, expected {ep.env_rewards.shape}")
         ep.rewards = np.where(active[:, :T], shaped, 0.0)
     if critic is not None:
-        cf = critic.features(ep.states, ep.obs, ep.features)
-        ep.values = critic(torch.as_tensor(cf)).numpy()
+        ep.values = critic_values(critic, ep)
     return ep
+
+
+def critic_values(critic: Critic, ep: Episodes) -> np.ndarray:
+    """V(s_t) (B,T+1,M) of every episode's states s_0..s_len, computed on those rows alone (padded to
+    a multiple of ROW_BLOCK, batch-invariant as :meth:`Policy.act` is); after an episode's end its
+    last value repeats, as its frozen state gives it. A refilled or early-ending batch is mostly
+    frozen rows, which are not run through the critic."""
+    T1, lengths = ep.obs.shape[1], ep.lengths
+    kept = np.arange(T1)[None, :] <= lengths[:, None]  # s_0 .. s_len
+    cf = critic.features(ep.states[kept], ep.obs[kept], ep.features[kept])  # (n, M, D)
+    n, M = cf.shape[:2]
+    rows = torch.as_tensor(cf.reshape(n * M, -1))
+    flat = critic(padded_rows(rows))[: n * M].numpy().reshape(n, M)
+    first = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])  # each episode's s_0 in ``flat``
+    return flat[first[:, None] + np.minimum(np.arange(T1)[None, :], lengths[:, None])]
 
 
 def gae(ep: Episodes, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
