@@ -177,10 +177,6 @@ class RefineConfig:
     # and succeeds, and counts each one the iterate breaks (violates, or no longer succeeds from)
     # as a failure, so Type-2 keeps no iterate that fixes its points by breaking others (0: off)
     guard_episodes: int = 0
-    # what a Type-2 iterate breaks of what π_updated completed (a guard start, or a counterexample
-    # it had fixed and completed) counts this many failures in the keep-best check; 1: each the
-    # same as a counterexample still failing
-    guard_weight: float = 1.0
     # V_safe: "fresh" (default) learns the Type-2 (safety) objective from scratch; "copy" starts
     # from V_updated as Alg. 3 writes, whose values are of the task reward the Type-2 objective drops.
     type2_critic: str = "fresh"
@@ -214,7 +210,6 @@ class RefineConfig:
                             "type2_epsilon": Range(0, 1, high_open=True), "type2_rounds": Range(1, 10_000),
                             "type2_patience": COUNT0,
                             "type2_check_every": COUNT, "guard_episodes": Range(0, MAX_COPIES * 16),
-                            "guard_weight": Range(1, 1e6),
                             "anchor_episodes": Range(0, MAX_COPIES * 16), "baseline_a_iterations": COUNT0,
                             "distance_episodes": Range(1, MAX_COPIES * 16)})
         if self.sub_init not in ("fresh", "old"):

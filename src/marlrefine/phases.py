@@ -511,14 +511,14 @@ def type2_phase(ctx: RoundContext) -> Type2Result:
     guard: tuple[np.ndarray, np.ndarray] | None = None  # the nominal starts a Type-2 iterate must not
     # break: drawn with the first saddles
 
-    def failures(policy: Policy) -> float:  # still violated, or breaking what π_updated completed
+    def failures(policy: Policy) -> int:  # still violated, or no longer completing what π_updated completed
         r = ctx.recheck(policy, recoverable)
-        broken = int((completed & ~r.success).sum())
+        broken = 0
         assert guard is not None  # drawn before the first training that calls this
         if len(guard[0]):  # nominal starts π_updated was safe on and succeeded from
             g = replay(ctx.guard_env, policy, ctx.specs, *guard)
-            broken += int((g.violated | ~g.success).sum())
-        return int(r.violated.sum()) + rc.guard_weight * broken
+            broken = int((g.violated | ~g.success).sum())
+        return int(r.violated.sum() + (completed & ~r.success).sum()) + broken
 
     t0 = time.perf_counter()
     for k in range(rc.type2_rounds):

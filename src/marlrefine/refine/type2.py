@@ -109,7 +109,7 @@ def safe_behaviour(env: VecEnv, policy: Policy, specs: list[Spec], episodes: int
 def train_type2(env: VecEnv, updated: Policy, critic: Critic, *, saddles: SaddleStates, specs: list[Spec],
                 train: TrainConfig, shaping: ShapingConfig, progress: bool = True, log_path=None,
                 label: str = "type-2 safe policy", anchor: tuple[torch.Tensor, torch.Tensor] | None = None,
-                failures: Callable[[Policy], float] | None = None) -> tuple[Policy, Critic, MAPPOTrainer, int | None]:
+                failures: Callable[[Policy], int] | None = None) -> tuple[Policy, Critic, MAPPOTrainer, int | None]:
     """Alg. 3: π_safe <- a copy of π_updated, trained by PPO from the saddle states with the
     Type-2 reward, its advantage from the critic given (V_safe: a copy of V_updated as in the
     paper, or a fresh one, see RefineConfig.type2_critic); anchored, if given, to π_updated's
