@@ -11,6 +11,9 @@ round's π_sub, Alg. 2 and Type-2, from ``metrics.json`` → ``cost``). Each is 
 the run's π_final (``[certify]``, its importance sampler started from π_old's campaign), and its
 nominal return measured on the same 1000 nominal starts as π_old's and C's.
 
+The return kept is the ratio of nominal returns: where π_old's return is negative (MPE spread), a
+ratio above 1 is a lower return, so the table gives the return itself beside it.
+
 Usage: python benchmarks/baselines_dl.py RUN [RUN ...]   (finished `marlrefine run` directories)
 """
 
@@ -81,7 +84,7 @@ def main() -> None:
         nominal, seeds = nominal_draws(env.param_space, 1000, np.random.default_rng(12345))
         r_old = mean_return(env, old, nominal, seeds)
         hints = falsification_hints(run, names=env.param_space.names)
-        out = {"run": run.as_posix(), "C steps": budget,
+        out = {"run": run.as_posix(), "C steps": budget, "π_old return": r_old,
                "π_old": (metrics["certificate"]["old"]["any"], 1.0),
                "C": (metrics["certificate"]["final"]["any"], mean_return(env, final, nominal, seeds) / r_old)}
         for kind in ("D", "L"):
@@ -94,14 +97,14 @@ def main() -> None:
         env.close()
         rows.append(out)
         print(json.dumps(out, default=str, ensure_ascii=False), flush=True)
-    print("\n| run | C's env steps | policy | certified P(any) [95 %] | return kept |")
-    print("|---|---|---|---|---|")
+    print("\n| run | C's env steps | policy | certified P(any) [95 %] | return kept | nominal return |")
+    print("|---|---|---|---|---|---|")
     for out in rows:
         for name in ("π_old", "C", "D", "L"):
             cert, kept = out[name]
             steps = out["C steps"] if name == "C" else out.get(f"{name} steps", "–")
             print(f"| {out['run']} | {steps} | {name} | {cert['p']:.4g} [{cert['low']:.4g}, {cert['high']:.4g}] | "
-                  f"{kept:.3f} |")
+                  f"{kept:.3f} | {kept * out['π_old return']:.4g} |")
 
 
 if __name__ == "__main__":
