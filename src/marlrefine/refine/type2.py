@@ -14,10 +14,10 @@ import torch
 
 from marlrefine.envs.base import VecEnv
 from marlrefine.refine.shaping import ShapingConfig, type2_reward
-from marlrefine.rl.evaluate import spec_outcome
+from marlrefine.rl.evaluate import rollout_batches, spec_outcome
 from marlrefine.rl.mappo import MAPPOTrainer, TrainConfig
 from marlrefine.rl.networks import Critic, Policy
-from marlrefine.rl.rollout import DrawnStarts, NominalStarts, ParamStarts, SnapshotStarts, collect_episodes, every_start
+from marlrefine.rl.rollout import NominalStarts, ParamStarts, SnapshotStarts, collect_episodes, every_start
 from marlrefine.specs import Spec, earliest_violation
 
 
@@ -81,28 +81,25 @@ def safe_behaviour(env: VecEnv, policy: Policy, specs: list[Spec], episodes: int
     many points: each valid point once, :func:`every_start`) plus those from ``extra_params``
     (the counterexamples). Where it is already safe, π_safe is anchored to it."""
     rng = np.random.default_rng(seed)
-    B = env.num_envs
     exact = every_start(env.param_space, episodes, rng)
-    batches: list[tuple[DrawnStarts, int]]  # (start provider, rows of the batch kept)
-    if exact is not None:  # the last batch keeps only the points not yet rolled out
-        every = ParamStarts(*exact, order="cycle")
-        batches = [(every, min(B, len(exact[0]) - k)) for k in range(0, len(exact[0]), B)]
+    if exact is not None:  # each batch with its real rows (the last one is padded by cycling)
+        parts = rollout_batches(env, policy, *exact, specs=specs)
     else:
-        batches = [(NominalStarts(), B)] * max(1, -(-episodes // B))
+        parts = [(collect_episodes(env, policy, NominalStarts(), rng, deterministic=True, specs=specs), slice(None))
+                 for _ in range(max(1, -(-episodes // env.num_envs)))]
     if extra_params is not None and len(extra_params):
-        cycle = ParamStarts(extra_params, extra_seeds, order="cycle")
-        batches += [(cycle, B)] * -(-len(extra_params) // B)
+        extra_seeds = np.zeros(len(extra_params), np.int64) if extra_seeds is None else extra_seeds
+        # every row of the batches, the cycled repeats too: they weight the counterexamples
+        parts += [(ep, slice(None)) for ep, _ in rollout_batches(env, policy, extra_params, extra_seeds, specs=specs)]
     feats, acts = [], []
-    for start, rows in batches:
-        ep = collect_episodes(env, policy, start, rng, deterministic=True, specs=specs)
+    for ep, rows in parts:
         # per agent: an agent that violates nothing in an episode is safe there, whatever the others do
         safe = np.all([ep.satisfied[s.name].all(axis=1) for s in specs], axis=0) if specs else \
             np.ones(ep.active.shape[::2], bool)
         T = ep.actions.shape[1]
-        mask = ep.active[:, :T] & safe[:, None, :]
-        mask[rows:] = False
-        feats.append(ep.features[:, :T][mask])
-        acts.append(ep.actions[mask])
+        mask = ep.active[rows, :T] & safe[rows, None, :]
+        feats.append(ep.features[rows, :T][mask])
+        acts.append(ep.actions[rows][mask])
     return torch.as_tensor(np.concatenate(feats)), torch.as_tensor(np.concatenate(acts))
 
 
