@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 export SDL_VIDEODRIVER := dummy
 export MUJOCO_GL := egl
 
-.PHONY: test test-slow demo demo-gridworld demo-ant demo-sweep paper-baselines egl bench clean
+.PHONY: test test-slow demo demo-gridworld demo-ant demo-sweep paper-baselines paper-tables egl bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -33,6 +33,12 @@ demo: $(STAMP)
 # The paper's comparison (Fig. 5) on CACC: the demo's run, then baselines A and B added to it
 paper-baselines: demo
 	$(VENV)/bin/marlrefine baselines runs/demo/cacc
+
+# Table 1 and Fig. 5 over 3 seeds on CACC and the grid world (docs/paper-tables.md; each sweep
+# took about 15 minutes here, 2026-12-18)
+paper-tables: $(STAMP)
+	$(VENV)/bin/marlrefine sweep configs/cacc.toml --refine --baselines --seeds 3 --out runs/sweep_cacc_paper
+	$(VENV)/bin/marlrefine sweep configs/gridworld.toml --refine --baselines --seeds 3 --out runs/sweep_gw_paper
 
 demo-gridworld: $(STAMP)
 	$(VENV)/bin/marlrefine train configs/gridworld.toml --out runs/demo/policy

@@ -8,6 +8,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -230,3 +231,26 @@ def test_sweep_counts_the_rounds_its_certificates_kept():
     agg = aggregate({"a": run(0, [True, False, True]), "b": run(1, [True]), "c": run(2, [])})
     assert agg["refine"]["rounds_kept_per_seed"] == [[True, False, True], [True], None]
     assert "refinement rounds whose policy was kept, per seed: 2 of 3, 1 of 1, –." in markdown_table(agg, {})
+
+
+def test_cli_sweep_baselines_turns_them_on_in_every_run_and_needs_refine(tmp_path, capsys, monkeypatch):
+    import marlrefine.sweep
+    from marlrefine.cli import main
+
+    seen = {}
+
+    def fake_sweep(cfg, policy, out, seeds, methods, specs, refine, **kw):
+        seen.update(baselines=cfg.refine.baselines, refine=refine)
+        Path(out).mkdir(parents=True)
+        (Path(out) / "sweep.md").write_text("table\n")
+        return {"tasks": {"failed": 0}}
+
+    monkeypatch.setattr(marlrefine.sweep, "run_sweep", fake_sweep)
+    args = ["sweep", "configs/cacc.toml", "--seeds", "3", "--out", str(tmp_path / "sw"), "--quiet"]
+    assert main(args + ["--baselines"]) == 2
+    assert "--baselines adds the paper's baselines A and B to whole runs: pass --refine too" in capsys.readouterr().err
+    assert not seen
+    assert main(args + ["--refine", "--baselines"]) == 0
+    assert seen == {"baselines": True, "refine": True}
+    assert main(args[:-3] + ["--out", str(tmp_path / "sw2"), "--refine"]) == 0
+    assert seen == {"baselines": False, "refine": True}  # the shipped config keeps them off

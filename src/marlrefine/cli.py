@@ -389,7 +389,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from marlrefine.config import load_config
     from marlrefine.sweep import run_sweep
 
+    if args.baselines and not args.refine:
+        raise ConfigError("--baselines adds the paper's baselines A and B to whole runs: pass --refine too")
     cfg = _overridden(_with_parallel(load_config(args.config), args), "falsify", budget=args.budget)
+    cfg = _overridden(cfg, "refine", baselines=True if args.baselines else None)
     policy = args.policy or cfg.run.policy
     if not policy:
         raise ConfigError("no policy: pass --policy DIR or set [run] policy in the config")
@@ -538,6 +541,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--specs", help="comma-separated spec names (default: all)")
     sw.add_argument("--budget", type=int, help="override falsify.budget")
     sw.add_argument("--refine", action="store_true", help="the whole `marlrefine run` per seed instead")
+    sw.add_argument("--baselines", action="store_true",
+                    help="with --refine: also the paper's baselines A and B in every run (Fig. 5; [refine] baselines)")
     sw.add_argument("--policy", help="policy checkpoint (default [run] policy)")
     sw.add_argument("--out", required=True, help="sweep directory; re-running skips the finished runs")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
