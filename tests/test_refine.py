@@ -12,7 +12,7 @@ from marlrefine.envs.gridworld import DEFAULT_LAYOUT, GridWorld, solve_gridworld
 from marlrefine.refine.classify import Replay, classify, corrected_by
 from marlrefine.refine.shaping import ShapingConfig, importance_factor, type1_reward, type2_reward
 from marlrefine.refine.type2 import find_saddle_states
-from marlrefine.rl.rollout import Episodes
+from marlrefine.rl.rollout import Episodes, ParamStarts, SnapshotStarts, collect_episodes
 from marlrefine.specs import Spec
 
 SPECS = [Spec("flame", "local", "always(reward[i] + 2 >= 0)"), Spec("collision", "mutual", "always(dist[i,j] > 0)")]
@@ -281,3 +281,45 @@ def test_episode_beta_keeps_the_margin_and_satisfies_prop_4_6():
     assert (beta[bad] > (rew / -(phi - t))[bad]).all()
     with pytest.raises(ValueError, match="beta must be"):
         ShapingConfig(beta="margin")
+
+
+def test_type2_pays_a_safe_finish_for_the_steps_it_leaves_where_the_env_keeps_its_clock():
+    """Type-2's δ per safe step would make stopping short of the goal pay more than reaching it;
+    an agent that finishes safely is paid δ for each step left before the horizon."""
+    # 2 agents, 4 steps, episode 0 from a start with 6 steps left: agent 0 finishes at step 1 (acts
+    # at t = 0, 1), agent 1 at step 3, when the episode ends in success before the horizon
+    r = np.zeros((2, 4, 2))
+    sat = {"s": np.ones((2, 5, 2), bool)}
+    rob = {"s": np.ones((2, 5, 2))}
+    ep = fake_episode(r, sat, rob)
+    ep.active[0, 2:, 0] = False
+    ep.active[0, 4:, 1] = False
+    ep.success[0] = True
+    # episode 1: ended by the horizon (4 steps left at its start): nobody finishes early
+    ep.truncated[1] = True
+    ep.active[1, 4:, :] = False
+    cfg = ShapingConfig(delta=0.5, beta_floor=1.0, time_weight=0.0)
+    assert (type2_reward(cfg)(ep) == 0.5).all()  # no clock: the paper's reward
+    ep.steps_left = np.array([6, 4])
+    shaped = type2_reward(cfg)(ep)
+    assert shaped[0, :, 0].tolist() == [0.5, 0.5 + 0.5 * (6 - 2), 0.5, 0.5]  # finished after step 1: 4 left
+    assert shaped[0, :, 1].tolist() == [0.5, 0.5, 0.5, 0.5 + 0.5 * (6 - 4)]  # the success at step 3: 2 left
+    assert (shaped[1] == 0.5).all()  # the horizon ended it: nothing left
+    # a finish into a violation earns no bonus (the penalty stands)
+    sat["s"][0, 2, 0], rob["s"][0, 2, 0] = False, -1.0
+    assert type2_reward(cfg)(ep)[0, 1, 0] == 1.0 * (-1.0 - 1)
+
+
+def test_a_grid_collection_from_a_snapshot_knows_the_steps_it_has_left():
+    env = GridWorld(num_envs=3, horizon=10)
+    env.reset(seed=0, params=np.array([[5, 0, 5, 1]] * 3, float))
+    env.step(np.full((3, 2), 2))  # three no-action steps: the clock reads 3
+    env.step(np.full((3, 2), 2))
+    env.step(np.full((3, 2), 2))
+    snap = env.snapshot()
+    from_snapshot = SnapshotStarts(snap, np.zeros((3, 4)), np.zeros(3, np.int64), order="cycle")
+    ep = collect_episodes(env, Scripted([(2, 2)] * 10), from_snapshot, np.random.default_rng(0), deterministic=True)
+    assert ep.steps_left.tolist() == [7, 7, 7] and ep.lengths.tolist() == [7, 7, 7]
+    fresh = collect_episodes(env, Scripted([(2, 2)] * 10), ParamStarts(np.array([[5, 0, 5, 1]] * 3, float)),
+                             np.random.default_rng(0), deterministic=True)
+    assert fresh.steps_left.tolist() == [10, 10, 10]

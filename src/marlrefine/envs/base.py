@@ -210,6 +210,13 @@ class VecEnv(ABC):
     def restore(self, snapshot: dict[str, np.ndarray]) -> np.ndarray:
         """Return to a snapshot; gives the observations of that state."""
 
+    def steps_left(self) -> np.ndarray | None:
+        """(B,) steps each copy may still take before the horizon, where the env keeps its own
+        clock (a copy restored from a snapshot has fewer than ``horizon``); None where it does not.
+        Type-2's reward reads it to pay a safe finish for the steps it leaves
+        (:func:`marlrefine.refine.shaping.type2_reward`)."""
+        return None
+
     def task_measures(self, signals: dict[str, np.ndarray], lengths: np.ndarray) -> dict[str, np.ndarray]:
         """Per-episode task figures (name -> (B,)) from collected signals (B,T+1,...) and the
         episode lengths, e.g. how far a package was carried; ``marlrefine evaluate`` reports them

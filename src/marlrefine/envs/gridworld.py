@@ -154,6 +154,9 @@ class GridWorld(VecEnv):
     def active(self) -> np.ndarray:
         return ~self._done & ~self.episode_done()[:, None]
 
+    def steps_left(self) -> np.ndarray:
+        return np.where(self.episode_done(), 0, self.horizon - self._t).astype(np.int64)
+
     def signals(self) -> dict[str, np.ndarray]:
         R, C = self.layout.rows, self.layout.cols
         d = np.abs(self._pos[:, :, None, :] - self._pos[:, None, :, :]).sum(-1).astype(np.float64)

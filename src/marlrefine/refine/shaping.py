@@ -117,13 +117,33 @@ def type1_reward(cfg: ShapingConfig, use_beta: bool = True):
     return shape
 
 
+def safe_finishes(ep: Episodes, violated: np.ndarray) -> np.ndarray:
+    """(B,T,M) the steps at which an agent finishes its task safely, leaving the episode before
+    the horizon: it acts at t and not at t+1 while the episode goes on (the grid world's agent on
+    the goal), or the episode ends in success before the horizon; and s_{t+1} violates nothing."""
+    B, T, M = violated.shape
+    acts, acts_next = ep.active[:, :T], ep.active[:, 1:T + 1]
+    last = np.arange(T)[None, :, None] == (ep.lengths[:, None, None] - 1)
+    early_success = (ep.success & ~ep.truncated)[:, None, None]
+    return acts & ((~acts_next & ~last) | (last & early_success)) & ~violated
+
+
 def type2_reward(cfg: ShapingConfig):
     """Alg. 3, from the saddle state on: only safety is the objective (paper §4 step 3).
     δ for every step whose s' violates no spec, β_t (φ_X(s') - t') when one is violated;
-    the task reward is not included beyond the saddle (φ ≈ 0)."""
+    the task reward is not included beyond the saddle (φ ≈ 0).
+
+    Beyond the paper: where the env keeps its clock (``Episodes.steps_left``), an agent that
+    finishes safely (:func:`safe_finishes`) is also paid δ for each step it leaves before the
+    horizon. Without it, reaching the goal forfeits the δ of those steps, so stopping short of
+    the goal pays more than finishing (docs/loop.md, "Type-2 on the grid world")."""
     def shape(ep: Episodes) -> np.ndarray:
         violated, phi, _ = violation_terms(ep)
         r = ep.env_rewards
         t1 = penalty_time(cfg, r.shape[1])
-        return np.where(violated, beta_of(cfg, r, phi, violated, t1) * (phi - t1), cfg.delta)
+        shaped = np.where(violated, beta_of(cfg, r, phi, violated, t1) * (phi - t1), cfg.delta)
+        if ep.steps_left is None:
+            return shaped
+        left = np.maximum(ep.steps_left[:, None, None] - np.arange(1, r.shape[1] + 1)[None, :, None], 0)
+        return shaped + np.where(safe_finishes(ep, violated), cfg.delta * left, 0.0)
     return shape

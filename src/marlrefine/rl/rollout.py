@@ -178,6 +178,9 @@ class Episodes:
     # (B,T,M) log-probs under the exploring mixture that sampled the actions, when it differs from
     # the policy (ε > 0 with mixture_log_prob); None: the policy's own (log_probs) sampled them
     behaviour_log_probs: np.ndarray | None = None
+    # (B,) steps each copy could take from its start before the horizon (VecEnv.steps_left at
+    # the start of a lock-step collection); None where the env does not say, or for refills
+    steps_left: np.ndarray | None = None
 
     @property
     def num_steps(self) -> int:
@@ -273,6 +276,7 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     """Every copy steps until all are done; a finished copy stays frozen (the env's contract)."""
     B = env.num_envs
     obs, params, seeds = start(env, rng)
+    steps_left = env.steps_left()
     seen = [_state_view(env, obs)]
     moves = []  # per step: actions, behaviour log-probs and rewards
     snap_l: list | None = [env.snapshot()] if snapshots else None
@@ -297,7 +301,8 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
         if done.all():
             break
     return {**_with_signals(_stacked(seen, 1)), **_stacked(moves, 1), "lengths": lengths, "success": success,
-            "truncated": truncated, "params": params, "seeds": np.asarray(seeds), "snapshots": snap_l}
+            "truncated": truncated, "params": params, "seeds": np.asarray(seeds), "snapshots": snap_l,
+            "steps_left": None if steps_left is None else np.asarray(steps_left, dtype=np.int64).copy()}
 
 
 def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps, mixture_log_prob) -> dict:
@@ -372,6 +377,7 @@ def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs
         active=active, lengths=lengths, success=raw["success"], truncated=raw["truncated"], signals=signals,
         params=raw["params"], seeds=raw["seeds"], snapshots=raw["snapshots"],
         behaviour_log_probs=raw["behaviour_log_probs"].astype(np.float32) if "behaviour_log_probs" in raw else None,
+        steps_left=raw.get("steps_left"),
     )
     for spec in specs:
         ep.robustness[spec.name] = spec.agent_robustness(signals, lengths + 1, n_agents=M)
