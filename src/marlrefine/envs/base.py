@@ -214,7 +214,9 @@ class VecEnv(ABC):
         """(B,) steps each copy may still take before the horizon, where the env keeps its own
         clock (a copy restored from a snapshot has fewer than ``horizon``); None where it does not.
         Type-2's reward reads it to pay a safe finish for the steps it leaves
-        (:func:`marlrefine.refine.shaping.type2_reward`)."""
+        (:func:`marlrefine.refine.shaping.type2_reward`), and counts an agent that stops acting
+        before the episode ends as finished: give it only where that is so (the grid world's
+        agent on the goal), not where agents drop out by failing."""
         return None
 
     def task_measures(self, signals: dict[str, np.ndarray], lengths: np.ndarray) -> dict[str, np.ndarray]:

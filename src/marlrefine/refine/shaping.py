@@ -121,7 +121,7 @@ def safe_finishes(ep: Episodes, violated: np.ndarray) -> np.ndarray:
     """(B,T,M) the steps at which an agent finishes its task safely, leaving the episode before
     the horizon: it acts at t and not at t+1 while the episode goes on (the grid world's agent on
     the goal), or the episode ends in success before the horizon; and s_{t+1} violates nothing."""
-    B, T, M = violated.shape
+    T = violated.shape[1]
     acts, acts_next = ep.active[:, :T], ep.active[:, 1:T + 1]
     last = np.arange(T)[None, :, None] == (ep.lengths[:, None, None] - 1)
     early_success = (ep.success & ~ep.truncated)[:, None, None]
