@@ -2,10 +2,11 @@
 
 A run's measure phase uses ``[refine] distance_episodes`` nominal starts (300 in the shipped
 multiwalker and ant configs, for cost), and changing it would recompute the loop that reads it.
-This script measures the same quantity without touching the run: Eq. 7 and its normalised form
-(``marlrefine.metrics.policy_distance``) between π_old (the run's ``policies/old``, or its
-``[run] policy``, relative to the working directory) and the first pass's ``policies/safe``, over
-N nominal starts drawn with ``--seed`` plus the run's counterexamples, as the measure phase does.
+This script measures the same quantity without touching the run, with the measure phase's own
+function (``marlrefine.phases.nominal_and_counterexample_distance``: Eq. 7 and its normalised form)
+between π_old (the run's ``policies/old``, or its ``[run] policy``, relative to the working
+directory) and the first pass's ``policies/safe``, over N nominal starts drawn with ``--seed``
+plus the run's counterexamples.
 It prints one line per run and writes nothing.
 
 Usage: python benchmarks/distance.py RUN [RUN ...] [--nominal 1000] [--seed 0]
@@ -15,29 +16,26 @@ import argparse
 import time
 from pathlib import Path
 
-import numpy as np
-
 from marlrefine.builders import env_from
 from marlrefine.config import load_config
-from marlrefine.metrics import policy_distance
+from marlrefine.phases import nominal_and_counterexample_distance
 from marlrefine.records import params_array, read_counterexamples
 from marlrefine.rl.checkpoint import load_checkpoint
-from marlrefine.rl.rollout import nominal_draws
 
 
 def run_distance(run: Path, nominal: int, seed: int) -> str:
     cfg = load_config(run / "config.toml")
-    env = env_from(cfg, min(cfg.refine.num_envs * 4, 256))
     old = load_checkpoint(run / "policies" / "old" if (run / "policies" / "old").is_dir() else cfg.run.policy)[0]
     new = load_checkpoint(run / "policies" / "safe")[0]
-    cex, cex_seeds = params_array(read_counterexamples(run / "counterexamples.json"), env.param_space.names)
-    params, seeds = nominal_draws(env.param_space, nominal, np.random.default_rng(seed))
+    probe = env_from(cfg, 1)
+    names = probe.param_space.names
+    probe.close()
+    cex, cex_seeds = params_array(read_counterexamples(run / "counterexamples.json"), names)
     t0 = time.perf_counter()
-    d = policy_distance(env, old, new, np.concatenate([params, cex]), np.concatenate([seeds, cex_seeds]),
-                        n_nominal=len(params))
+    d = nominal_and_counterexample_distance(cfg, old, new, cex, cex_seeds, nominal, seed)
     assert d.normalised is not None
     return (f"{run}: D_v(π_old ‖ π_1) = {d.mean:.3g} ± {d.std:.3g} (Eq. 7), normalised {d.normalised['mean']:.3g} "
-            f"± {d.normalised['std']:.3g}; n = {d.n} ({len(params)} nominal + {len(cex)} counterexamples); "
+            f"± {d.normalised['std']:.3g}; n = {d.n} ({nominal} nominal + {len(cex)} counterexamples); "
             f"{time.perf_counter() - t0:.0f} s")
 
 

@@ -46,7 +46,7 @@ from marlrefine.falsification import falsify_policy
 from marlrefine.falsify.regions import predicted_violations
 from marlrefine.falsify.store import read_records, store_counts
 from marlrefine.loop import Round, choose_final, recoverable, trained_twice, union
-from marlrefine.metrics import policy_distance
+from marlrefine.metrics import Distance, policy_distance
 from marlrefine.records import (
     BaselineResult,
     Classes,
@@ -654,17 +654,27 @@ def baselines_phase(ctx: RoundContext) -> Baselines:
 # --------------------------------------------------------------------------- #
 # Measurement, the loop, replays and the certificate                          #
 # --------------------------------------------------------------------------- #
+def nominal_and_counterexample_distance(cfg: Config, old: Policy, new: Policy, params: np.ndarray, seeds: np.ndarray,
+                                        nominal: int, seed: int) -> Distance:
+    """D_v(old || new) (Eq. 7) over ``nominal`` nominal starts drawn with ``seed``, then the
+    counterexample starts ``params``/``seeds``; the first ``nominal`` returns are the nominal ones."""
+    env = env_from(cfg, min(cfg.refine.num_envs * 4, 256))
+    try:
+        starts, start_seeds = nominal_draws(env.param_space, nominal, np.random.default_rng(seed))
+        return policy_distance(env, old, new, np.concatenate([starts, params]), np.concatenate([start_seeds, seeds]),
+                               n_nominal=len(starts))
+    finally:
+        env.close()
+
+
 def measure_phase(ctx: RoundContext) -> Measurement:
     """D_v(π_old || π_{k+1}) (Eq. 7) over nominal starts plus the round's counterexamples, and both
     policies' mean returns on the nominal starts."""
     t0 = time.perf_counter()
-    cfg, old, safe = ctx.cfg, ctx.old[0], ctx.policies["safe"][0]
-    env = env_from(cfg, min(cfg.refine.num_envs * 4, 256))
-    rng = np.random.default_rng(ctx.seeds.measure)
-    nominal, nominal_seeds = nominal_draws(env.param_space, cfg.refine.distance_episodes, rng)
-    dist = policy_distance(env, old, safe, np.concatenate([nominal, ctx.params]),
-                           np.concatenate([nominal_seeds, ctx.seeds_of_cex]), n_nominal=len(nominal))
-    r_old, r_new = float(dist.returns_old[:len(nominal)].mean()), float(dist.returns_new[:len(nominal)].mean())
+    n = ctx.cfg.refine.distance_episodes
+    dist = nominal_and_counterexample_distance(ctx.cfg, ctx.old[0], ctx.policies["safe"][0], ctx.params,
+                                               ctx.seeds_of_cex, n, ctx.seeds.measure)
+    r_old, r_new = float(dist.returns_old[:n].mean()), float(dist.returns_new[:n].mean())
     return Measurement({"mean": dist.mean, "std": dist.std, "n": dist.n, "normalised": dist.normalised}, r_old, r_new,
                        time.perf_counter() - t0)
 
