@@ -1,13 +1,15 @@
 """Environment and training throughput (env steps per second, one env step = B copies x 1 step counted as B).
 
-Every side keeps all B copies live: raw stepping resets a finished copy at once, and the rollout
-and training collect with refill. (Lock-step batches would compare idle time, not speed: a fresh
-CACC policy crashes after a median 48 steps while its longest episode runs 570, so only 18 % of
-the batched copy-steps were live.)
+Raw stepping resets a finished copy at once, and the rollout and training collect with refill,
+so every copy stays live until it has stepped ``horizon`` times; then it waits for the other
+copies' last episodes (the "live copies" column). (Lock-step batches would compare idle time
+still more: a fresh CACC policy crashes after a median 48 steps while its longest episode runs
+570, so only 18 % of the batched copy-steps were live.)
 
 For each env (multiwalker in one process): raw stepping with random actions at B = 1, 64, 1024; a policy rollout
 (collect_episodes with a fresh 64-64 policy, B = 64); MAPPO training (collection + PPO
-update, B = 64, the env's config). Ratios rollout/raw and training/raw use raw at B = 64.
+update, B = 64, the env's config). Ratios rollout/raw and training/raw use raw at B = 64. The
+rollout's live copies: live copy-steps over B x env steps (raw keeps 100 %).
 
 Usage: python benchmarks/rollout.py [--seconds 3]
 """
@@ -49,18 +51,29 @@ def raw_steps_per_second(cfg, B: int, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def rollout_steps_per_second(cfg, B: int, seconds: float) -> float:
+def rollout_steps_per_second(cfg, B: int, seconds: float) -> tuple[float, float]:
     """``collect_episodes`` with refill (each copy steps ``horizon`` times per call): a fresh
-    policy, its critic and every spec's robustness, the collection a trainer makes."""
+    policy, its critic and every spec's robustness, the collection a trainer makes. Also the
+    share of the copies live per env step: a copy that has stepped ``horizon`` times is not
+    refilled, and waits for the others' last episodes to end."""
     env = env_from(cfg, B)
     policy, critic = new_networks(architecture_for(env, cfg), 0)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    calls = 0
+    step = env.step
+
+    def counted_step(actions):
+        nonlocal calls
+        calls += 1
+        return step(actions)
+
+    env.step = counted_step
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         ep = collect_episodes(env, policy, NominalStarts(), rng, gen, critic=critic, specs=specs_from(cfg),
                               refill_steps=env.horizon)
         steps += ep.num_steps
-    return steps / (time.perf_counter() - t0)
+    return steps / (time.perf_counter() - t0), steps / (calls * B)
 
 
 def training_steps_per_second(cfg, B: int, iterations: int) -> float:
@@ -80,18 +93,18 @@ def main() -> None:
     ap.add_argument("--envs", nargs="+", default=["gridworld", "cacc", "multiwalker"])
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | MAPPO training B=64 | rollout/raw "
-          "| training/raw |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | rollout's live copies | MAPPO training B=64 "
+          "| rollout/raw | training/raw |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name in args.envs:
         cfg = load_config(f"configs/{name}.toml")
         if "n_workers" in cfg.env.options:  # one process: the ratio is about our overhead, not sharding
             cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, options={**cfg.env.options,
                                                                                      "n_workers": 1}))
         raw = {B: raw_steps_per_second(cfg, B, args.seconds) for B in (1, 64, 1024)}
-        roll = rollout_steps_per_second(cfg, 64, args.seconds)
+        roll, live = rollout_steps_per_second(cfg, 64, args.seconds)
         train = training_steps_per_second(cfg, 64, args.iterations)
-        print(f"| {name} | {raw[1]:,.0f} | {raw[64]:,.0f} | {raw[1024]:,.0f} | {roll:,.0f} | {train:,.0f} | "
+        print(f"| {name} | {raw[1]:,.0f} | {raw[64]:,.0f} | {raw[1024]:,.0f} | {roll:,.0f} | {live:.0%} | {train:,.0f} | "
               f"{roll / raw[64]:.2f} | {train / raw[64]:.3f} |", flush=True)
 
 

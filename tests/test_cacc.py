@@ -105,6 +105,51 @@ def test_snapshot_restore_exact_and_deterministic():
     assert np.array_equal(a.reset(params=p), b.reset(params=p))
 
 
+def test_a_finished_copy_stays_frozen_while_the_live_ones_step_as_in_a_batch_of_their_own():
+    """Only the live copies move: a copy that collided keeps its observation, state and signals
+    and gets reward 0, and the other copies step bit for bit as they do in a batch without it."""
+    p = np.array([[5.0, 0.0, 1.0, 0.0], [1.0, 1.0, 0.0, 0.0], [2.0, 0.5, -0.5, 0.5]])
+    env, alone = CACC(3), CACC(2)
+    env.reset(params=p)
+    alone.reset(params=p[1:])
+    rng = np.random.default_rng(0)
+    frozen = None
+    for _ in range(40):
+        a = rng.uniform(env.action_space.low, env.action_space.high, size=(3, 3, 2)).astype(np.float32)
+        a[0, 1, 0] = 2.0  # the middle car of copy 0 drives into the front car
+        obs, reward, done, _ = env.step(a)
+        obs_alone, reward_alone, done_alone, _ = alone.step(a[1:])
+        assert np.array_equal(obs[1:], obs_alone) and np.array_equal(reward[1:], reward_alone)
+        assert np.array_equal(done[1:], done_alone)
+        if frozen is not None:
+            assert done[0] and np.array_equal(obs[0], frozen[0]) and (reward[0] == 0).all()
+            assert np.array_equal(env.state()[0], frozen[1])
+            assert all(np.array_equal(v[0], frozen[2][k]) for k, v in env.signals().items())
+        elif done[0]:
+            frozen = obs[0].copy(), env.state()[0].copy(), {k: v[0].copy() for k, v in env.signals().items()}
+    assert frozen is not None and not done[1:].all()
+
+
+def test_reset_copies_matches_the_contracts_reference_reset_of_every_copy():
+    """CACC's own reset_copies (only the copies restarted are computed) leaves every array as the
+    VecEnv default does (reset all, put the others back from a snapshot), bit for bit."""
+    from marlrefine.envs.base import VecEnv
+
+    own, reference = CACC(5), CACC(5)
+    for env in (own, reference):
+        env.reset(seed=1)
+        drive(env, 25, np.random.default_rng(0))
+    index, params = np.array([3, 0]), np.array([[4.0, 2.0, 0.5, -1.0], [0.0, 3.0, -1.0, 1.0]])
+    obs = own.reset_copies(index, np.array([7, 8]), params)
+    assert np.array_equal(obs, VecEnv.reset_copies(reference, index, np.array([7, 8]), params))
+    for k, v in own.snapshot().items():
+        assert np.array_equal(v, reference.snapshot()[k]), k
+    assert np.array_equal(own.state(), reference.state())
+    assert all(np.array_equal(v, reference.signals()[k]) for k, v in own.signals().items())
+    with pytest.raises(EnvError, match="invalid initial parameters"):
+        own.reset_copies(np.array([1]), np.array([0]), np.array([[9.0, 0.0, 0.0, 0.0]]))
+
+
 def test_parallel_env_passes_pettingzoo_api_test(strict_api_test):
     strict_api_test(as_parallel_env(horizon=60), num_cycles=80)
 

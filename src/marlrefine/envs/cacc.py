@@ -152,52 +152,55 @@ class CACC(VecEnv):
         self._collided = np.zeros(B, dtype=bool)
         self._reward = np.zeros((B, 3))
         self._measure()
-        self._current_obs = self._obs()  # state() before the first reset: the all-zero state's
+        self._observe()  # state() before the first reset: the all-zero state's
 
-    # -- geometry ------------------------------------------------------------ #
-    def _nearest(self) -> None:
-        """Update each car's nearest path index in a window around the previous one."""
+    # -- geometry (of the copies given: car (n,3,4), way-point index (n,3)) ----- #
+    def _nearest(self, car: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Each car's nearest path index in a window around its previous one ``idx``."""
         window = np.arange(-6, 41)
-        cand = np.clip(self._idx[..., None] + window, 0, len(self.path) - 1)  # (B,3,W)
-        d2 = ((self.path[cand] - self._car[..., None, :2]) ** 2).sum(-1)
-        self._idx = np.take_along_axis(cand, d2.argmin(-1)[..., None], -1)[..., 0]
+        cand = np.clip(idx[..., None] + window, 0, len(self.path) - 1)  # (n,3,W)
+        d2 = ((self.path[cand] - car[..., None, :2]) ** 2).sum(-1)
+        return np.take_along_axis(cand, d2.argmin(-1)[..., None], -1)[..., 0]
 
-    def _lateral(self) -> np.ndarray:
-        """Signed lateral error (B,3): left of the path is positive."""
-        p, h = self.path[self._idx], self.path_heading[self._idx]
-        dx, dy = (self._car[..., 0] - p[..., 0]), (self._car[..., 1] - p[..., 1])
+    def _lateral(self, car: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Signed lateral error (n,3): left of the path is positive."""
+        p, h = self.path[idx], self.path_heading[idx]
+        dx, dy = (car[..., 0] - p[..., 0]), (car[..., 1] - p[..., 1])
         return -np.sin(h) * dx + np.cos(h) * dy
 
-    def _arc(self) -> np.ndarray:
-        """Arc length along the path (B,3): the nearest way-point plus the projection onto its heading."""
-        p, h = self.path[self._idx], self.path_heading[self._idx]
-        dx, dy = (self._car[..., 0] - p[..., 0]), (self._car[..., 1] - p[..., 1])
-        return self._idx * PATH_STEP + np.cos(h) * dx + np.sin(h) * dy
+    def _arc(self, car: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Arc length along the path (n,3): the nearest way-point plus the projection onto its heading."""
+        p, h = self.path[idx], self.path_heading[idx]
+        dx, dy = (car[..., 0] - p[..., 0]), (car[..., 1] - p[..., 1])
+        return idx * PATH_STEP + np.cos(h) * dx + np.sin(h) * dy
 
     def _measure(self) -> None:
-        """The gaps (B,3,3) and signed lateral errors (B,3) of the state just reached (reset, step,
-        restore), computed once for the step's reward, the observations and the signals."""
-        self._gap, self._lateral_error = self._gaps(), self._lateral()
+        """The gaps (B,3,3) and signed lateral errors (B,3) of the state just reached (reset,
+        restore), computed once for the observations and the signals."""
+        self._gap, self._lateral_error = self._gaps(self._car, self._idx), self._lateral(self._car, self._idx)
 
-    def _gaps(self) -> np.ndarray:
-        s = self._arc()
+    def _gaps(self, car: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        s = self._arc(car, idx)
         g = np.abs(s[:, :, None] - s[:, None, :]) - CAR_LENGTH
         g[:, np.arange(3), np.arange(3)] = np.inf
         return g
 
-    # -- VecEnv --------------------------------------------------------------- #
-    def reset(self, seed=None, params=None) -> np.ndarray:
-        p = self.resolve_params(seed, params)
-        s = np.stack([np.full(self.num_envs, FRONT_START), FRONT_START - SPACING + p[:, 0],
+    def _start(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cars (n,3,4) and their way-point indices (n,3) at the start from params ``p`` (n,P)."""
+        n = len(p)
+        s = np.stack([np.full(n, FRONT_START), FRONT_START - SPACING + p[:, 0],
                       FRONT_START - 2 * SPACING + p[:, 0] + p[:, 1]], axis=1)
         below = np.floor(s / PATH_STEP).astype(np.int64)
         frac = (s / PATH_STEP - below)[..., None]  # exact placement between way-points (the start is straight)
         xy = self.path[below] + frac * (self.path[below + 1] - self.path[below])
         vt = self.v_target
-        v = np.stack([np.full(self.num_envs, vt), vt + p[:, 2], vt + p[:, 3]], axis=1)
-        self._car = np.concatenate([xy, self.path_heading[below][..., None], v[..., None]], axis=-1)
-        self._idx = below
-        self._nearest()
+        v = np.stack([np.full(n, vt), vt + p[:, 2], vt + p[:, 3]], axis=1)
+        car = np.concatenate([xy, self.path_heading[below][..., None], v[..., None]], axis=-1)
+        return car, self._nearest(car, below)
+
+    # -- VecEnv --------------------------------------------------------------- #
+    def reset(self, seed=None, params=None) -> np.ndarray:
+        self._car, self._idx = self._start(self.resolve_params(seed, params))
         self._measure()
         self._actuator = np.zeros((self.num_envs, 3, 2))
         self._t = np.zeros(self.num_envs, dtype=np.int64)
@@ -205,40 +208,56 @@ class CACC(VecEnv):
         self._reward = np.zeros((self.num_envs, 3))
         return self._observe()
 
+    def reset_copies(self, index: np.ndarray, seeds: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """Start new episodes in copies ``index`` only (the VecEnv contract), computed for those
+        copies alone; the start is deterministic, so ``seeds`` are not read."""
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        car, idx = self._start(self.checked_params(params, len(index)))
+        gaps, lateral, actuator = self._gaps(car, idx), self._lateral(car, idx), np.zeros((len(index), 3, 2))
+        self._car[index], self._idx[index], self._actuator[index] = car, idx, actuator
+        self._gap[index], self._lateral_error[index] = gaps, lateral
+        self._t[index], self._collided[index], self._reward[index] = 0, (gaps <= 0).any(axis=(1, 2)), 0.0
+        self._current_obs[index] = self._obs(car, idx, gaps, lateral, actuator)
+        return self._current_obs.copy()
+
     def episode_done(self) -> np.ndarray:
         return self._collided | (self._t >= self.horizon)
 
     def step(self, actions):
+        """Only the live copies move (and are measured); a finished copy keeps its state,
+        observation and measures, and gets reward 0."""
         actions = self.check_actions(actions).astype(np.float64)
         live = ~self.episode_done()
+        rows = slice(None) if live.all() else np.flatnonzero(live)
+        actions, actuator = actions[rows], self._actuator[rows]
         accel = np.clip(actions[..., 0], self.a_min, A_MAX)
         steer = np.clip(actions[..., 1], -STEER_MAX, STEER_MAX)
-        acting = np.stack([actuator_step(self._actuator[..., 0], accel, self.accel_lag),
-                           actuator_step(self._actuator[..., 1], steer, self.steer_lag)], axis=-1)
-        new = bicycle_step(self._car, acting[..., 0], acting[..., 1])
-        self._car = np.where(live[:, None, None], new, self._car)
-        self._actuator = np.where(live[:, None, None], acting, self._actuator)
-        self._nearest()
-        self._measure()
-        self._t = self._t + live
-        gaps = self._gap
-        hit = (gaps <= 0).any(axis=(1, 2)) & live
-        self._collided |= hit
-        lat = np.abs(self._lateral_error)
-        v = self._car[..., 3]
+        acting = np.stack([actuator_step(actuator[..., 0], accel, self.accel_lag),
+                           actuator_step(actuator[..., 1], steer, self.steer_lag)], axis=-1)
+        car = bicycle_step(self._car[rows], acting[..., 0], acting[..., 1])
+        idx = self._nearest(car, self._idx[rows])
+        gaps, lateral = self._gaps(car, idx), self._lateral(car, idx)
+        hit = (gaps <= 0).any(axis=(1, 2))
+        v = car[..., 3]
         ahead, behind = self._neighbour_gaps(gaps)
-        reward = (-lat - 0.1 * np.abs(self.v_target - v)
+        reward = (-np.abs(lateral) - 0.1 * np.abs(self.v_target - v)
                   + 0.05 * (np.minimum(ahead, GAP_BOUND) + np.minimum(behind, GAP_BOUND)) / GAP_BOUND)
-        reward = reward - COLLISION_COST * hit[:, None]
-        self._reward = np.where(live[:, None], reward, 0.0)
+        self._car[rows], self._actuator[rows], self._idx[rows] = car, acting, idx
+        self._gap[rows], self._lateral_error[rows] = gaps, lateral
+        self._t[rows] += 1
+        self._collided[rows] |= hit
+        self._reward = np.zeros((self.num_envs, 3))
+        self._reward[rows] = reward - COLLISION_COST * hit[:, None]
+        self._current_obs[rows] = self._obs(car, idx, gaps, lateral, acting)
         done = self.episode_done()
         success = done & ~self._collided
-        return self._observe(), self._reward.copy(), done, {"success": success, "truncated": success,
-                                                         "active": self.active()}
+        return self._current_obs.copy(), self._reward.copy(), done, {"success": success, "truncated": success,
+                                                                     "active": self.active()}
 
-    def _neighbour_gaps(self, gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def _neighbour_gaps(gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gap to the car ahead and behind in the platoon order (missing neighbour: GAP_BOUND)."""
-        B = self.num_envs
+        B = len(gaps)
         ahead = np.stack([np.full(B, GAP_BOUND), gaps[:, 1, 0], gaps[:, 2, 1]], axis=1)
         behind = np.stack([gaps[:, 0, 1], gaps[:, 1, 2], np.full(B, GAP_BOUND)], axis=1)
         return ahead, behind
@@ -254,19 +273,20 @@ class CACC(VecEnv):
                 "speed": speed, "min_gap": np.nanmin(finite.reshape(self.num_envs, -1), axis=1),
                 "min_speed": speed.min(axis=1)}
 
-    def _obs(self) -> np.ndarray:
-        lat = self._lateral_error
-        head_err = wrap(self._car[..., 2] - self.path_heading[self._idx])
-        v = self._car[..., 3]
-        ahead, behind = self._neighbour_gaps(self._gap)
+    def _obs(self, car: np.ndarray, idx: np.ndarray, gaps: np.ndarray, lateral: np.ndarray,
+             actuator: np.ndarray) -> np.ndarray:
+        """Observations (n,3,12) of the copies given by their state and measures."""
+        head_err = wrap(car[..., 2] - self.path_heading[idx])
+        v = car[..., 3]
+        ahead, behind = self._neighbour_gaps(gaps)
         v_ahead = np.stack([v[:, 0], v[:, 0], v[:, 1]], axis=1)
         v_behind = np.stack([v[:, 1], v[:, 2], v[:, 2]], axis=1)
-        la = np.clip(self._idx + int(LOOKAHEAD / PATH_STEP), 0, len(self.path) - 1)
-        turn = wrap(self.path_heading[la] - self._car[..., 2])
+        la = np.clip(idx + int(LOOKAHEAD / PATH_STEP), 0, len(self.path) - 1)
+        turn = wrap(self.path_heading[la] - car[..., 2])
         curv = self.path_curvature[la] * 10
-        obs = np.stack([lat, head_err, v / 10, (self.v_target - v) / 10, np.minimum(ahead, 50) / 10,
+        obs = np.stack([lateral, head_err, v / 10, (self.v_target - v) / 10, np.minimum(ahead, 50) / 10,
                         np.minimum(behind, 50) / 10, v_ahead / 10, v_behind / 10, turn, curv,
-                        self._actuator[..., 0] / 3, self._actuator[..., 1] / STEER_MAX], axis=-1)
+                        actuator[..., 0] / 3, actuator[..., 1] / STEER_MAX], axis=-1)
         return obs.astype(np.float32)
 
     def state(self) -> np.ndarray:
@@ -275,7 +295,7 @@ class CACC(VecEnv):
     def _observe(self) -> np.ndarray:
         """Observations of the state just reached (reset, step, restore): computed once and kept
         for state(), which is the same numbers flattened."""
-        self._current_obs = self._obs()
+        self._current_obs = self._obs(self._car, self._idx, self._gap, self._lateral_error, self._actuator)
         return self._current_obs.copy()
 
     def snapshot(self) -> dict[str, np.ndarray]:
