@@ -195,13 +195,13 @@ class Policy(nn.Module):
         return (normal - jac).sum(-1)
 
     def entropy_features(self, x: torch.Tensor) -> torch.Tensor:
-        """Entropy (Categorical) or the pre-squash Gaussian entropy (box)."""
-        out = self._head(x)
+        """Entropy (Categorical) or the pre-squash Gaussian entropy (box: state-independent, so
+        the head is not run)."""
         if self.arch.action.kind == "discrete":
-            logp = torch.log_softmax(out, dim=-1)
+            logp = torch.log_softmax(self._head(x), dim=-1)
             return -(logp.exp() * logp).sum(-1)
         ent = 0.5 + 0.5 * math.log(2 * math.pi) + self.log_std
-        return ent.sum().expand(out.shape[:-1])
+        return ent.sum().expand(x.shape[:-1])
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None,

@@ -78,7 +78,9 @@ class Samples:
 
 
 def make_optimizer(policy: Policy, critic: Critic, lr: float) -> torch.optim.Optimizer:
-    return torch.optim.Adam([*policy.parameters(), *critic.parameters()], lr=lr, eps=1e-5)
+    """Adam over both networks. ``foreach``: one call per step for all parameter tensors (on the
+    CPU torch's default is a Python loop over them); the same arithmetic, bit for bit."""
+    return torch.optim.Adam([*policy.parameters(), *critic.parameters()], lr=lr, eps=1e-5, foreach=True)
 
 
 def normalised_advantages(adv: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
@@ -176,12 +178,13 @@ def ppo_update(policy: Policy, critic: Critic, optimizer: torch.optim.Optimizer,
             idx = order[start:start + mb]
             loss = torch.zeros(())
             if update_actor:
-                logp = policy.log_prob_features(samples.features[idx], samples.actions[idx])
+                features = samples.features[idx]
+                logp = policy.log_prob_features(features, samples.actions[idx])
                 adv = normalised_advantages(samples.advantages[idx], cfg)
                 proximal = None if samples.proximal_log_prob is None else samples.proximal_log_prob[idx]
                 surrogate, ratio, log_ratio = policy_surrogate(logp, samples.behaviour_log_prob[idx], adv, eps, cfg,
                                                                proximal)
-                entropy = policy.entropy_features(samples.features[idx]).mean()
+                entropy = policy.entropy_features(features).mean()
                 policy_loss = -surrogate.mean()
                 loss = loss + policy_loss - cfg.ent_coef * entropy
                 if use_anchor and anchor is not None:
