@@ -16,7 +16,6 @@ import argparse
 import time
 from pathlib import Path
 
-from marlrefine.builders import env_from
 from marlrefine.config import load_config
 from marlrefine.phases import nominal_and_counterexample_distance
 from marlrefine.records import params_array, read_counterexamples
@@ -27,10 +26,7 @@ def run_distance(run: Path, nominal: int, seed: int) -> str:
     cfg = load_config(run / "config.toml")
     old = load_checkpoint(run / "policies" / "old" if (run / "policies" / "old").is_dir() else cfg.run.policy)[0]
     new = load_checkpoint(run / "policies" / "safe")[0]
-    probe = env_from(cfg, 1)
-    names = probe.param_space.names
-    probe.close()
-    cex, cex_seeds = params_array(read_counterexamples(run / "counterexamples.json"), names)
+    cex, cex_seeds = params_array(read_counterexamples(run / "counterexamples.json"), cfg.probe_env.param_space.names)
     t0 = time.perf_counter()
     d = nominal_and_counterexample_distance(cfg, old, new, cex, cex_seeds, nominal, seed)
     assert d.normalised is not None

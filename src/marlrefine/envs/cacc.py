@@ -151,8 +151,9 @@ class CACC(VecEnv):
         self._t = np.zeros(B, dtype=np.int64)
         self._collided = np.zeros(B, dtype=bool)
         self._reward = np.zeros((B, 3))
-        self._measure()
-        self._observe()  # state() before the first reset: the all-zero state's
+        self._gap, self._lateral_error = np.zeros((B, 3, 3)), np.zeros((B, 3))
+        self._current_obs = np.zeros((B, 3, 12), np.float32)
+        self._place(slice(None), self._car, self._idx, self._actuator)  # state() before the first reset
 
     # -- geometry (of the copies given: car (n,3,4), way-point index (n,3)) ----- #
     def _nearest(self, car: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -174,10 +175,16 @@ class CACC(VecEnv):
         dx, dy = (car[..., 0] - p[..., 0]), (car[..., 1] - p[..., 1])
         return idx * PATH_STEP + np.cos(h) * dx + np.sin(h) * dy
 
-    def _measure(self) -> None:
-        """The gaps (B,3,3) and signed lateral errors (B,3) of the state just reached (reset,
-        restore), computed once for the observations and the signals."""
-        self._gap, self._lateral_error = self._gaps(self._car, self._idx), self._lateral(self._car, self._idx)
+    def _place(self, rows, car: np.ndarray, idx: np.ndarray, actuator: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Put the cars, way-point indices and actuators of copies ``rows`` (an index array, or
+        ``slice(None)`` for all) in place, and measure them once there: the gaps (n,3,3) and signed
+        lateral errors (n,3), returned and kept for the signals, and the observations, kept for
+        state() and the next step's return (reset, restart, step, restore)."""
+        gaps, lateral = self._gaps(car, idx), self._lateral(car, idx)
+        self._car[rows], self._idx[rows], self._actuator[rows] = car, idx, actuator
+        self._gap[rows], self._lateral_error[rows] = gaps, lateral
+        self._current_obs[rows] = self._obs(car, idx, gaps, lateral, actuator)
+        return gaps, lateral
 
     def _gaps(self, car: np.ndarray, idx: np.ndarray) -> np.ndarray:
         s = self._arc(car, idx)
@@ -199,26 +206,21 @@ class CACC(VecEnv):
         return car, self._nearest(car, below)
 
     # -- VecEnv --------------------------------------------------------------- #
+    def _restart(self, rows, params: np.ndarray) -> np.ndarray:
+        """New episodes in copies ``rows`` from checked ``params`` (one row each); all observations."""
+        car, idx = self._start(params)
+        gaps, _ = self._place(rows, car, idx, np.zeros((len(params), 3, 2)))
+        self._t[rows], self._collided[rows], self._reward[rows] = 0, (gaps <= 0).any(axis=(1, 2)), 0.0
+        return self._current_obs.copy()
+
     def reset(self, seed=None, params=None) -> np.ndarray:
-        self._car, self._idx = self._start(self.resolve_params(seed, params))
-        self._measure()
-        self._actuator = np.zeros((self.num_envs, 3, 2))
-        self._t = np.zeros(self.num_envs, dtype=np.int64)
-        self._collided = (self._gap <= 0).any(axis=(1, 2))
-        self._reward = np.zeros((self.num_envs, 3))
-        return self._observe()
+        return self._restart(slice(None), self.resolve_params(seed, params))
 
     def reset_copies(self, index: np.ndarray, seeds: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Start new episodes in copies ``index`` only (the VecEnv contract), computed for those
         copies alone; the start is deterministic, so ``seeds`` are not read."""
         index = np.asarray(index, dtype=np.int64).reshape(-1)
-        car, idx = self._start(self.checked_params(params, len(index)))
-        gaps, lateral, actuator = self._gaps(car, idx), self._lateral(car, idx), np.zeros((len(index), 3, 2))
-        self._car[index], self._idx[index], self._actuator[index] = car, idx, actuator
-        self._gap[index], self._lateral_error[index] = gaps, lateral
-        self._t[index], self._collided[index], self._reward[index] = 0, (gaps <= 0).any(axis=(1, 2)), 0.0
-        self._current_obs[index] = self._obs(car, idx, gaps, lateral, actuator)
-        return self._current_obs.copy()
+        return self._restart(index, self.checked_params(params, len(index)))
 
     def episode_done(self) -> np.ndarray:
         return self._collided | (self._t >= self.horizon)
@@ -236,19 +238,15 @@ class CACC(VecEnv):
                            actuator_step(actuator[..., 1], steer, self.steer_lag)], axis=-1)
         car = bicycle_step(self._car[rows], acting[..., 0], acting[..., 1])
         idx = self._nearest(car, self._idx[rows])
-        gaps, lateral = self._gaps(car, idx), self._lateral(car, idx)
+        gaps, lateral = self._place(rows, car, idx, acting)
         hit = (gaps <= 0).any(axis=(1, 2))
-        v = car[..., 3]
         ahead, behind = self._neighbour_gaps(gaps)
-        reward = (-np.abs(lateral) - 0.1 * np.abs(self.v_target - v)
+        reward = (-np.abs(lateral) - 0.1 * np.abs(self.v_target - car[..., 3])
                   + 0.05 * (np.minimum(ahead, GAP_BOUND) + np.minimum(behind, GAP_BOUND)) / GAP_BOUND)
-        self._car[rows], self._actuator[rows], self._idx[rows] = car, acting, idx
-        self._gap[rows], self._lateral_error[rows] = gaps, lateral
         self._t[rows] += 1
         self._collided[rows] |= hit
         self._reward = np.zeros((self.num_envs, 3))
         self._reward[rows] = reward - COLLISION_COST * hit[:, None]
-        self._current_obs[rows] = self._obs(car, idx, gaps, lateral, acting)
         done = self.episode_done()
         success = done & ~self._collided
         return self._current_obs.copy(), self._reward.copy(), done, {"success": success, "truncated": success,
@@ -292,12 +290,6 @@ class CACC(VecEnv):
     def state(self) -> np.ndarray:
         return self._current_obs.reshape(self.num_envs, -1).copy()
 
-    def _observe(self) -> np.ndarray:
-        """Observations of the state just reached (reset, step, restore): computed once and kept
-        for state(), which is the same numbers flattened."""
-        self._current_obs = self._obs(self._car, self._idx, self._gap, self._lateral_error, self._actuator)
-        return self._current_obs.copy()
-
     def snapshot(self) -> dict[str, np.ndarray]:
         return {"car": self._car.copy(), "actuator": self._actuator.copy(), "idx": self._idx.copy(),
                 "t": self._t.copy(),
@@ -313,11 +305,9 @@ class CACC(VecEnv):
             raise EnvError(f"cacc snapshot lacks {e}; pass what snapshot() returned") from None
         if car.shape != self._car.shape:
             raise EnvError(f"cacc snapshot is for {car.shape[0]} envs, this env has {self.num_envs}")
-        self._car, self._idx, self._t = car.copy(), idx.copy(), t.copy()
-        self._actuator = actuator.copy()
-        self._collided, self._reward = collided.copy(), reward.copy()
-        self._measure()
-        return self._observe()
+        self._t, self._collided, self._reward = t.copy(), collided.copy(), reward.copy()
+        self._place(slice(None), car, idx, actuator)
+        return self._current_obs.copy()
 
     # -- rendering ------------------------------------------------------------ #
     def render_frame(self, index: int = 0, size: int = 400, half_width: float = 20.0) -> np.ndarray:
