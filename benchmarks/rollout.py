@@ -7,9 +7,11 @@ still more: a fresh CACC policy crashes after a median 48 steps while its longes
 570, so only 18 % of the batched copy-steps were live.)
 
 For each env (multiwalker in one process): raw stepping with random actions at B = 1, 64, 1024; a policy rollout
-(collect_episodes with a fresh 64-64 policy, B = 64); MAPPO training (collection + PPO
-update, B = 64, the env's config). Ratios rollout/raw and training/raw use raw at B = 64. The
-rollout's live copies: live copy-steps over B x env steps (raw keeps 100 %).
+(collect_episodes with a fresh 64-64 policy, B = 64); the same rollout with the env's shipped
+policy (``policies/<env>``, the π_old that falsification, refinement and the certificate roll
+out: its episodes mostly run to the horizon, so its copies stay live); MAPPO training
+(collection + PPO update, B = 64, the env's config). Ratios rollout/raw and training/raw use raw
+at B = 64. The rollout's live copies: live copy-steps over B x env steps (raw keeps 100 %).
 
 Usage: python benchmarks/rollout.py [--seconds 3]
 """
@@ -17,13 +19,14 @@ Usage: python benchmarks/rollout.py [--seconds 3]
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config
-from marlrefine.experiment import architecture_for, new_networks
+from marlrefine.experiment import architecture_for, load_policy, new_networks
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.rollout import NominalStarts, collect_episodes
 
@@ -51,13 +54,16 @@ def raw_steps_per_second(cfg, B: int, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def rollout_steps_per_second(cfg, B: int, seconds: float) -> tuple[float, float]:
+def rollout_steps_per_second(cfg, B: int, seconds: float, shipped: Path | None = None) -> tuple[float, float]:
     """``collect_episodes`` with refill (each copy steps ``horizon`` times per call): a fresh
-    policy, its critic and every spec's robustness, the collection a trainer makes. Also the
-    share of the copies live per env step: a copy that has stepped ``horizon`` times is not
-    refilled, and waits for the others' last episodes to end."""
+    policy (or the ``shipped`` checkpoint), its critic and every spec's robustness, the collection
+    a trainer makes. Also the share of the copies live per env step: a copy that has stepped
+    ``horizon`` times is not refilled, and waits for the others' last episodes to end."""
     env = env_from(cfg, B)
-    policy, critic = new_networks(architecture_for(env, cfg), 0)
+    if shipped is None:
+        policy, critic = new_networks(architecture_for(env, cfg), 0)
+    else:
+        policy, critic = load_policy(shipped)[:2]
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
     calls = 0
     step = env.step
@@ -93,9 +99,9 @@ def main() -> None:
     ap.add_argument("--envs", nargs="+", default=["gridworld", "cacc", "multiwalker"])
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | rollout's live copies | MAPPO training B=64 "
-          "| rollout/raw | training/raw |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | rollout's live copies | rollout/raw "
+          "| shipped policy's rollout (live copies) | its rollout/raw | MAPPO training B=64 | training/raw |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in args.envs:
         cfg = load_config(f"configs/{name}.toml")
         if "n_workers" in cfg.env.options:  # one process: the ratio is about our overhead, not sharding
@@ -103,9 +109,15 @@ def main() -> None:
                                                                                      "n_workers": 1}))
         raw = {B: raw_steps_per_second(cfg, B, args.seconds) for B in (1, 64, 1024)}
         roll, live = rollout_steps_per_second(cfg, 64, args.seconds)
+        shipped = Path("policies") / name
+        if (shipped / "meta.json").exists():
+            ship, ship_live = rollout_steps_per_second(cfg, 64, args.seconds, shipped)
+            ship_cells = f"{ship:,.0f} ({ship_live:.0%}) | {ship / raw[64]:.2f}"
+        else:
+            ship_cells = "– | –"
         train = training_steps_per_second(cfg, 64, args.iterations)
-        print(f"| {name} | {raw[1]:,.0f} | {raw[64]:,.0f} | {raw[1024]:,.0f} | {roll:,.0f} | {live:.0%} | {train:,.0f} | "
-              f"{roll / raw[64]:.2f} | {train / raw[64]:.3f} |", flush=True)
+        print(f"| {name} | {raw[1]:,.0f} | {raw[64]:,.0f} | {raw[1024]:,.0f} | {roll:,.0f} | {live:.0%} | "
+              f"{roll / raw[64]:.2f} | {ship_cells} | {train:,.0f} | {train / raw[64]:.3f} |", flush=True)
 
 
 if __name__ == "__main__":
