@@ -23,10 +23,19 @@ def _spread(horizon: int):
 
 
 def set_start(env, params: np.ndarray) -> dict:
-    """Agents at the three (x, y) of ``params``, at rest; the fixed landmarks; the fresh observations."""
+    """Agents at the three (x, y) of ``params``, at rest; the fixed landmarks; the fresh observations.
+
+    MPE2's contact force divides by the agents' distance, so two agents on one point (a start on
+    the box's corner, say) would make every observation NaN: a later agent on an earlier one's
+    point is moved 1e-6 along x."""
     world = env.unwrapped.world
+    placed: list[np.ndarray] = []
     for k, agent in enumerate(world.agents):
-        agent.state.p_pos = np.array(params[2 * k: 2 * k + 2], dtype=float)
+        pos = np.array(params[2 * k: 2 * k + 2], dtype=float)
+        while any(np.array_equal(pos, q) for q in placed):
+            pos[0] += 1e-6
+        placed.append(pos)
+        agent.state.p_pos = pos
         agent.state.p_vel = np.zeros(2)
     for landmark, pos in zip(world.landmarks, LANDMARKS):
         landmark.state.p_pos = pos.copy()

@@ -196,3 +196,50 @@ def test_a_full_disk_during_a_checkpoint_save_is_one_line_and_leaves_no_partial_
     one_line_error(capsys, ["train", "configs/gridworld.toml", "--out", str(tmp_path / "pol"), "--iterations", "1",
                             "--quiet"], "the disk may be full")
     assert not list((tmp_path / "pol").glob("*.tmp"))
+
+
+class _NaNAfterThreeSteps:
+    """Wraps an env: copy 1's observation turns NaN at its third step (a start the env cannot
+    simulate, as two MPE2 agents on one point are)."""
+
+    def __init__(self, env):
+        self._env, self._t = env, 0
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def reset(self, *args, **kwargs):
+        self._t = 0
+        return self._env.reset(*args, **kwargs)
+
+    def step(self, actions):
+        obs, reward, done, info = self._env.step(actions)
+        self._t += 1
+        if self._t == 3:
+            obs = obs.copy()
+            obs[1, 0, 0] = float("nan")
+        return obs, reward, done, info
+
+
+@pytest.mark.parametrize("refill", [0, 40])
+def test_a_non_finite_observation_is_one_env_error_naming_the_start(refill):
+    """Lock-step and refilled collections stop at the NaN with the start's parameters and step,
+    instead of a policy acting on it (or torch failing deep inside)."""
+    import numpy as np
+    import torch
+
+    from marlrefine.builders import env_from
+    from marlrefine.config import load_config
+    from marlrefine.envs.base import EnvError
+    from marlrefine.experiment import architecture_for, new_networks
+    from marlrefine.rl.rollout import ParamStarts, collect_episodes
+
+    cfg = load_config("configs/cacc.toml")
+    env = env_from(cfg, 4)
+    policy, _ = new_networks(architecture_for(env, cfg), 0)
+    params = np.array([[1.0, 0.5, 0.0, 0.0], [2.5, 1.0, 0.25, -0.5], [0.0, 0.0, 0.0, 0.0], [4.0, 2.0, 0.5, 0.5]])
+    start = ParamStarts(params, order="cycle")
+    with pytest.raises(EnvError, match=r"cacc: non-finite observation .* at step 3 of the episode from "
+                                       r"mid_offset=2\.5, rear_offset=1, mid_speed=0\.25, rear_speed=-0\.5"):
+        collect_episodes(_NaNAfterThreeSteps(env), policy, start, np.random.default_rng(0), torch.Generator(),
+                         refill_steps=refill)
