@@ -7,11 +7,17 @@ import os
 import shutil
 import zipfile
 
+import numpy as np
 import pytest
+import torch
 
 from conftest import grid_data, one_line_error, write_config
-from marlrefine.config import ConfigError, parse_config
+from marlrefine.builders import env_from
+from marlrefine.config import ConfigError, load_config, parse_config
+from marlrefine.errors import EnvError
+from marlrefine.experiment import architecture_for, new_networks
 from marlrefine.pipeline import run_pipeline
+from marlrefine.rl.rollout import ParamStarts, collect_episodes
 
 
 @pytest.fixture(scope="module")
@@ -225,15 +231,6 @@ class _NaNAfterThreeSteps:
 def test_a_non_finite_observation_is_one_env_error_naming_the_start(refill):
     """Lock-step and refilled collections stop at the NaN with the start's parameters and step,
     instead of a policy acting on it (or torch failing deep inside)."""
-    import numpy as np
-    import torch
-
-    from marlrefine.builders import env_from
-    from marlrefine.config import load_config
-    from marlrefine.envs.base import EnvError
-    from marlrefine.experiment import architecture_for, new_networks
-    from marlrefine.rl.rollout import ParamStarts, collect_episodes
-
     cfg = load_config("configs/cacc.toml")
     env = env_from(cfg, 4)
     policy, _ = new_networks(architecture_for(env, cfg), 0)

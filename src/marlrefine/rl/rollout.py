@@ -238,20 +238,22 @@ def _move(policy, live, actions, logp, reward, eps: float, mixture_log_prob: boo
     return move
 
 
-def _finite_observations(env, obs: np.ndarray, params_of_copies: np.ndarray, steps: int | np.ndarray) -> None:
-    """Raise a one-line :class:`EnvError` naming the start if a copy's observation is NaN or
-    infinite (a start the env cannot simulate, e.g. two MPE agents on one point, whose contact
-    force divides by their distance); a policy would otherwise act on it silently or fail deep
-    inside torch. ``steps``: each copy's step in its episode (or one for all)."""
-    bad = ~np.isfinite(obs.reshape(len(obs), -1)).all(axis=1)
-    if bad.any():
-        k = int(np.flatnonzero(bad)[0])
-        names = env.param_space.names
-        start = ", ".join(f"{n}={v:.6g}" for n, v in zip(names, np.asarray(params_of_copies[k], dtype=float)))
-        step = int(np.broadcast_to(steps, bad.shape)[k])
-        raise EnvError(f"{getattr(env, 'env_id', type(env).__name__)}: non-finite observation (NaN or inf) at step "
-                       f"{step} of the episode from {start}: the env cannot simulate this start; make its reset or "
-                       f"set_params handle it, or narrow the param bounds ({int(bad.sum())} copies affected)")
+def _non_finite_copy(obs: np.ndarray) -> int | None:
+    """The first copy whose observation is NaN or infinite, or None (one reduction when all are finite)."""
+    if np.isfinite(obs).all():
+        return None
+    return int(np.flatnonzero(~np.isfinite(obs.reshape(len(obs), -1)).all(axis=1))[0])
+
+
+def _non_finite_observation(env, params: np.ndarray, step: int) -> EnvError:
+    """The one-line error for a NaN or infinite observation at ``step`` of the episode from
+    ``params``: a start the env cannot simulate (e.g. two MPE agents on one point, whose contact
+    force divides by their distance), on which a policy would otherwise act silently or fail
+    deep inside torch."""
+    start = ", ".join(f"{n}={v:.6g}" for n, v in zip(env.param_space.names, np.asarray(params, dtype=float)))
+    return EnvError(f"{env.env_id}: non-finite observation (NaN or inf) at step {step} of the episode from {start}: "
+                    f"the env cannot simulate this start; make its reset or set_params handle it, or narrow the "
+                    f"param bounds")
 
 
 def _act(policy: Policy, obs: np.ndarray, deterministic: bool, generator: torch.Generator | None,
@@ -303,7 +305,8 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     truncated = np.zeros(B, dtype=bool)
     for t in range(env.horizon):
         eps = epsilon if (epsilon_steps <= 0 or t < epsilon_steps) else 0.0
-        _finite_observations(env, obs, params, t)
+        if (c := _non_finite_copy(obs)) is not None:
+            raise _non_finite_observation(env, params[c], t)
         actions, logp = _act(policy, obs, deterministic, generator, eps)
         obs, reward, step_done, info = env.step(_env_actions(policy, actions))
         live = ~done
@@ -340,7 +343,8 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     running = np.ones(B, dtype=bool)
     k = 0
     while running.any():
-        _finite_observations(env, obs, params[current], k - ep["start"][current])
+        if (c := _non_finite_copy(obs)) is not None:
+            raise _non_finite_observation(env, params[current[c]], k - int(ep["start"][current[c]]))
         actions, logp = _act(policy, obs, deterministic, generator, epsilon)
         obs, reward, step_done, info = env.step(_env_actions(policy, actions))
         k += 1
