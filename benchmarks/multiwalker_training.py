@@ -9,7 +9,9 @@ steps per second (one env step of 2 walkers = 2), collection and updates include
 stepping of one PettingZoo env is printed beside them. Our trainer runs twice: collecting whole
 episodes in lock-step (a copy whose walkers fell idles until the slowest copy ends) and with refill
 (``train.refill``: a finished copy starts its next episode at once, as SB3 resets a slot, while every
-episode stays whole for the specs). The 2-process columns shard our copies over 2 processes
+episode stays whole for the specs), and with refill and cut (``train.cut``: the episode still
+running when a copy has stepped n_steps times is cut there and bootstrapped, SB3's fixed-length
+rollouts without the carry-over into the next update). The 2-process columns shard our copies over 2 processes
 (``n_workers=2``) against SuperSuit's ``concat_vec_envs_v1(..., num_cpus=2)``. The last line trains
 on from the shipped policy, whose episodes all run the horizon, to show the rate without idling.
 
@@ -53,9 +55,9 @@ def raw_agent_steps_per_second(horizon: int, seconds: float) -> float:
 
 
 def ours_agent_steps_per_second(B: int, horizon: int, iterations: int, n_workers: int, init: str = "",
-                                refill: bool = False) -> float:
+                                refill: bool = False, cut: bool = False) -> float:
     cfg = load_config("configs/multiwalker.toml")
-    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1, refill=refill)
+    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1, refill=refill, cut=cut)
     env = env_from(cfg, B, n_workers=n_workers)
     env_horizon = env.horizon
     assert env_horizon == horizon, f"configs/multiwalker.toml has horizon {env_horizon}, the benchmark {horizon}"
@@ -104,15 +106,17 @@ def main() -> None:
     raw = raw_agent_steps_per_second(args.steps, args.seconds)
     lockstep = ours_agent_steps_per_second(n, args.steps, it, n_workers=1)
     ours = ours_agent_steps_per_second(n, args.steps, it, n_workers=1, refill=True)
+    cut = ours_agent_steps_per_second(n, args.steps, it, n_workers=1, refill=True, cut=True)
     sb3 = sb3_agent_steps_per_second(n, args.steps, it)
     ours2 = ours_agent_steps_per_second(n, args.steps, it, n_workers=2, refill=True)
     sb3_2 = sb3_agent_steps_per_second(n, args.steps, it, num_cpus=2)
     steady = ours_agent_steps_per_second(n, args.steps, it, n_workers=1, init=args.init)
     print(f"multiwalker from scratch, B = {n}, {it} updates, agent steps/s (1 torch thread)")
     print("| raw PettingZoo (random actions) | ours, lock-step, 1 process | ours, refill, 1 process "
-          "| SB3 + SuperSuit, 1 process | refill / SB3 | lock-step / SB3 |")
-    print("|---|---|---|---|---|---|")
-    print(f"| {raw:,.0f} | {lockstep:,.0f} | {ours:,.0f} | {sb3:,.0f} | {ours / sb3:.2f} | {lockstep / sb3:.2f} |")
+          "| ours, refill + cut, 1 process | SB3 + SuperSuit, 1 process | refill / SB3 | cut / SB3 | lock-step / SB3 |")
+    print("|---|---|---|---|---|---|---|---|")
+    print(f"| {raw:,.0f} | {lockstep:,.0f} | {ours:,.0f} | {cut:,.0f} | {sb3:,.0f} | {ours / sb3:.2f} | {cut / sb3:.2f} | "
+          f"{lockstep / sb3:.2f} |")
     print("| ours, refill, n_workers=2 | SB3 + SuperSuit, num_cpus=2 | ours / SB3 (2 processes each) |")
     print("|---|---|---|")
     print(f"| {ours2:,.0f} | {sb3_2:,.0f} | {ours2 / sb3_2:.2f} |")

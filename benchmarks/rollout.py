@@ -12,6 +12,9 @@ policy (``policies/<env>``, the π_old that falsification, refinement and the ce
 out: its episodes mostly run to the horizon, so its copies stay live); MAPPO training
 (collection + PPO update, B = 64, the env's config). Ratios rollout/raw and training/raw use raw
 at B = 64. The rollout's live copies: live copy-steps over B x env steps (raw keeps 100 %).
+The fresh policy's rollout and training again with ``cut`` (``[train] cut = true``): the episodes
+still running when their copy has stepped ``horizon`` times are cut there and bootstrapped, so
+every copy steps exactly ``horizon`` times and none waits (100 % live by construction).
 
 Usage: python benchmarks/rollout.py [--seconds 3]
 """
@@ -54,7 +57,8 @@ def raw_steps_per_second(cfg, B: int, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def rollout_steps_per_second(cfg, B: int, seconds: float, shipped: Path | None = None) -> tuple[float, float]:
+def rollout_steps_per_second(cfg, B: int, seconds: float, shipped: Path | None = None,
+                             cut: bool = False) -> tuple[float, float]:
     """``collect_episodes`` with refill (each copy steps ``horizon`` times per call): a fresh
     policy (or the ``shipped`` checkpoint), its critic and every spec's robustness, the collection
     a trainer makes. Also the share of the copies live per env step: a copy that has stepped
@@ -77,13 +81,13 @@ def rollout_steps_per_second(cfg, B: int, seconds: float, shipped: Path | None =
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         ep = collect_episodes(env, policy, NominalStarts(), rng, gen, critic=critic, specs=specs_from(cfg),
-                              refill_steps=env.horizon)
+                              refill_steps=env.horizon, cut=cut)
         steps += ep.num_steps
     return steps / (time.perf_counter() - t0), steps / (calls * B)
 
 
-def training_steps_per_second(cfg, B: int, iterations: int) -> float:
-    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1, refill=True)
+def training_steps_per_second(cfg, B: int, iterations: int, cut: bool = False) -> float:
+    train = dataclasses.replace(cfg.train, num_envs=B, iterations=iterations, rollouts=1, refill=True, cut=cut)
     env = env_from(cfg, B)
     policy, critic = new_networks(architecture_for(env, cfg), 0)
     trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
@@ -100,8 +104,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     print("| env | raw B=1 | raw B=64 | raw B=1024 | policy rollout B=64 | rollout's live copies | rollout/raw "
-          "| shipped policy's rollout (live copies) | its rollout/raw | MAPPO training B=64 | training/raw |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| shipped policy's rollout (live copies) | its rollout/raw | MAPPO training B=64 | training/raw "
+          "| cut rollout B=64 | its rollout/raw | cut training B=64 | its training/raw |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in args.envs:
         cfg = load_config(f"configs/{name}.toml")
         if "n_workers" in cfg.env.options:  # one process: the ratio is about our overhead, not sharding
@@ -116,8 +121,11 @@ def main() -> None:
         else:
             ship_cells = "– | –"
         train = training_steps_per_second(cfg, 64, args.iterations)
+        cut_roll = rollout_steps_per_second(cfg, 64, args.seconds, cut=True)[0]
+        cut_train = training_steps_per_second(cfg, 64, args.iterations, cut=True)
         print(f"| {name} | {raw[1]:,.0f} | {raw[64]:,.0f} | {raw[1024]:,.0f} | {roll:,.0f} | {live:.0%} | "
-              f"{roll / raw[64]:.2f} | {ship_cells} | {train:,.0f} | {train / raw[64]:.3f} |", flush=True)
+              f"{roll / raw[64]:.2f} | {ship_cells} | {train:,.0f} | {train / raw[64]:.3f} | {cut_roll:,.0f} | "
+              f"{cut_roll / raw[64]:.2f} | {cut_train:,.0f} | {cut_train / raw[64]:.3f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -101,3 +101,57 @@ def test_the_trainer_with_refill_steps_every_copy_the_horizon():
     trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
     row = trainer.iteration(1)
     assert trainer.env_steps >= 8 * env.horizon and row["episodes"] > 8
+
+
+def test_a_cut_collection_is_the_refilled_one_stopped_at_the_budget():
+    """With ``cut`` every copy steps exactly the budget: each episode is the refilled collection's
+    own, whole where it ended before the budget and its prefix (truncated, so bootstrapped) where not."""
+    cfg = load_config("configs/cacc.toml")
+    specs = specs_from(cfg)
+    env = env_from(cfg, 8, horizon=200)
+    policy, critic = new_networks(architecture_for(env, cfg), 0)  # crashes after tens of steps, unevenly
+    budget = 100
+
+    def collect(cut):
+        return collect_episodes(env, policy, NominalStarts(), np.random.default_rng(3), torch.Generator().manual_seed(3),
+                                critic=critic, specs=specs, refill_steps=budget, cut=cut)
+
+    whole, cut = collect(False), collect(True)
+    assert cut.num_steps == 8 * budget < whole.num_steps  # no copy waited for the longest episode
+    assert whole.cut is None and cut.cut is not None and 0 < cut.cut.sum() < len(cut.lengths)
+    assert np.array_equal(cut.params, whole.params) and np.array_equal(cut.seeds, whole.seeds)
+    assert np.array_equal(cut.whole, ~cut.cut) and whole.whole.all()
+    for b, n in enumerate(cut.lengths):
+        if cut.cut[b]:
+            assert n < whole.lengths[b] and cut.truncated[b] and not cut.success[b]
+        else:
+            assert n == whole.lengths[b] and cut.truncated[b] == whole.truncated[b]
+        assert np.array_equal(cut.actions[b, :n], whole.actions[b, :n])
+        assert np.array_equal(cut.obs[b, : n + 1], whole.obs[b, : n + 1])
+        assert np.array_equal(cut.env_rewards[b, :n], whole.env_rewards[b, :n])
+    _, returns = gae(cut, 0.99, 1.0)
+    b = int(np.flatnonzero(cut.cut)[0])
+    n = cut.lengths[b]
+    live = cut.active[b, n - 1]  # at the cut, the return bootstraps from the critic's value of s_n
+    expected = cut.rewards[b, n - 1] + 0.99 * cut.values[b, n]
+    assert np.allclose(returns[b, n - 1][live], expected[live], rtol=1e-6)
+
+
+def test_the_trainer_with_cut_steps_every_copy_exactly_the_horizon_and_counts_whole_episodes():
+    cfg = load_config("configs/cacc.toml")
+    env = env_from(cfg, 4, horizon=150)
+    policy, critic = new_networks(architecture_for(env, cfg), 0)
+    train = dataclasses.replace(cfg.train, num_envs=4, iterations=2, refill=True, cut=True)
+    trainer = MAPPOTrainer(env, policy, critic, train, NominalStarts())
+    collected, collect = [], trainer.collect
+    trainer.collect = lambda: collected.append(collect()) or collected[-1]
+    rows = [trainer.iteration(k) for k in (1, 2)]
+    assert trainer.env_steps == 2 * 4 * 150
+    for row, (ep,) in zip(rows, collected):
+        assert ep.cut.any() and row["episodes"] == (~ep.cut).sum() >= 4  # each copy's first episode is whole
+        assert row["mean_return"] == pytest.approx(ep.returns()[~ep.cut].mean())
+        assert row["episode_length"] == pytest.approx(ep.lengths[~ep.cut].mean())
+    with pytest.raises(ValueError, match="cut = true needs refill = true"):
+        dataclasses.replace(cfg.train, refill=False, cut=True)
+    with pytest.raises(ValueError, match="cut needs refill_steps > 0"):
+        collect_episodes(env, policy, NominalStarts(), np.random.default_rng(0), cut=True)

@@ -12,6 +12,7 @@ import csv
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,10 @@ class TrainConfig:
     # refill finished copies with new episodes until each copy stepped `horizon` times, so no
     # copy idles while long episodes run (whole episodes still; off: lock-step batches)
     refill: bool = False
+    # with refill: cut the episodes still running when their copy has stepped `horizon` times,
+    # bootstrapped by the critic (fixed-length rollouts, as CleanRL's PPO): no copy waits for the
+    # longest episode; statistics (return, success, violation rates) count the whole episodes only
+    cut: bool = False
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self):
@@ -52,6 +57,9 @@ class TrainConfig:
                             "lam": FRACTION, "checkpoint_every": COUNT, "epsilon": FRACTION, "epsilon_steps": COUNT0})
         if self.epsilon_log_prob not in ("mixture", "policy"):
             raise ValueError(f"epsilon_log_prob must be 'mixture' or 'policy', got '{self.epsilon_log_prob}'")
+        if self.cut and not self.refill:
+            raise ValueError("cut = true needs refill = true (episodes are cut at each copy's step budget of a "
+                             "refilled collection); set refill = true or cut = false")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -121,6 +129,17 @@ def concat_samples(parts: Sequence[Samples]) -> Samples:
     return Samples(*(cat(f) for f in Samples.__dataclass_fields__))
 
 
+def violated(ep: Episodes, name: str) -> np.ndarray:
+    """(B,) the episodes that violate spec ``name`` at some step, for some agent."""
+    return np.logical_not(ep.satisfied[name].all(axis=(1, 2)))
+
+
+def mean_over_whole(batches: Sequence[Episodes], per_episode: Callable[[Episodes], np.ndarray]) -> float:
+    """The mean of a per-episode quantity over the batches' whole episodes (a prefix cut by the
+    step budget is not an episode's outcome)."""
+    return float(np.mean(np.concatenate([per_episode(ep)[ep.whole] for ep in batches])))
+
+
 class MAPPOTrainer:
     """Trains ``policy``/``critic`` in place on ``env``; logs CSV, checkpoints via a callback."""
 
@@ -142,7 +161,7 @@ class MAPPOTrainer:
                                  critic=self.critic, specs=self.specs, reward_shaping=self.reward_shaping,
                                  epsilon=self.cfg.epsilon, epsilon_steps=self.cfg.epsilon_steps,
                                  mixture_log_prob=self.cfg.epsilon > 0 and self.cfg.epsilon_log_prob == "mixture",
-                                 refill_steps=self.env.horizon if self.cfg.refill else 0)
+                                 refill_steps=self.env.horizon if self.cfg.refill else 0, cut=self.cfg.cut)
                 for _ in range(self.cfg.rollouts)]
 
     def iteration(self, k: int) -> dict:
@@ -157,15 +176,15 @@ class MAPPOTrainer:
         self.critic.eval()
         steps = sum(ep.num_steps for ep in batches)
         self.env_steps += steps
-        self.violation_rates = {name: float(np.mean(np.concatenate([~ep.satisfied[name].all(axis=(1, 2))
-                                                                    for ep in batches])))
-                                for name in batches[0].satisfied}
+
+        over_whole = partial(mean_over_whole, batches)
+        self.violation_rates = {name: over_whole(partial(violated, name=name)) for name in batches[0].satisfied}
         row = {
-            "iteration": k, "env_steps": self.env_steps, "episodes": sum(len(ep.lengths) for ep in batches),
-            "mean_return": float(np.mean(np.concatenate([ep.returns() for ep in batches]))),
-            "mean_shaped_return": float(np.mean(np.concatenate([ep.returns(shaped=True) for ep in batches]))),
-            "success_rate": float(np.mean(np.concatenate([ep.success for ep in batches]))),
-            "episode_length": float(np.mean(np.concatenate([ep.lengths for ep in batches]))),
+            "iteration": k, "env_steps": self.env_steps, "episodes": sum(int(ep.whole.sum()) for ep in batches),
+            "mean_return": over_whole(lambda ep: ep.returns()),
+            "mean_shaped_return": over_whole(lambda ep: ep.returns(shaped=True)),
+            "success_rate": over_whole(lambda ep: ep.success),
+            "episode_length": over_whole(lambda ep: ep.lengths),
             **{key: losses[key] for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac")},
             "seconds": time.perf_counter() - t0,
         }

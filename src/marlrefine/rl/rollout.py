@@ -12,7 +12,10 @@ Episodes run until every copy is done (or the horizon), so the spec sees
 whole traces. With ``refill_steps > 0`` a copy whose episode ends starts the
 next one at once (a fresh start drawn from the same provider), so no copy
 idles while others still run; the episodes are then repacked one per row,
-each still whole. Arrays are (batch, time, agents, ...).
+each still whole. With ``cut`` as well, the episodes still running when their copy has
+stepped ``refill_steps`` times end there instead (fixed-length rollouts, as CleanRL's PPO
+collects): no copy waits, and the cut episodes are marked truncated, so GAE bootstraps them.
+Arrays are (batch, time, agents, ...).
 """
 
 from __future__ import annotations
@@ -182,10 +185,19 @@ class Episodes:
     # (B,) steps each copy could take from its start before the horizon (VecEnv.steps_left at
     # the start of a lock-step collection); None where the env does not say, or for refills
     steps_left: np.ndarray | None = None
+    # (B,) the episode was cut by the collection's step budget (``collect_episodes(cut=True)``),
+    # not ended by the env: a prefix, truncated for GAE; None: every episode is whole
+    cut: np.ndarray | None = None
 
     @property
     def num_steps(self) -> int:
         return int(self.lengths.sum())
+
+    @property
+    def whole(self) -> np.ndarray:
+        """(B,) bool: the episodes that ended in the env (not cut by a step budget), which
+        statistics such as mean return, success and violation rates are taken over."""
+        return np.ones(len(self.lengths), dtype=bool) if self.cut is None else ~self.cut
 
     def returns(self, shaped: bool = False) -> np.ndarray:
         """(B,) team return: rewards summed over steps and agents."""
@@ -202,7 +214,7 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
                      critic: Critic | None = None, specs: Sequence[Spec] = (),
                      reward_shaping: RewardShaping | None = None, epsilon: float = 0.0,
                      epsilon_steps: int = 0, snapshots: bool = False, refill_steps: int = 0,
-                     mixture_log_prob: bool = False) -> Episodes:
+                     cut: bool = False, mixture_log_prob: bool = False) -> Episodes:
     """Roll out B episodes in lock-step until all are done (at most ``env.horizon`` steps).
 
     ``epsilon`` > 0 explores: each agent acts uniformly at random with probability ε, in
@@ -216,12 +228,18 @@ def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.
     ``start.draw`` (:meth:`VecEnv.reset_copies`), until it has stepped ``refill_steps`` times;
     the episodes in flight then run to their end. Every episode is returned whole, one per row
     (so B is the number of episodes), exactly as a lock-step rollout of the same starts gives it.
+    With ``cut`` the episodes in flight end when their copy has stepped ``refill_steps`` times
+    (``Episodes.cut``; truncated, so GAE bootstraps them): every copy steps exactly that often,
+    and the collection is the refilled one stopped there. Training only: a cut episode's specs
+    see a prefix of its trace.
     """
+    if cut and refill_steps <= 0:
+        raise ValueError("cut needs refill_steps > 0 (the step budget at which episodes in flight are cut)")
     if refill_steps > 0:
         if snapshots or epsilon_steps > 0 or not hasattr(start, "draw"):
             raise ValueError("refill_steps needs a start provider with draw() (nominal, params, mixed starts) "
                              "and no snapshots or epsilon_steps")
-        raw = _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps,
+        raw = _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps, cut,
                               mixture_log_prob)
     else:
         raw = _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, epsilon_steps, snapshots,
@@ -326,18 +344,20 @@ def _lockstep_steps(env, policy, start, rng, generator, deterministic, epsilon, 
             "steps_left": None if steps_left is None else np.asarray(steps_left, dtype=np.int64).copy()}
 
 
-def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps, mixture_log_prob) -> dict:
-    """Step every copy, refilling finished ones (see :func:`collect_episodes`); then cut the
-    per-copy streams into whole episodes, one per row, with a finished episode's last state
-    repeated after its end as a frozen lock-step copy would show it."""
+def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, refill_steps, cut,
+                    mixture_log_prob) -> dict:
+    """Step every copy, refilling finished ones (see :func:`collect_episodes`); then split the
+    per-copy streams into episodes, one per row, with a finished episode's last state repeated
+    after its end as a frozen lock-step copy would show it. With ``cut``, an episode still
+    running when its copy has stepped ``refill_steps`` times ends there."""
     B = env.num_envs
     obs, params, seeds = start(env, rng)
     seen = [_state_view(env, obs)]  # seen[k]: the copies after global step k-1, before refills
     firsts = [seen[0]]  # every episode's s_0, in episode order (per refill: the refilled rows)
     moves = []
-    # per episode: its copy, global start step, length, success, truncation
+    # per episode: its copy, global start step, length, success, truncation, cut by the budget
     ep = {"copy": np.arange(B), "start": np.zeros(B, np.int64), "length": np.zeros(B, np.int64),
-          "success": np.zeros(B, bool), "truncated": np.zeros(B, bool)}
+          "success": np.zeros(B, bool), "truncated": np.zeros(B, bool), "cut": np.zeros(B, bool)}
     current = np.arange(B)  # the episode each copy is running
     stepped = np.zeros(B, dtype=np.int64)
     running = np.ones(B, dtype=bool)
@@ -357,6 +377,12 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
         ep["length"][e] = k - ep["start"][e]
         ep["success"][e], ep["truncated"][e] = info["success"][ended], info["truncated"][ended]
         running[ended] = False
+        if cut:
+            over = np.flatnonzero(running & (stepped >= refill_steps))
+            e = current[over]
+            ep["length"][e] = k - ep["start"][e]
+            ep["truncated"][e], ep["cut"][e] = True, True
+            running[over] = False
         refill = ended[stepped[ended] < refill_steps]
         if len(refill):
             p, sd = start.draw(env, rng, len(refill))
@@ -365,7 +391,7 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
             current[refill] = len(ep["copy"]) + np.arange(len(refill))
             n = len(refill)
             new = {"copy": refill, "start": np.full(n, k, np.int64), "length": np.zeros(n, np.int64),
-                   "success": np.zeros(n, bool), "truncated": np.zeros(n, bool)}
+                   "success": np.zeros(n, bool), "truncated": np.zeros(n, bool), "cut": np.zeros(n, bool)}
             ep = {key: np.concatenate([ep[key], new[key]]) for key in ep}
             params, seeds = np.concatenate([params, p]), np.concatenate([np.asarray(seeds), np.asarray(sd)])
             running[refill] = True
@@ -383,7 +409,7 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
         mask = lived.reshape(lived.shape + (1,) * (arr.ndim - 2))
         out[name] = arr if name == "actions" else np.where(mask, arr, 0).astype(arr.dtype)
     return {**_with_signals(out), "lengths": lengths, "success": ep["success"], "truncated": ep["truncated"],
-            "params": params, "seeds": np.asarray(seeds), "snapshots": None}
+            "params": params, "seeds": np.asarray(seeds), "snapshots": None, "cut": ep["cut"] if cut else None}
 
 
 def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs: Sequence[Spec],
@@ -400,7 +426,7 @@ def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs
         active=active, lengths=lengths, success=raw["success"], truncated=raw["truncated"], signals=signals,
         params=raw["params"], seeds=raw["seeds"], snapshots=raw["snapshots"],
         behaviour_log_probs=raw["behaviour_log_probs"].astype(np.float32) if "behaviour_log_probs" in raw else None,
-        steps_left=raw.get("steps_left"),
+        steps_left=raw.get("steps_left"), cut=raw.get("cut"),
     )
     for spec in specs:
         ep.robustness[spec.name] = spec.agent_robustness(signals, lengths + 1, n_agents=M)
