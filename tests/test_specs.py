@@ -149,3 +149,29 @@ def test_a_tightened_spec_must_hold_by_its_margin(scope, formula, signal):
     assert 0 < (spec.satisfied(signals) & ~tight.satisfied(signals)).sum()  # the margin bites somewhere
     with pytest.raises(SpecError, match="margin must be a finite number > 0"):
         spec.tightened(-0.1)
+
+
+@pytest.mark.parametrize("spec", [
+    Spec("own", "local", "always[2:40](x[i] > 0.2 and y < 1)"),
+    Spec("pair", "mutual", "always(d[i, j] > 0.1 or x[i] > 0.9)"),
+    Spec("team", "global", "always[0:30](min(x[0], x[1]) + y > 0.5)"),
+    Spec("own", "local", "always(x[i] > 0.2)").tightened(0.05),
+])
+def test_a_batch_of_uneven_episodes_gives_each_episode_its_own_values(spec):
+    """A refilled batch is mostly padding after short episodes' ends; each row's per-agent
+    robustness and satisfaction must be that episode's alone (evaluated by itself on its own
+    steps), and neutral (+inf, True) after its end."""
+    rng = np.random.default_rng(0)
+    B, T, M = 40, 120, 3
+    lengths = np.concatenate([[T, 0, 1, 2], rng.integers(1, 12, B - 5), [77]])  # a few long, most short
+    signals = {"x": rng.uniform(0, 1, (B, T, M)), "y": rng.uniform(0, 1.2, (B, T)),
+               "d": rng.uniform(0, 1, (B, T, M, M))}
+    robustness = spec.agent_robustness(signals, lengths, n_agents=M)
+    satisfied = spec.agent_satisfied(signals, lengths, n_agents=M)
+    assert robustness.shape == satisfied.shape == (B, T, M)
+    for b, n in enumerate(lengths):
+        alone = {k: v[b: b + 1, :n] for k, v in signals.items()}
+        if n > 0:
+            assert np.array_equal(robustness[b, :n], spec.agent_robustness(alone, n_agents=M)[0])
+            assert np.array_equal(satisfied[b, :n], spec.agent_satisfied(alone, n_agents=M)[0])
+        assert np.all(robustness[b, n:] == np.inf) and satisfied[b, n:].all()

@@ -509,6 +509,17 @@ def holds_probability(tree: GPTree, q: np.ndarray) -> np.ndarray:
     return 1.0 - np.prod(1.0 - np.stack(parts, -1), axis=-1)
 
 
+def episodes_by_length(lengths: np.ndarray):
+    """Yield (rows, steps): the episodes whose length lies in one power-of-two band (1, 2, 3–4,
+    5–8, …) and the longest of them, so a group padded to its longest episode is at most twice
+    its steps. Empty episodes (length 0) are left out."""
+    lengths = np.asarray(lengths)
+    band = np.ceil(np.log2(np.maximum(lengths, 1))).astype(np.int64)
+    for b in np.unique(band[lengths > 0]):
+        rows = np.flatnonzero((band == b) & (lengths > 0))
+        yield rows, int(lengths[rows].max())
+
+
 # --------------------------------------------------------------------------- #
 # Spec                                                                        #
 # --------------------------------------------------------------------------- #
@@ -646,6 +657,28 @@ class Spec:
         return self._per_agent(signals, lengths, n_agents, boolean=True)
 
     def _per_agent(self, signals, lengths, n_agents, boolean):
+        """(B,T,M) per-agent values; on a batch mostly padded after its episodes' ends (a refilled
+        collection: many short episodes beside a few long ones) the episodes are evaluated in
+        groups of similar length, each on its own steps only. Every node is pointwise in time and
+        the steps after an episode's end take the neutral value (+inf, True), so the groups give
+        exactly the values of one evaluation over the whole padded batch."""
+        if lengths is not None and self.signal_names:
+            arrays, B, T, _, _ = self._prepare(signals, lengths)  # validates once, for the whole batch
+            lengths = np.asarray(lengths)
+            if B * T > 2 * lengths.sum():
+                used = {name: arrays[name] for name in self.signal_names}
+                out = None
+                for rows, steps in episodes_by_length(lengths):
+                    part = self._per_agent_dense({name: a[rows, :steps] for name, a in used.items()}, lengths[rows],
+                                                 n_agents, boolean)
+                    if out is None:
+                        out = np.full((B, T) + part.shape[2:], True if boolean else np.inf, dtype=part.dtype)
+                    out[rows, :steps] = part
+                if out is not None:
+                    return out
+        return self._per_agent_dense(signals, lengths, n_agents, boolean)
+
+    def _per_agent_dense(self, signals, lengths, n_agents, boolean):
         terms, B, T, M = self._term_values(signals, lengths, boolean)
         v = terms[0]
         for t in terms[1:]:
