@@ -514,9 +514,9 @@ def episodes_by_length(lengths: np.ndarray):
     5–8, …) and the longest of them, so a group padded to its longest episode is at most twice
     its steps. Empty episodes (length 0) are left out."""
     lengths = np.asarray(lengths)
-    band = np.ceil(np.log2(np.maximum(lengths, 1))).astype(np.int64)
-    for b in np.unique(band[lengths > 0]):
-        rows = np.flatnonzero((band == b) & (lengths > 0))
+    band = np.where(lengths > 0, np.ceil(np.log2(np.maximum(lengths, 1))), -1).astype(np.int64)
+    for b in np.unique(band[band >= 0]):
+        rows = np.flatnonzero(band == b)
         yield rows, int(lengths[rows].max())
 
 
@@ -662,21 +662,17 @@ class Spec:
         groups of similar length, each on its own steps only. Every node is pointwise in time and
         the steps after an episode's end take the neutral value (+inf, True), so the groups give
         exactly the values of one evaluation over the whole padded batch."""
-        if lengths is not None and self.signal_names:
-            arrays, B, T, _, _ = self._prepare(signals, lengths)  # validates once, for the whole batch
-            lengths = np.asarray(lengths)
-            if B * T > 2 * lengths.sum():
-                used = {name: arrays[name] for name in self.signal_names}
-                out = None
-                for rows, steps in episodes_by_length(lengths):
-                    part = self._per_agent_dense({name: a[rows, :steps] for name, a in used.items()}, lengths[rows],
-                                                 n_agents, boolean)
-                    if out is None:
-                        out = np.full((B, T) + part.shape[2:], True if boolean else np.inf, dtype=part.dtype)
-                    out[rows, :steps] = part
-                if out is not None:
-                    return out
-        return self._per_agent_dense(signals, lengths, n_agents, boolean)
+        if lengths is None or not self.signal_names:
+            return self._per_agent_dense(signals, lengths, n_agents, boolean)
+        arrays, B, T, M, _ = self._prepare(signals, lengths)  # validated once, for the whole batch
+        lengths, M = np.asarray(lengths), M if M is not None else n_agents
+        if M is None or B * T <= 2 * lengths.sum():  # no agent count (the dense pass says so), or little padding
+            return self._per_agent_dense(arrays, lengths, n_agents, boolean)
+        out = np.full((B, T, M), True if boolean else np.inf, dtype=bool if boolean else np.float64)
+        for rows, steps in episodes_by_length(lengths):
+            group = {name: arrays[name][rows, :steps] for name in self.signal_names}
+            out[rows, :steps] = self._per_agent_dense(group, lengths[rows], n_agents, boolean)
+        return out
 
     def _per_agent_dense(self, signals, lengths, n_agents, boolean):
         terms, B, T, M = self._term_values(signals, lengths, boolean)
