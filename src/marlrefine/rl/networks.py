@@ -203,7 +203,7 @@ class Policy(nn.Module):
         ent = 0.5 + 0.5 * math.log(2 * math.pi) + self.log_std
         return ent.sum().expand(x.shape[:-1])
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None,
             epsilon: float = 0.0, log_prob: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Actions (B,M[,A]) and their log-probs (B,M) under this policy, for obs (B,M,O); with

@@ -208,7 +208,7 @@ class Episodes:
 RewardShaping = Callable[[Episodes], np.ndarray]
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def collect_episodes(env: VecEnv, policy: Policy, start: StartProvider, rng: np.random.Generator,
                      generator: torch.Generator | None = None, *, deterministic: bool = False,
                      critic: Critic | None = None, specs: Sequence[Spec] = (),
@@ -401,15 +401,22 @@ def _refilled_steps(env, policy, start, rng, generator, deterministic, epsilon, 
     act_of = start_of + np.minimum(np.arange(T)[None, :], np.maximum(lengths[:, None] - 1, 0))
     out = {}
     for name, stream in _stacked(seen, 0).items():  # (K+1, B, ...) -> (E, T+1, ...)
-        out[name] = stream[step_of, copy_of]
+        out[name] = _gathered(stream, step_of * B + copy_of)
         out[name][:, 0] = np.concatenate([f[name] for f in firsts])
     lived = np.arange(T)[None, :] < lengths[:, None]
     for name, stream in _stacked(moves, 0).items():  # (K, B, ...) -> (E, T, ...)
-        arr = stream[act_of, copy_of]
+        arr = _gathered(stream, act_of * B + copy_of)
         mask = lived.reshape(lived.shape + (1,) * (arr.ndim - 2))
         out[name] = arr if name == "actions" else np.where(mask, arr, 0).astype(arr.dtype)
     return {**_with_signals(out), "lengths": lengths, "success": ep["success"], "truncated": ep["truncated"],
             "params": params, "seeds": np.asarray(seeds), "snapshots": None, "cut": ep["cut"] if cut else None}
+
+
+def _gathered(stream: np.ndarray, flat_index: np.ndarray) -> np.ndarray:
+    """``stream[step, copy]`` (K, B, ...) at the flat indices ``step * B + copy`` (E, T): one
+    ``np.take`` on the (K·B, ...) rows, faster than the two-array fancy index it equals."""
+    rows = stream.reshape((-1,) + stream.shape[2:])
+    return np.take(rows, flat_index, axis=0)
 
 
 def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs: Sequence[Spec],
