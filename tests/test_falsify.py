@@ -137,6 +137,27 @@ def test_bo_finds_more_failures_than_random_on_a_smooth_toy_problem():
     assert found["bo"] > found["random"]
 
 
+def test_gp_marginals_are_the_joint_posteriors_diagonal():
+    """The fast acquisition's per-row posterior (no N x N covariance) gives BoTorch's posterior
+    means bit for bit and its variances to rounding, on a fit with two conjuncts."""
+    from marlrefine.falsify.bo import fit_conjunct_gps, gp_marginal
+
+    rng = np.random.default_rng(3)
+    x = rng.uniform(size=(60, 3))
+    y = np.stack([np.sin(4 * x[:, 0]) + x[:, 1], np.cos(3 * x[:, 2])], 1) + 0.05 * rng.standard_normal((60, 2))
+    rows = torch.as_tensor(rng.uniform(size=(300, 3)))
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        models = fit_conjunct_gps(x, y)
+    for gp in models:
+        mean, var = gp_marginal(gp, rows)
+        with torch.no_grad():
+            joint = gp.posterior(rows)
+        assert torch.equal(mean, joint.mean.squeeze(-1))
+        torch.testing.assert_close(var, joint.variance.squeeze(-1), rtol=1e-7, atol=1e-12)
+        assert mean.shape == var.shape == (300,) and bool((var > 0).all())
+
+
 @pytest.mark.parametrize("acquisition", ["qlogei", "fast"])
 def test_both_bo_acquisitions_beat_random_are_seeded_and_keep_their_batch_apart(acquisition):
     space = ParamSpace(["a", "b"], [0, 0], [1, 1])

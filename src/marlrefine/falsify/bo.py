@@ -246,12 +246,33 @@ def fit_conjunct_gps(unit_x: np.ndarray, Y: np.ndarray, warm: list[dict] | None 
 
 
 def posterior_marginals(models: list, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """(N, K) posterior means and standard deviations of each conjunct's GP at the rows ``x``."""
-    with torch.no_grad():
-        posts = [gp.posterior(x) for gp in models]
-        mean = np.stack([p.mean.squeeze(-1).numpy() for p in posts], -1)
-        std = np.sqrt(np.stack([p.variance.squeeze(-1).clamp_min(1e-12).numpy() for p in posts], -1))
+    """(N, K) posterior means and standard deviations of each conjunct's GP at the rows ``x``
+    (:func:`gp_marginal`)."""
+    marginals = [gp_marginal(gp, x) for gp in models]
+    mean = np.stack([m.numpy() for m, _ in marginals], -1)
+    std = np.sqrt(np.stack([v.clamp_min(1e-12).numpy() for _, v in marginals], -1))
     return mean, std
+
+
+def gp_marginal(gp, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posterior mean and variance (N,) of a :func:`fit_conjunct_gps` GP at each row of ``x`` alone,
+    in the outcome's units: m(x) + k(x, X) (K + σ²I)⁻¹ (y − m(X)) and k(x, x) − k(x, X) (K + σ²I)⁻¹
+    k(X, x), both destandardised.
+
+    ``gp.posterior(x)`` gives the same means (bit for bit) but evaluates the kernel between every
+    pair of the N rows for a joint covariance whose diagonal is all BO uses: O(N²) in the
+    candidate set (4,096 rows, 0.17 s a GP) against O(N·n²) here."""
+    with torch.no_grad():
+        gp.eval()
+        if gp.prediction_strategy is None:  # built (and its caches) by the first posterior call
+            gp.posterior(x[:1])
+        strategy, train_x = gp.prediction_strategy, gp.train_inputs[0]
+        cross = gp.covar_module(x, train_x).to_dense()  # (N, n)
+        mean = (cross @ strategy.mean_cache.unsqueeze(-1)).squeeze(-1) + gp.mean_module(x)
+        correction = strategy.lik_train_train_covar.solve(cross.transpose(-1, -2))  # (n, N)
+        var = gp.covar_module(x, diag=True) - (cross * correction.transpose(-1, -2)).sum(-1)
+        scale, shift = gp.outcome_transform.stdvs.squeeze(), gp.outcome_transform.means.squeeze()
+        return mean * scale + shift, var * scale ** 2
 
 
 def finite_robustness(Y: np.ndarray) -> np.ndarray:
