@@ -261,7 +261,7 @@ def gp_marginal(gp, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
     ``gp.posterior(x)`` gives the same means (bit for bit) but evaluates the kernel between every
     pair of the N rows for a joint covariance whose diagonal is all BO uses: O(N²) in the
-    candidate set (4,096 rows, 0.17 s a GP) against O(N·n²) here."""
+    candidate set (4,096 rows: 0.16–0.22 s a GP on 2 cores) against O(N·n²) here (benchmarks/bo_posterior.py)."""
     with torch.no_grad():
         gp.eval()
         if gp.prediction_strategy is None:  # built (and its caches) by the first posterior call
