@@ -66,6 +66,16 @@ PATH_STEP = 0.5
 COLLISION_COST = 100.0
 GAP_BOUND = 10.0
 LOOKAHEAD = 10.0
+NEAREST_BEHIND, NEAREST_AHEAD = 6, 40  # the way-points searched around a car's previous nearest one
+
+
+def path_windows(coordinate: np.ndarray) -> np.ndarray:
+    """(N, W) read-only view: row i is ``coordinate`` at the way-points i − NEAREST_BEHIND … i +
+    NEAREST_AHEAD, indices clipped to the path (the end values repeated), so that one row gather
+    gives every car its search window."""
+    padded = np.concatenate([np.full(NEAREST_BEHIND, coordinate[0]), coordinate,
+                             np.full(NEAREST_AHEAD, coordinate[-1])])
+    return np.lib.stride_tricks.sliding_window_view(padded, NEAREST_BEHIND + NEAREST_AHEAD + 1)
 
 
 def make_path(step: float = PATH_STEP) -> tuple[np.ndarray, np.ndarray]:
@@ -136,6 +146,7 @@ class CACC(VecEnv):
         self.path, self.path_heading = make_path()
         d = np.diff(self.path_heading)
         self.path_curvature = np.append(d / PATH_STEP, 0.0)
+        self._search_x, self._search_y = (path_windows(self.path[:, k]) for k in (0, 1))
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(12,), dtype=np.float32)
         self.action_space = spaces.Box(np.array([self.a_min, -STEER_MAX], np.float32),
                                        np.array([A_MAX, STEER_MAX], np.float32), dtype=np.float32)
@@ -157,11 +168,12 @@ class CACC(VecEnv):
 
     # -- geometry (of the copies given: car (n,3,4), way-point index (n,3)) ----- #
     def _nearest(self, car: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """Each car's nearest path index in a window around its previous one ``idx``."""
-        window = np.arange(-6, 41)
-        cand = np.clip(idx[..., None] + window, 0, len(self.path) - 1)  # (n,3,W)
-        d2 = ((self.path[cand] - car[..., None, :2]) ** 2).sum(-1)
-        return np.take_along_axis(cand, d2.argmin(-1)[..., None], -1)[..., 0]
+        """Each car's nearest path index among the way-points ``idx`` − NEAREST_BEHIND … ``idx`` +
+        NEAREST_AHEAD (clipped to the path; the first of equal distances), ``idx`` its previous one."""
+        dx = self._search_x[idx] - car[..., 0, None]  # (n,3,W): row idx is that window's x
+        dy = self._search_y[idx] - car[..., 1, None]
+        d2 = dx * dx + dy * dy
+        return np.clip(idx + d2.argmin(-1) - NEAREST_BEHIND, 0, len(self.path) - 1)
 
     def _lateral(self, car: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """Signed lateral error (n,3): left of the path is positive."""
