@@ -135,24 +135,29 @@ def side_geoms(model, data) -> tuple[np.ndarray, np.ndarray]:
     return np.array(left, dtype=np.int64), np.array(right, dtype=np.int64)
 
 
-def _floor_load(model, data, floor: int, left: np.ndarray, right: np.ndarray, force: np.ndarray) -> tuple[float, float]:
-    """Normal force (N) of the floor on each side's leg geoms, summed over the active contacts."""
+def geom_sides(ngeom: int, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """(ngeom + 1,) lookup: 1 for a left leg geom, 2 for a right one, 0 for any other geom and for
+    the last entry, which the index −1 (no geom) reads."""
+    side = np.zeros(ngeom + 1, dtype=np.int64)
+    side[left], side[right] = 1, 2
+    return side
+
+
+def _floor_load(model, data, floor: int, side: np.ndarray, force: np.ndarray) -> tuple[float, float]:
+    """Normal force (N) of the floor on each side's leg geoms (``side``: :func:`geom_sides`),
+    summed over the active contacts in their order."""
     import mujoco
 
     n = data.ncon
     if n == 0:
         return 0.0, 0.0
     g1, g2 = data.contact.geom1[:n], data.contact.geom2[:n]
-    other = np.where(g1 == floor, g2, np.where(g2 == floor, g1, -1))
-    on_left, on_right = np.isin(other, left), np.isin(other, right)
-    total_l = total_r = 0.0
-    for c in np.flatnonzero(on_left | on_right):
+    touching = side[np.where(g1 == floor, g2, np.where(g2 == floor, g1, -1))]  # the floor's other geom's side
+    total = [0.0, 0.0, 0.0]  # unused, left, right
+    for c in np.flatnonzero(touching):
         mujoco.mj_contactForce(model, data, int(c), force)
-        if on_left[c]:
-            total_l += force[0]
-        else:
-            total_r += force[0]
-    return float(total_l), float(total_r)
+        total[touching[c]] += force[0]
+    return float(total[1]), float(total[2])
 
 
 def _mamujoco():
@@ -199,6 +204,7 @@ class WalledAnt(ParallelEnv):
         self.torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
         mujoco.mj_forward(m, self.sim.data)
         self.left, self.right = side_geoms(m, self.sim.data)
+        self.geom_side = geom_sides(m.ngeom, self.left, self.right)
         self._force = np.zeros(6)
         self.step_load = np.zeros(2)  # this step's largest substep load, left/right
         self.recent = np.zeros((self.load_window, 2))
@@ -220,7 +226,7 @@ class WalledAnt(ParallelEnv):
         best = np.zeros(2)
         for _ in range(n_frames):
             mujoco.mj_step(sim.model, sim.data)
-            best = np.maximum(best, _floor_load(sim.model, sim.data, self.floor, self.left, self.right, self._force))
+            best = np.maximum(best, _floor_load(sim.model, sim.data, self.floor, self.geom_side, self._force))
         mujoco.mj_rnePostConstraint(sim.model, sim.data)
         self.step_load = best
 
@@ -289,13 +295,14 @@ class WalledAnt(ParallelEnv):
         import mujoco
 
         mujoco.mj_forward(self.sim.model, self.sim.data)
-        self.step_load = np.array(_floor_load(self.sim.model, self.sim.data, self.floor, self.left, self.right,
-                                              self._force))
+        self.step_load = np.array(_floor_load(self.sim.model, self.sim.data, self.floor, self.geom_side, self._force))
         self.recent[:] = START_LOAD  # the ant is dropped from 0.75 m: a grace window to touch down
         self.recent[0] = self.step_load
 
-    def _observe(self) -> dict:
-        base = self.env._get_obs()
+    def _observe(self, base: dict | None = None) -> dict:
+        """Every agent's observation: MaMuJoCo's (``base``, as its step returned them for this
+        state; else built here) and the distances to the two walls and the lateral speed."""
+        base = self.env._get_obs() if base is None else base
         y, vy, w = float(self.sim.data.qpos[1]), float(self.sim.data.qvel[1]), self.half_width
         extra = {self.possible_agents[0]: (w - y, w + y, vy), self.possible_agents[1]: (w + y, w - y, -vy)}
         return {a: np.concatenate([base[a], np.asarray(extra[a])]).astype(self.observation_spaces[a].dtype)
@@ -316,10 +323,10 @@ class WalledAnt(ParallelEnv):
         return self._observe(), infos
 
     def step(self, actions: dict):
-        _, rewards, terms, truncs, infos = self.env.step(actions)
+        base, rewards, terms, truncs, infos = self.env.step(actions)
         self._steps += 1
         self.recent[self._steps % self.load_window] = self.step_load
-        obs = self._observe()
+        obs = self._observe(base)
         if self.up_z() < TOPPLE_UP_Z:  # toppled: ends the episode as in Safe-MaMuJoCo
             terms = {a: True for a in terms}
         if any(terms.values()) or any(truncs.values()):
