@@ -63,6 +63,9 @@ bench: $(STAMP)
 	$(PY) benchmarks/spec_eval.py
 	$(PY) benchmarks/falsification.py
 	$(PY) benchmarks/rollout.py
+	$(PY) benchmarks/bo_posterior.py --campaign
+	$(PY) benchmarks/cacc_env.py
+	$(PY) benchmarks/ant_env.py
 	$(PY) benchmarks/multiwalker_training.py
 	$(PY) benchmarks/sharding.py --env ant --policy policies/ant
 	$(PY) benchmarks/sweep.py
