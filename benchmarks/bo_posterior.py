@@ -52,11 +52,9 @@ def one_posterior(n: int, candidates: int, repeats: int) -> None:
     for _ in range(repeats):
         for name, f in (("joint", joint_marginals), ("marginal", bo.posterior_marginals)):
             t0 = time.perf_counter()
-            out = f(models, rows)
+            f(models, rows)
             times[name].append(time.perf_counter() - t0)
-            if name == "joint":
-                ref = out
-    mean, std = out
+    ref, (mean, std) = joint_marginals(models, rows), bo.posterior_marginals(models, rows)
     joint, marginal = statistics.median(times["joint"]), statistics.median(times["marginal"])
     print(f"| {n} | {candidates} | {joint:.3f} | {marginal:.3f} | {joint / marginal:.1f} x | "
           f"{np.abs(mean - ref[0]).max():.1e} | {(np.abs(std - ref[1]) / ref[1]).max():.1e} |", flush=True)

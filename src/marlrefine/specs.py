@@ -665,7 +665,8 @@ class Spec:
         if lengths is None or not self.signal_names:
             return self._per_agent_dense(signals, lengths, n_agents, boolean)
         arrays, B, T, M, _ = self._prepare(signals, lengths)  # validated once, for the whole batch
-        lengths, M = np.asarray(lengths), M if M is not None else n_agents
+        M = n_agents if M is None else M
+        lengths = np.asarray(lengths)
         if M is None or B * T <= 2 * lengths.sum():  # no agent count (the dense pass says so), or little padding
             return self._per_agent_dense(arrays, lengths, n_agents, boolean)
         out = np.full((B, T, M), True if boolean else np.inf, dtype=bool if boolean else np.float64)
