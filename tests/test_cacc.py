@@ -189,3 +189,29 @@ def test_bad_params_and_actions():
     env.reset(seed=0)
     with pytest.raises(EnvError, match=r"actions must have shape \(2, 3, 2\)"):
         env.step(np.zeros((2, 3), np.float32))
+
+
+def test_reward_weights_change_only_their_terms():
+    """``lateral_weight`` and ``speed_weight`` scale the reward's tracking terms: on the same
+    start and actions, the rewards differ by exactly (Δw_lat)·|lateral error| + (Δw_speed)·|v_target - v|,
+    and the trajectory is the same."""
+    p = np.array([[2.0, 1.0, 0.5, -0.5], [4.0, 0.0, -1.0, 1.0]])
+    default, other = CACC(2), make_env("cacc", 2, lateral_weight=3.0, speed_weight=0.5)
+    default.reset(params=p)
+    other.reset(params=p)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        a = rng.uniform(default.action_space.low, default.action_space.high, size=(2, 3, 2)).astype(np.float32)
+        obs, reward, _, _ = default.step(a)
+        obs_other, reward_other, _, _ = other.step(a)
+        assert np.array_equal(obs, obs_other)
+        lateral = default.signals()["path_error"]
+        speed_error = np.abs(default.v_target - default.signals()["speed"])
+        np.testing.assert_allclose(reward - reward_other, 2.0 * lateral + 0.4 * speed_error, rtol=1e-9, atol=1e-12)
+
+
+def test_bad_reward_weights_are_refused_in_one_line():
+    for options, message in (({"lateral_weight": -1.0}, "lateral_weight and speed_weight are reward weights"),
+                             ({"speed_weight": float("nan")}, "option 'speed_weight' must be a finite number")):
+        with pytest.raises(EnvError, match=message):
+            make_env("cacc", 1, **options)

@@ -38,7 +38,8 @@ Constants (and why):
   A collision (any gap ≤ 0) ends the episode.
 * Reward per car and step: -|lateral error| - 0.1·|V_TARGET - v| + 0.05·(min(gap ahead, 10) +
   min(gap behind, 10))/10 (the bounded gap term; a missing neighbour counts as 10 m),
-  and -COLLISION_COST = -100 to every car on a collision.
+  and -COLLISION_COST = -100 to every car on a collision. The first two weights are env options
+  (``lateral_weight`` = 1, ``speed_weight`` = 0.1): a policy trained for another reward.
 * Observation per car (12): signed lateral error, heading error, v/10, (V_TARGET - v)/10,
   gap ahead/10, gap behind/10 (missing neighbour: 5), speed of the car ahead and behind /10
   (missing: own speed), path heading change 10 m ahead (rad), path curvature there (×10), and the
@@ -61,6 +62,7 @@ CAR_LENGTH = 4.5
 A_MIN, A_MAX, STEER_MAX, V_MAX = -3.0, 2.0, 0.4, 20.0
 V_TARGET, SPACING, FRONT_START = 8.0, 10.0, 95.0
 ACCEL_LAG, STEER_LAG = 0.5, 0.2
+LATERAL_WEIGHT, SPEED_WEIGHT = 1.0, 0.1  # the reward's weights on |lateral error| and |V_TARGET - v|
 CURVE_RADIUS = 30.0
 PATH_STEP = 0.5
 COLLISION_COST = 100.0
@@ -131,6 +133,7 @@ class CACC(VecEnv):
 
     def __init__(self, num_envs: int = 1, horizon: int = HORIZON, v_target: float = V_TARGET,
                  a_min: float = A_MIN, accel_lag: float = ACCEL_LAG, steer_lag: float = STEER_LAG,
+                 lateral_weight: float = LATERAL_WEIGHT, speed_weight: float = SPEED_WEIGHT,
                  render_mode: str | None = None):
         if num_envs < 1 or horizon < 1:
             raise EnvError("cacc: num_envs and horizon must be >= 1")
@@ -138,9 +141,12 @@ class CACC(VecEnv):
             raise EnvError(f"cacc: need 0 < v_target < {V_MAX} and a_min < 0")
         if accel_lag < 0 or steer_lag < 0:
             raise EnvError("cacc: accel_lag and steer_lag are time constants in s; use >= 0 (0 = no lag)")
+        if not (np.isfinite(lateral_weight) and lateral_weight >= 0 and np.isfinite(speed_weight) and speed_weight >= 0):
+            raise EnvError("cacc: lateral_weight and speed_weight are reward weights; use finite numbers >= 0")
         self.num_envs, self.horizon = num_envs, int(horizon)
         self.v_target, self.a_min = float(v_target), float(a_min)
         self.accel_lag, self.steer_lag = float(accel_lag), float(steer_lag)
+        self.lateral_weight, self.speed_weight = float(lateral_weight), float(speed_weight)
         self.render_mode = render_mode  # frames come from render_frame() whatever the mode
         self.agent_names = ("front", "middle", "rear")
         self.path, self.path_heading = make_path()
@@ -253,7 +259,9 @@ class CACC(VecEnv):
         gaps, lateral = self._place(rows, car, idx, acting)
         hit = (gaps <= 0).any(axis=(1, 2))
         ahead, behind = self._neighbour_gaps(gaps)
-        reward = (-np.abs(lateral) - 0.1 * np.abs(self.v_target - car[..., 3])
+        lateral_cost = self.lateral_weight * np.abs(lateral)  # exactly |lateral| at the default weight 1
+        speed_cost = self.speed_weight * np.abs(self.v_target - car[..., 3])
+        reward = (-lateral_cost - speed_cost
                   + 0.05 * (np.minimum(ahead, GAP_BOUND) + np.minimum(behind, GAP_BOUND)) / GAP_BOUND)
         self._t[rows] += 1
         self._collided[rows] |= hit
