@@ -141,7 +141,7 @@ class CACC(VecEnv):
             raise EnvError(f"cacc: need 0 < v_target < {V_MAX} and a_min < 0")
         if accel_lag < 0 or steer_lag < 0:
             raise EnvError("cacc: accel_lag and steer_lag are time constants in s; use >= 0 (0 = no lag)")
-        if not (np.isfinite(lateral_weight) and lateral_weight >= 0 and np.isfinite(speed_weight) and speed_weight >= 0):
+        if not all(np.isfinite(w) and w >= 0 for w in (lateral_weight, speed_weight)):
             raise EnvError("cacc: lateral_weight and speed_weight are reward weights; use finite numbers >= 0")
         self.num_envs, self.horizon = num_envs, int(horizon)
         self.v_target, self.a_min = float(v_target), float(a_min)
