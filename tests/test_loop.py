@@ -287,17 +287,56 @@ def test_rule_starts_are_failures_of_pi_k_inside_its_failure_rules(tmp_path):
     assert not len(RoundContext(RunDir(tmp_path / "g", grid, False), 0, [], {}).rule_failures.params)
 
 
-def test_margin_and_rule_starts_are_type1_inputs_and_off_by_default():
-    """[refine] margin and rule_starts change Type-1's inputs, not the campaign's; off, they are
-    left out of the digests so that earlier runs still match."""
+def test_face_starts_are_the_counterexamples_moved_onto_the_faces_that_pi_k_fails(tmp_path):
+    """[refine] face_starts: a recoverable counterexample within `neighbourhood` of the box's faces
+    is moved onto them; the moved starts returned are exactly those π_k violates after the initial
+    state (an independent replay in another batch size agrees); off, or far from every face, none."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from marlrefine.builders import env_from
+    from marlrefine.config import load_config
+    from marlrefine.phases import RoundContext
+    from marlrefine.refine.classify import replay
+    from marlrefine.run_store import RunDir
+
+    base = load_config("configs/cacc.toml")
+    assert base.refine.face_starts and base.refine.neighbourhood == 0.05
+    points = {"corner": [4.99, 1.5, 0.99, 0.0], "inside": [2.5, 1.5, 0.0, 0.0], "safe face": [0.1, 1.5, -0.97, 0.0]}
+    names = base.probe_env.param_space.names  # mid_offset, rear_offset, mid_speed, rear_speed
+    cexs = [Counterexample("collision", dict(zip(names, p)), 7 + k, -0.01, [-0.01], 10, [[0, 1]], "bo", k)
+            for k, p in enumerate(points.values())]
+    policy = load_checkpoint("policies/cacc")
+
+    def faces(cfg):
+        ctx = RoundContext(RunDir(tmp_path / str(cfg.refine.face_starts), cfg, False), 0, cexs,
+                           {"old": policy, "start": policy})
+        ctx.records["initial"] = SimpleNamespace(recoverable=np.ones(len(cexs), bool))
+        return ctx.face_failures
+
+    params, seeds = faces(base)
+    np.testing.assert_array_equal(params, [[5.0, 1.5, 1.0, 0.0]])  # the safe face's start (0, 1.5, -1, 0) passes
+    assert seeds.tolist() == [7]
+    assert replay(env_from(base, 3), policy[0], specs_from(base), params, seeds).recoverable.all()
+    off = parse_config({**base.to_dict(), "refine": {**base.to_dict()["refine"], "face_starts": False}}, "t.toml")
+    assert not len(faces(off)[0])
+    space = base.probe_env.param_space
+    moved = space.onto_faces(np.array([[0.1, 2.95, 0.5, -1.0], [2.5, 1.5, 0.0, 0.0]]), 0.05)
+    np.testing.assert_array_equal(moved, [[0.0, 3.0, 0.5, -1.0], [2.5, 1.5, 0.0, 0.0]])
+
+
+def test_margin_rule_starts_and_sub_std_are_type1_inputs_and_off_by_default():
+    """[refine] margin, rule_starts and sub_std change Type-1's inputs, not the campaign's; off,
+    they are left out of the digests so that earlier runs still match."""
     from marlrefine.phases import PHASES
     from marlrefine.run_store import phase_inputs
 
     off = phase_inputs(grid_config(), PHASES)
-    for option in ({"margin": 0.5}, {"rule_starts": 8}):
+    for option in ({"margin": 0.5}, {"rule_starts": 8}, {"sub_std": 0.05}):
         on = phase_inputs(grid_config(refine=option), PHASES)
         assert on["type1"] != off["type1"] and on["falsify"] == off["falsify"]
-    assert phase_inputs(grid_config(refine={"margin": 0.0, "rule_starts": 0}), PHASES) == off
+    assert phase_inputs(grid_config(refine={"margin": 0.0, "rule_starts": 0, "sub_std": 0.0}), PHASES) == off
     with pytest.raises(ValueError, match=r"refine.margin must be in \[0, "):
         grid_config(refine={"margin": -1.0})
 

@@ -212,6 +212,41 @@ def test_sub_policy_stops_once_converged_and_trains_on_otherwise():
     assert len(tr.history) == 20
 
 
+def test_sub_std_widens_pi_subs_exploration_only_while_it_trains():
+    """[refine] sub_std: π_sub trains with an action std of at least that fraction of each
+    action's range (a higher own std is kept), and ends with the std it started with."""
+    import torch
+
+    from marlrefine.experiment import architecture_for, new_networks
+    from marlrefine.refine.type1 import train_sub_policy, widen_exploration
+    from marlrefine.rl.mappo import TrainConfig
+
+    cfg = load_config("configs/cacc.toml")
+    env = env_from(cfg, 4)
+    sub, critic = new_networks(architecture_for(env, cfg), 0)
+    with torch.no_grad():
+        sub.log_std.copy_(torch.log(torch.tensor([0.05, 0.5])))  # acceleration (range 5), steering (0.8)
+    own = sub.log_std.detach().clone()
+    seen = []
+
+    def record_std(policy):
+        seen.append(policy.log_std.exp().detach().clone())
+        return np.array([], int)
+
+    train_sub_policy(env, sub, critic, specs=specs_from(cfg), params=env.param_space.sample(2, np.random.default_rng(0)),
+                     seeds=np.zeros(2), train=TrainConfig(iterations=2, num_envs=4, checkpoint_every=1),
+                     shaping=ShapingConfig(), progress=False, converged=record_std, std_floor=0.1)
+    assert len(seen) == 1
+    assert seen[0][0] == pytest.approx(0.5, rel=0.05) and seen[0][1] == pytest.approx(0.5, rel=0.05)
+    assert torch.equal(sub.log_std, own)  # its own std back for Alg. 2
+    assert widen_exploration(sub, 0.0) is None and torch.equal(sub.log_std, own)
+    grid = GridWorld(2)
+    discrete = new_networks(architecture_for(grid, load_config("configs/gridworld.toml")), 0)[0]
+    assert widen_exploration(discrete, 0.1) is None
+    with pytest.raises(ValueError, match=r"refine.sub_std must be in \[0, 1\]"):
+        parse_config({**cfg.to_dict(), "refine": {**cfg.to_dict()["refine"], "sub_std": 2.0}}, "t.toml")
+
+
 def test_focused_starts_give_half_of_the_draws_to_the_focus_rows():
     from marlrefine.rl.rollout import ParamStarts
 

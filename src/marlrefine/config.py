@@ -158,6 +158,12 @@ class RefineConfig:
     # the boundary where the next campaign finds it again; every check replays the specs as
     # written (0: off, the paper)
     margin: float = 0.0
+    # Beyond the paper: π_sub (a box policy) explores with an action std of at least this fraction
+    # of each action's range while Alg. 1 trains it, and keeps its own std for Alg. 2 (0: off)
+    sub_std: float = 0.0
+    # Beyond the paper: Type-1 also trains on and must fix each recoverable counterexample within
+    # `neighbourhood` of the box's faces moved onto them, where π_k fails it (false: off)
+    face_starts: bool = False
     # Round k >= 1's π_sub starts from round k-1's trained π_sub, which already avoids the earlier
     # counterexamples of the union (false: from sub_init's networks every round)
     sub_warm_start: bool = True
@@ -204,7 +210,7 @@ class RefineConfig:
         # 0 means off (or "the env's horizon") where COUNT0 allows it
         check_ranges(self, {"num_envs": SIZE, "sub_iterations": COUNT0, "sub_check_every": COUNT0,
                             "neighbourhood": FRACTION, "refine_horizon": COUNT0, "region_starts": Range(0, MAX_COPIES),
-                            "rule_starts": Range(0, MAX_COPIES), "margin": Range(0, 1e6),
+                            "rule_starts": Range(0, MAX_COPIES), "margin": Range(0, 1e6), "sub_std": Range(0, 1),
                             "region_probability": PROBABILITY, "update_rounds": Range(1, 10_000),
                             "update_rollouts": Range(1, 10_000), "type2_iterations": COUNT0,
                             "type2_epsilon": Range(0, 1, high_open=True), "type2_rounds": Range(1, 10_000),

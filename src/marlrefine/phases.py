@@ -257,10 +257,26 @@ class RoundContext:
 
     def checked_starts(self, recoverable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The starts Type-1 trains on and must fix (params, seeds): the recoverable
-        counterexamples ``recoverable``, then the :attr:`rule_failures`."""
-        rules = self.rule_failures
-        return (np.concatenate([self.params[recoverable], rules.params]),
-                np.concatenate([self.seeds_of_cex[recoverable], rules.seeds]))
+        counterexamples ``recoverable``, then the :attr:`rule_failures` and the :attr:`face_failures`."""
+        rules, faces = self.rule_failures, self.face_failures
+        return (np.concatenate([self.params[recoverable], rules.params, faces[0]]),
+                np.concatenate([self.seeds_of_cex[recoverable], rules.seeds, faces[1]]))
+
+    @cached_property
+    def face_failures(self) -> tuple[np.ndarray, np.ndarray]:
+        """``[refine] face_starts`` (a continuous box only): each recoverable counterexample within
+        ``neighbourhood`` of the box's faces, moved onto them (every such coordinate set to its
+        bound), with its episode seed; the moved starts π_k violates after the initial state
+        (params, seeds). A campaign pushes to the box's edge, where a fix of the points inside it
+        may not reach (CACC: docs/loop.md)."""
+        space, recoverable = self.param_space, self.recoverable_rows
+        params, seeds = self.params[recoverable], self.seeds_of_cex[recoverable]
+        if not self.cfg.refine.face_starts or not len(params) or space.grid(limit=FINITE_LIMIT) is not None:
+            return np.empty((0, space.dim)), np.empty(0, np.int64)
+        moved = space.onto_faces(params, self.cfg.refine.neighbourhood)
+        rows = np.flatnonzero((moved != params).any(axis=1) & space.valid(moved))
+        r = replay(self.eval_env, self.policies["start"][0], self.specs, moved[rows], seeds[rows])
+        return moved[rows][r.recoverable], seeds[rows][r.recoverable]
 
     @cached_property
     def rule_failures(self) -> RuleFailures:
@@ -432,7 +448,7 @@ def sub_policy_phase(ctx: RoundContext, checked: tuple[np.ndarray, np.ndarray], 
                             params=starts[0], seeds=starts[1], train=sub_cfg, shaping=rc.shaping,
                             progress=ctx.progress, log_path=ctx.dir.path / "logs" / log,
                             converged=ctx.still_failing(*checked, specs, ctx.sub_check_env) if rc.sub_check_every else None,
-                            jitter=rc.neighbourhood)
+                            jitter=rc.neighbourhood, std_floor=rc.sub_std)
 
 
 def ratio_update_settings(ctx: RoundContext, advantage: str) -> PolicyUpdate:
@@ -490,7 +506,7 @@ def type1_phase(ctx: RoundContext) -> Type1Result:
     return Type1Result(*steps, seconds=seconds, after=ctx.recheck(updated), region_starts=predicted,
                        update_rounds=update_rounds,
                        rule_starts={"drawn": rules.drawn, "failing": len(rules.params), "rules": rules.rules}
-                       if rules.drawn else None)
+                       if rules.drawn else None, face_starts=len(ctx.face_failures[0]))
 
 
 # --------------------------------------------------------------------------- #

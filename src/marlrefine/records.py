@@ -216,6 +216,7 @@ class Type1Result:
     # [refine] rule_starts: draws inside the failure rules, how many π_k failed (trained on and
     # checked beside the counterexamples), and the rules drawn in
     rule_starts: dict[str, int] | None = None
+    face_starts: int = 0  # [refine] face_starts: counterexamples moved onto the box's faces that π_k failed
 
     def to_json(self) -> dict[str, Any]:
         out = {"steps_sub": self.steps_sub, "steps_update": self.steps_update,
@@ -227,6 +228,8 @@ class Type1Result:
             out["update_rounds"] = self.update_rounds
         if self.rule_starts is not None:
             out["rule_starts"] = dict(self.rule_starts)
+        if self.face_starts:
+            out["face_starts"] = self.face_starts
         return out
 
     @classmethod
@@ -235,7 +238,8 @@ class Type1Result:
         return cls(d["steps_sub"], d["steps_update"], d["positive_samples"], d["sub_iterations"], dict(d["seconds"]),
                    Replay.from_json(d["after"]), int(d.get("region_starts", 0)),
                    None if rounds is None else int(rounds),
-                   None if d.get("rule_starts") is None else {k: int(v) for k, v in d["rule_starts"].items()})
+                   None if d.get("rule_starts") is None else {k: int(v) for k, v in d["rule_starts"].items()},
+                   int(d.get("face_starts", 0)))
 
 
 @dataclass

@@ -52,7 +52,8 @@ _LOOP_RECORD = ("policies/final", "phases/loop.json")
 _ADDED_OFF: dict[str, dict[str, tuple[Any, tuple[str, ...]]]] = {"falsify": {"acquisition": ("qlogei", ())},
               "loop": {"certificate_rollouts": (0, ("certificate_counterexamples",))},
               "refine": {"region_starts": (0, ("region_probability",)), "guard_episodes": (0, ()),
-                         "rule_starts": (0, ()), "margin": (0.0, ()), "type2_patience": (0, ())}}
+                         "rule_starts": (0, ()), "margin": (0.0, ()), "type2_patience": (0, ()),
+                         "sub_std": (0.0, ()), "face_starts": (False, ())}}
 # refinement options that only one phase reads (the rest of [refine] is every refinement phase's)
 REFINE_OWN = {"baselines": ("baseline_a_iterations", "baseline_a_init"), "retest": ("retest",),
               "measure": ("distance_episodes",)}

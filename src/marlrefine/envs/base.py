@@ -106,6 +106,14 @@ class ParamSpace:
         p = np.clip(self.check_shape(params), self.low, self.high)
         return np.where(self.integer, np.round(p), p)
 
+    def onto_faces(self, params: np.ndarray, fraction: float) -> np.ndarray:
+        """``params`` with every coordinate within ``fraction`` of its range of a bound set to
+        that bound (the nearer one): each point moved onto the faces of the box it lies close to."""
+        p = self.check_shape(params)
+        reach, below, above = fraction * (self.high - self.low), p - self.low, self.high - p
+        to_low = (below < reach) & (below <= above)
+        return np.where(to_low, self.low, np.where(~to_low & (above < reach), self.high, p))
+
     def to_unit(self, params: np.ndarray) -> np.ndarray:
         span = np.where(self.high > self.low, self.high - self.low, 1.0)
         return (self.check_shape(params) - self.low) / span

@@ -50,7 +50,8 @@ class UpdateStats:
 def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, *, specs: list[Spec], params: np.ndarray,
                      seeds: np.ndarray, train: TrainConfig, shaping: ShapingConfig, progress: bool = True,
                      log_path: str | Path | None = None, label: str = "type-1 sub-policy",
-                     converged: Callable[[Policy], np.ndarray] | None = None, jitter: float = 0.0) -> MAPPOTrainer:
+                     converged: Callable[[Policy], np.ndarray] | None = None, jitter: float = 0.0,
+                     std_floor: float = 0.0) -> MAPPOTrainer:
     """Alg. 1: train π_sub, V_sub in place from the counterexample starts.
 
     Args:
@@ -63,8 +64,11 @@ def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, *, specs: list
         converged: called on π_sub every ``train.checkpoint_every`` iterations, the rows of ``params``
             it still fails: none stops training, else half of the next starts come from them.
         jitter: also start from the counterexamples' neighbourhood (see :class:`ParamStarts`).
+        std_floor: a box policy explores with an action std of at least this fraction of each
+            action's range while it trains, and gets its own std back after (0: as it is).
     """
     starts = ParamStarts(params, seeds, order="random", jitter=jitter)
+    own_log_std = widen_exploration(policy, std_floor)
     trainer = MAPPOTrainer(env, policy, critic, train, starts, specs, type1_reward(shaping))
 
     def check(tr: MAPPOTrainer) -> bool:
@@ -73,7 +77,25 @@ def train_sub_policy(env: VecEnv, policy: Policy, critic: Critic, *, specs: list
         return not len(starts.focus)
 
     trainer.train(log_path, progress=progress, label=label, on_checkpoint=None if converged is None else check)
+    if own_log_std is not None:
+        with torch.no_grad():
+            policy.log_std.copy_(own_log_std)
     return trainer
+
+
+def widen_exploration(policy: Policy, fraction: float) -> torch.Tensor | None:
+    """Raise a box policy's action std to at least ``fraction`` of each action's range, in place;
+    the log std it had (None when nothing changes). A converged policy's std is a small share of
+    its range (CACC's π_old: 0.066 m/s² of a 5 m/s² range), and PPO's clipped ratio then lets
+    its mean move about that much per update."""
+    if fraction <= 0 or policy.action_kind != "box":
+        return None
+    own = policy.log_std.detach().clone()
+    action = policy.arch.action
+    floor = torch.log(fraction * torch.as_tensor(np.subtract(action.high, action.low), dtype=own.dtype))
+    with torch.no_grad():
+        policy.log_std.copy_(torch.maximum(own, floor))
+    return own
 
 
 @dataclass(frozen=True)
