@@ -333,10 +333,14 @@ def test_margin_rule_starts_and_sub_std_are_type1_inputs_and_off_by_default():
     from marlrefine.run_store import phase_inputs
 
     off = phase_inputs(grid_config(), PHASES)
-    for option in ({"margin": 0.5}, {"rule_starts": 8}, {"sub_std": 0.05}):
+    for option in ({"margin": 0.5}, {"rule_starts": 8}, {"sub_std": 0.05},
+                   {"face_starts": True, "neighbourhood": 0.05}):
         on = phase_inputs(grid_config(refine=option), PHASES)
         assert on["type1"] != off["type1"] and on["falsify"] == off["falsify"]
-    assert phase_inputs(grid_config(refine={"margin": 0.0, "rule_starts": 0, "sub_std": 0.0}), PHASES) == off
+    assert phase_inputs(grid_config(refine={"margin": 0.0, "rule_starts": 0, "sub_std": 0.0, "face_starts": False}),
+                        PHASES) == off
+    with pytest.raises(ValueError, match="face_starts moves counterexamples within neighbourhood"):
+        grid_config(refine={"face_starts": True})
     with pytest.raises(ValueError, match=r"refine.margin must be in \[0, "):
         grid_config(refine={"margin": -1.0})
 

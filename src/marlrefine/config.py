@@ -220,6 +220,9 @@ class RefineConfig:
                             "distance_episodes": Range(1, MAX_COPIES * 16)})
         if self.sub_init not in ("fresh", "old"):
             raise ValueError(f"sub_init must be 'fresh' or 'old', got '{self.sub_init}'")
+        if self.face_starts and self.neighbourhood <= 0:
+            raise ValueError("face_starts moves counterexamples within neighbourhood of a face onto it: "
+                             "set neighbourhood > 0 (e.g. 0.05) or face_starts = false")
         for key, allowed in (("baseline_a_init", ("fresh", "old")), ("gate", GATES),
                              ("type2_log_prob", ("mixture", "policy"))):
             if getattr(self, key) not in allowed:
