@@ -36,7 +36,7 @@ paper-baselines: demo
 
 # Table 1 and Fig. 5 over 3 seeds on CACC and the grid world (docs/paper-tables.md; 27 min 19 s
 # from a fresh clone at ad9d7fd, 18 and 9 min, with other jobs on the second core, 2026-12-18;
-# the CACC sweep alone 9 min 58 s at e36100c, 2026-12-24, a multiwalker run beside it)
+# the CACC sweep alone 9 min 58 s at 648f2f5, 2026-12-24, a multiwalker run beside it)
 paper-tables: $(STAMP)
 	$(VENV)/bin/marlrefine sweep configs/cacc.toml --refine --baselines --seeds 3 --out runs/sweep_cacc_paper
 	$(VENV)/bin/marlrefine sweep configs/gridworld.toml --refine --baselines --seeds 3 --out runs/sweep_gw_paper
