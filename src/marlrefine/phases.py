@@ -269,14 +269,19 @@ class RoundContext:
         bound), with its episode seed; the moved starts π_k violates after the initial state
         (params, seeds). A campaign pushes to the box's edge, where a fix of the points inside it
         may not reach (CACC: docs/loop.md)."""
-        space, recoverable = self.param_space, self.recoverable_rows
-        params, seeds = self.params[recoverable], self.seeds_of_cex[recoverable]
-        if not self.cfg.refine.face_starts or not len(params) or space.grid(limit=FINITE_LIMIT) is not None:
+        space = self.param_space
+        if not self.cfg.refine.face_starts or space.grid(limit=FINITE_LIMIT) is not None:
             return np.empty((0, space.dim)), np.empty(0, np.int64)
+        params, seeds = self.params[self.recoverable_rows], self.seeds_of_cex[self.recoverable_rows]
         moved = space.onto_faces(params, self.cfg.refine.neighbourhood)
-        rows = np.flatnonzero((moved != params).any(axis=1) & space.valid(moved))
-        r = replay(self.eval_env, self.policies["start"][0], self.specs, moved[rows], seeds[rows])
-        return moved[rows][r.recoverable], seeds[rows][r.recoverable]
+        rows = (moved != params).any(axis=1) & space.valid(moved)
+        return self.failing_under_start(moved[rows], seeds[rows])
+
+    def failing_under_start(self, params: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The starts among ``params``/``seeds`` that π_k violates after the initial state, replayed
+        in :attr:`eval_env` (what the rule draws and the moved counterexamples keep)."""
+        r = replay(self.eval_env, self.policies["start"][0], self.specs, params, seeds)
+        return params[r.recoverable], seeds[r.recoverable]
 
     @cached_property
     def rule_failures(self) -> RuleFailures:
@@ -308,8 +313,7 @@ class RoundContext:
         rng = np.random.default_rng(self.seeds.rules)
         params = np.concatenate([box_space(space, rule).sample(int(c), rng) for (rule, _), c in zip(rules, counts)])
         seeds = rng.integers(0, 2**31 - 1, size=len(params))
-        r = replay(self.eval_env, self.policies["start"][0], self.specs, params, seeds)
-        return RuleFailures(params[r.recoverable], seeds[r.recoverable], len(params), len(rules))
+        return RuleFailures(*self.failing_under_start(params, seeds), len(params), len(rules))
 
     def still_failing(self, params: np.ndarray, seeds: np.ndarray, specs: list[Spec] | None = None,
                       env: VecEnv | None = None) -> Callable[[Policy], np.ndarray]:

@@ -112,7 +112,7 @@ class ParamSpace:
         p = self.check_shape(params)
         reach, below, above = fraction * (self.high - self.low), p - self.low, self.high - p
         to_low = (below < reach) & (below <= above)
-        return np.where(to_low, self.low, np.where(~to_low & (above < reach), self.high, p))
+        return np.where(to_low, self.low, np.where(above < reach, self.high, p))
 
     def to_unit(self, params: np.ndarray) -> np.ndarray:
         span = np.where(self.high > self.low, self.high - self.low, 1.0)
