@@ -75,6 +75,7 @@ def ours_agent_steps_per_second(B: int, horizon: int, iterations: int, n_workers
 def sb3_agent_steps_per_second(B: int, horizon: int, iterations: int, num_cpus: int = 0) -> float:
     import supersuit as ss
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.utils import set_random_seed
 
     vec = ss.pettingzoo_env_to_vec_env_v1(pettingzoo_env(horizon))
@@ -85,6 +86,7 @@ def sb3_agent_steps_per_second(B: int, horizon: int, iterations: int, num_cpus: 
                 policy_kwargs={"net_arch": [64, 64], "activation_fn": torch.nn.ReLU}, device="cpu")
     set_random_seed(0)  # SuperSuit's ConcatVecEnv has no seed(), which PPO(seed=...) would call
     total = iterations * n_steps * vec.num_envs
+    model.set_logger(Logger(None, []))  # SB3's default logger makes a directory under /tmp per learn()
     t0 = time.perf_counter()
     model.learn(total_timesteps=total)
     seconds = time.perf_counter() - t0

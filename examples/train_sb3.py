@@ -10,6 +10,7 @@ import argparse
 import supersuit as ss
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import set_random_seed
 
 from marlrefine.builders import env_from
@@ -30,6 +31,7 @@ vec = ss.concat_vec_envs_v1(vec, args.copies, num_cpus=0, base_class="stable_bas
 set_random_seed(0)
 model = PPO("MlpPolicy", vec, n_steps=cfg.env.options.get("horizon", 128) * 4, batch_size=256, n_epochs=4,
             learning_rate=1e-3, verbose=0, device="cpu", policy_kwargs={"net_arch": [64, 64]})
+model.set_logger(Logger(None, []))  # SB3's default logger makes a directory under /tmp per learn()
 model.learn(total_timesteps=args.steps)
 model.save(args.model)
 print(f"saved {args.model}: {model.num_timesteps} agent steps")

@@ -19,6 +19,7 @@ ss = pytest.importorskip("supersuit")
 
 
 def train_sb3(env_id: str, path, steps: int, activation=None):
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.utils import set_random_seed
 
     vec = ss.pettingzoo_env_to_vec_env_v1(ss.black_death_v3(as_parallel_env(env_id)))
@@ -27,6 +28,7 @@ def train_sb3(env_id: str, path, steps: int, activation=None):
     kwargs = {"net_arch": [32, 32], **({"activation_fn": activation} if activation else {})}
     model = sb3.PPO("MlpPolicy", vec, n_steps=128, batch_size=128, n_epochs=2, verbose=0, device="cpu",
                     policy_kwargs=kwargs)
+    model.set_logger(Logger(None, []))  # SB3's default logger makes a directory under /tmp per learn()
     model.learn(total_timesteps=steps)
     model.save(path)
     vec.close()
