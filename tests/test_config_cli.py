@@ -5,6 +5,7 @@ import subprocess
 import sys
 import tomllib
 
+import numpy as np
 import pytest
 
 from marlrefine.cli import main
@@ -36,6 +37,11 @@ def with_(**changes):
     (with_(env__colour="red"), "bad options"),
     ({"train": {}}, r"missing \[env\] id"),
     ({**BASE, "extra": {}}, r"unknown section \[extra\]"),
+    (with_(train__start_box={"heat": [0, 1]}), r"\[train\] start_box: 'heat' is not a parameter; use one of row0, col0"),
+    (with_(train__start_box={"row0": [3, 1]}), r"train.start_box.row0 has low 3 > high 1; swap them"),
+    (with_(train__start_box={"row0": [0, 99]}), r"'row0' = \[0, 99\] must lie inside the box's \[0, 5\] with low <= high"),
+    (with_(train__start_box={"row0": 2}), r"start_box.row0 must be \[low, high\]"),
+    (with_(train__start_box=2), r"start_box must be a table"),
 ])
 def test_config_errors_name_the_key_and_the_fix(data, match):
     with pytest.raises(ValueError, match=match) as e:
@@ -50,6 +56,35 @@ def test_resolved_config_roundtrips_through_toml(tmp_path):
     again = load_config(path)
     assert again.to_dict() == cfg.to_dict()
     assert tomllib.loads(dumps_toml({"a": {"b": [1, 2.5, "x\"y"], "c": True}}))["a"]["b"][2] == 'x"y'
+
+
+def test_start_box_draws_training_starts_inside_it_and_leaves_the_other_parameters_whole(tmp_path):
+    """[train] start_box: the starts a training draws lie in the named ranges, the other
+    parameters over the env's whole box; the resolved config keeps it, and without it a run's
+    training inputs are as before the option."""
+    from marlrefine.phases import PHASES
+    from marlrefine.rl.rollout import NominalStarts
+    from marlrefine.run_store import phase_inputs
+
+    data = tomllib.loads(open("configs/cacc.toml").read())
+    data["train"]["start_box"] = {"mid_offset": [0.0, 0.5], "mid_speed": [-0.1, 0.1]}
+    data["run"] = {}  # the run trains π_old, so [train] is among its inputs
+    cfg = parse_config(data, "t.toml")
+    full = cfg.probe_env.param_space
+    space = full.narrowed(cfg.train.start_box)
+    params, seeds = NominalStarts(space).draw(cfg.probe_env, np.random.default_rng(0), 2000)
+    assert params[:, 0].min() >= 0 and params[:, 0].max() <= 0.5
+    assert params[:, 2].min() >= -0.1 and params[:, 2].max() <= 0.1
+    assert params[:, 1].max() > 2.9 and params[:, 3].min() < -0.99  # rear_offset, rear_speed: the whole range
+    path = tmp_path / "c.toml"
+    path.write_text(cfg.to_toml())
+    assert load_config(path).train.start_box == cfg.train.start_box
+    del data["train"]["start_box"]
+    plain = parse_config(data, "t.toml")
+    assert "start_box" not in plain.to_dict()["train"]
+    assert phase_inputs(plain, PHASES)["falsify"] != phase_inputs(cfg, PHASES)["falsify"]  # π_old is trained differently
+    data["train"]["start_box"] = {}
+    assert phase_inputs(parse_config(data, "t.toml"), PHASES) == phase_inputs(plain, PHASES)
 
 
 def test_missing_config_file():

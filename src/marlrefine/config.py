@@ -23,7 +23,7 @@ from typing import Any
 
 from marlrefine.builders import env_from, specs_from
 from marlrefine.envs.base import VecEnv
-from marlrefine.errors import ConfigError, RunDirError
+from marlrefine.errors import ConfigError, EnvError, RunDirError
 from marlrefine.falsify.base import BO, METHODS
 from marlrefine.ranges import COUNT, COUNT0, FRACTION, MAX_COPIES, PROBABILITY, SIZE, Range, check_ranges
 from marlrefine.refine.shaping import ShapingConfig
@@ -335,7 +335,8 @@ class Config:
             "env": {"id": self.env.id, **self.env.options},
             "specs": [dataclasses.asdict(s) for s in self.specs],
             "policy": _plain(dataclasses.asdict(self.policy)),
-            "train": _plain(dataclasses.asdict(self.train)),
+            "train": _plain({k: v for k, v in dataclasses.asdict(self.train).items()
+                             if k != "start_box" or v}),  # no empty [train.start_box] table
             "falsify": _plain(dataclasses.asdict(self.falsify)),
             "refine": _plain(dataclasses.asdict(self.refine)),
             "run": _plain(dataclasses.asdict(self.run)),
@@ -449,6 +450,10 @@ def parse_config(data: dict, source: str = "<dict>") -> Config:
     if f.plot_param and f.plot_param not in env.param_space.names:
         raise ConfigError(f"falsify.plot_param '{f.plot_param}' is not a parameter; use one of "
                           f"{', '.join(env.param_space.names)}")
+    try:
+        env.param_space.narrowed(cfg.train.start_box)
+    except EnvError as e:
+        raise ConfigError(f"{source}: [train] start_box: {e}") from None
     for spec in specs_from(cfg):  # parses formulas (SpecError names the column)
         spec.check_signals(list(env.signal_shapes))
     return cfg

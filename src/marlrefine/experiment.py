@@ -101,7 +101,8 @@ def train_policy(cfg: Config, out: str | Path, progress: bool = True, command: s
     else:
         policy, critic = new_networks(arch, cfg.train.seed)
     # the specs only measure (their violation rates go to TensorBoard when it is installed); no shaping
-    trainer = MAPPOTrainer(env, policy, critic, cfg.train, NominalStarts(), specs_from(cfg))
+    starts = NominalStarts(env.param_space.narrowed(cfg.train.start_box) if cfg.train.start_box else None)
+    trainer = MAPPOTrainer(env, policy, critic, cfg.train, starts, specs_from(cfg))
     t0 = time.perf_counter()
     steps0 = int(earlier[-1]["env_steps"]) if earlier else 0
 

@@ -53,7 +53,8 @@ _ADDED_OFF: dict[str, dict[str, tuple[Any, tuple[str, ...]]]] = {"falsify": {"ac
               "loop": {"certificate_rollouts": (0, ("certificate_counterexamples",))},
               "refine": {"region_starts": (0, ("region_probability",)), "guard_episodes": (0, ()),
                          "rule_starts": (0, ()), "margin": (0.0, ()), "type2_patience": (0, ()),
-                         "sub_std": (0.0, ()), "face_starts": (False, ())}}
+                         "sub_std": (0.0, ()), "face_starts": (False, ())},
+              "train": {"start_box": ({}, ())}}
 # refinement options that only one phase reads (the rest of [refine] is every refinement phase's)
 REFINE_OWN = {"baselines": ("baseline_a_iterations", "baseline_a_init"), "retest": ("retest",),
               "measure": ("distance_episodes",)}
@@ -112,7 +113,7 @@ def input_groups(cfg: Config, policy_identity: str | None = None, given: str | N
     asdict = dataclasses.asdict
     falsify_options = {"[falsify]": digest(_recorded(asdict(cfg.falsify), "falsify"))}
     env = {"[env]": digest({"id": cfg.env.id, **cfg.env.options})}
-    training = {**env, "[policy]": digest(asdict(cfg.policy)), "[train]": digest(asdict(cfg.train))}
+    training = {**env, "[policy]": digest(asdict(cfg.policy)), "[train]": digest(_recorded(asdict(cfg.train), "train"))}
     specs = {f"spec '{s.name}'": digest([s.scope, s.formula]) for s in cfg.specs}
     specs["the list of specs"] = digest([s.name for s in cfg.specs])
     refine_all = {k: v for k, v in _recorded(asdict(cfg.refine), "refine").items() if k != "baselines"}

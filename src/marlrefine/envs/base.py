@@ -114,6 +114,22 @@ class ParamSpace:
         to_low = (below < reach) & (below <= above)
         return np.where(to_low, self.low, np.where(above < reach, self.high, p))
 
+    def narrowed(self, ranges: dict[str, Sequence[float]]) -> ParamSpace:
+        """The same space with the named parameters' ranges narrowed to ``ranges`` ({name: [low,
+        high]}, inside this box), the others as they are: e.g. the nominal conditions a policy is
+        trained on, inside the box it is falsified on (``[train] start_box``)."""
+        low, high = self.low.copy(), self.high.copy()
+        for name, bounds in ranges.items():
+            if name not in self.names:
+                raise EnvError(f"'{name}' is not a parameter; use one of {', '.join(self.names)}")
+            i = self.names.index(name)
+            lo, hi = (float(b) for b in bounds)
+            if not self.low[i] <= lo <= hi <= self.high[i]:
+                raise EnvError(f"'{name}' = [{lo:g}, {hi:g}] must lie inside the box's "
+                               f"[{self.low[i]:g}, {self.high[i]:g}] with low <= high")
+            low[i], high[i] = lo, hi
+        return ParamSpace(self.names, low, high, self.integer, self.constraint)
+
     def to_unit(self, params: np.ndarray) -> np.ndarray:
         span = np.where(self.high > self.low, self.high - self.low, 1.0)
         return (self.check_shape(params) - self.low) / span

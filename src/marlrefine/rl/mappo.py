@@ -50,6 +50,10 @@ class TrainConfig:
     # bootstrapped by the critic (fixed-length rollouts, as CleanRL's PPO): no copy waits for the
     # longest episode; statistics (return, success, violation rates) count the whole episodes only
     cut: bool = False
+    # {parameter: [low, high]}: training starts are drawn from this part of the env's box (the
+    # parameters not named keep their whole range), e.g. the nominal conditions a policy was
+    # trained on, inside the box it is falsified on; {}: the whole box
+    start_box: dict = field(default_factory=dict)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self):
@@ -57,6 +61,14 @@ class TrainConfig:
                             "lam": FRACTION, "checkpoint_every": COUNT, "epsilon": FRACTION, "epsilon_steps": COUNT0})
         if self.epsilon_log_prob not in ("mixture", "policy"):
             raise ValueError(f"epsilon_log_prob must be 'mixture' or 'policy', got '{self.epsilon_log_prob}'")
+        if not isinstance(self.start_box, dict):
+            raise ValueError(f"start_box must be a table {{parameter = [low, high]}}, got {self.start_box!r}")
+        for name, bounds in self.start_box.items():
+            if not (isinstance(bounds, (list, tuple)) and len(bounds) == 2
+                    and all(isinstance(b, (int, float)) and not isinstance(b, bool) and np.isfinite(b) for b in bounds)):
+                raise ValueError(f"start_box.{name} must be [low, high], two finite numbers, got {bounds!r}")
+            if bounds[0] > bounds[1]:
+                raise ValueError(f"start_box.{name} has low {bounds[0]} > high {bounds[1]}; swap them")
         if self.cut and not self.refill:
             raise ValueError("cut = true needs refill = true (episodes are cut at each copy's step budget of a "
                              "refilled collection); set refill = true or cut = false")

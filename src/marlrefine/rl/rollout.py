@@ -74,12 +74,15 @@ def every_start(space, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np
 
 @dataclass
 class NominalStarts(DrawnStarts):
-    """Uncertain parameters drawn from the env's ParamSpace, one seed per copy."""
+    """Uncertain parameters drawn uniformly from the env's ParamSpace (or ``space``, a part of
+    it: :meth:`ParamSpace.narrowed`), one seed per copy."""
+
+    space: Any = None
 
     def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Parameters (k,P) and seeds (k,) of k starts (what a refill of k copies uses)."""
         seeds = rng.integers(0, 2**31 - 1, size=k)
-        return env.param_space.sample(k, rng), seeds
+        return (self.space or env.param_space).sample(k, rng), seeds
 
 
 @dataclass
