@@ -128,7 +128,7 @@ class ParamSpace:
                 raise EnvError(f"'{name}' = [{lo:g}, {hi:g}] must lie inside the box's "
                                f"[{self.low[i]:g}, {self.high[i]:g}] with low <= high")
             low[i], high[i] = lo, hi
-        return ParamSpace(self.names, low, high, self.integer, self.constraint)
+        return ParamSpace(self.names, low.tolist(), high.tolist(), self.integer.tolist(), self.constraint)
 
     def to_unit(self, params: np.ndarray) -> np.ndarray:
         span = np.where(self.high > self.low, self.high - self.low, 1.0)
