@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from marlrefine.envs.base import VecEnv
+from marlrefine.envs.base import ParamSpace, VecEnv
 from marlrefine.errors import EnvError
 from marlrefine.rl.networks import Critic, Policy, padded_rows
 from marlrefine.specs import Spec
@@ -77,7 +77,7 @@ class NominalStarts(DrawnStarts):
     """Uncertain parameters drawn uniformly from the env's ParamSpace (or ``space``, a part of
     it: :meth:`ParamSpace.narrowed`), one seed per copy."""
 
-    space: Any = None
+    space: ParamSpace | None = None
 
     def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Parameters (k,P) and seeds (k,) of k starts (what a refill of k copies uses)."""
