@@ -230,11 +230,9 @@ def score_rules(space: ParamSpace, rules: list[Rule], held_params: np.ndarray, h
 
 def box_space(space: ParamSpace, rule: Rule) -> ParamSpace:
     """The rule's box as a parameter space of its own (the env's constraint kept)."""
-    low, high = space.low.copy(), space.high.copy()
-    for name, (lo, hi) in rule.bounds.items():
-        i = space.names.index(name)
-        low[i], high[i] = max(low[i], lo), min(high[i], hi)
-    return ParamSpace(space.names, low.tolist(), high.tolist(), space.integer.tolist(), space.constraint)
+    bounds = {name: (max(space.low[i], lo), min(space.high[i], hi))
+              for name, (lo, hi) in rule.bounds.items() for i in [space.names.index(name)]}
+    return space.narrowed(bounds)
 
 
 def box_rate(cfg: Config, policy: Policy, spec: Spec, space: ParamSpace, rule: Rule, samples: int,

@@ -8,7 +8,7 @@ import inspect
 import itertools
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -114,7 +114,7 @@ class ParamSpace:
         to_low = (below < reach) & (below <= above)
         return np.where(to_low, self.low, np.where(above < reach, self.high, p))
 
-    def narrowed(self, ranges: dict[str, Sequence[float]]) -> ParamSpace:
+    def narrowed(self, ranges: Mapping[str, Sequence[float]]) -> ParamSpace:
         """The same space with the named parameters' ranges narrowed to ``ranges`` ({name: [low,
         high]}, inside this box), the others as they are: e.g. the nominal conditions a policy is
         trained on, inside the box it is falsified on (``[train] start_box``)."""

@@ -82,7 +82,7 @@ class NominalStarts(DrawnStarts):
     def draw(self, env, rng, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Parameters (k,P) and seeds (k,) of k starts (what a refill of k copies uses)."""
         seeds = rng.integers(0, 2**31 - 1, size=k)
-        return (self.space or env.param_space).sample(k, rng), seeds
+        return (env.param_space if self.space is None else self.space).sample(k, rng), seeds
 
 
 @dataclass
