@@ -229,10 +229,13 @@ def score_rules(space: ParamSpace, rules: list[Rule], held_params: np.ndarray, h
 
 
 def box_space(space: ParamSpace, rule: Rule) -> ParamSpace:
-    """The rule's box as a parameter space of its own (the env's constraint kept)."""
-    bounds = {name: (max(space.low[i], lo), min(space.high[i], hi))
-              for name, (lo, hi) in rule.bounds.items() for i in [space.names.index(name)]}
-    return space.narrowed(bounds)
+    """The rule's box as a parameter space of its own (the env's constraint kept). Its bounds are
+    clamped to the box: one mapped back from the unit cube can pass it by a rounding."""
+    inside = {}
+    for name, (lo, hi) in rule.bounds.items():
+        i = space.names.index(name)
+        inside[name] = (max(space.low[i], lo), min(space.high[i], hi))
+    return space.narrowed(inside)
 
 
 def box_rate(cfg: Config, policy: Policy, spec: Spec, space: ParamSpace, rule: Rule, samples: int,
