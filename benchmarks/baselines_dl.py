@@ -11,8 +11,9 @@ round's π_sub, Alg. 2 and Type-2, from ``metrics.json`` → ``cost``). Each is 
 the run's π_final (``[certify]``, its importance sampler started from π_old's campaign), and its
 nominal return measured on the same 1000 nominal starts as π_old's and C's.
 
-The return kept is the ratio of nominal returns: where π_old's return is negative (MPE spread), a
-ratio above 1 is a lower return, so the table gives the return itself beside it.
+The return kept is ``metrics.return_kept``: the ratio of nominal returns where π_old's is positive,
+and 1 + (R_new - R_old) / |R_old| where it is negative (MPE spread), so that below 1 is always a
+lower return; the table gives the return itself beside it.
 
 Usage: python benchmarks/baselines_dl.py RUN [RUN ...]   (finished `marlrefine run` directories)
 """
@@ -29,7 +30,7 @@ import torch
 from marlrefine.builders import env_from, specs_from
 from marlrefine.certify.campaign import certify_policy, falsification_hints
 from marlrefine.config import load_config
-from marlrefine.metrics import mean_return
+from marlrefine.metrics import mean_return, return_kept
 from marlrefine.refine.shaping import type1_reward, violation_terms
 from marlrefine.rl.checkpoint import load_checkpoint
 from marlrefine.rl.mappo import MAPPOTrainer
@@ -86,11 +87,11 @@ def main() -> None:
         hints = falsification_hints(run, names=env.param_space.names)
         out = {"run": run.as_posix(), "C steps": budget, "π_old return": r_old,
                "π_old": (metrics["certificate"]["old"]["any"], 1.0),
-               "C": (metrics["certificate"]["final"]["any"], mean_return(env, final, nominal, seeds) / r_old)}
+               "C": (metrics["certificate"]["final"]["any"], return_kept(r_old, mean_return(env, final, nominal, seeds)))}
         for kind in ("D", "L"):
             policy, steps, lam = fine_tune(cfg, old, old_critic, budget, kind, cfg.refine.seed)
             cert = certify_policy(cfg, policy, Path(args.out) / run.name / kind, progress=False, hints=hints)
-            out[kind] = (cert["any"], mean_return(env, policy, nominal, seeds) / r_old)
+            out[kind] = (cert["any"], return_kept(r_old, mean_return(env, policy, nominal, seeds)))
             out[f"{kind} steps"] = steps
             if lam is not None:
                 out["L λ"] = lam

@@ -72,7 +72,7 @@ def one_line_error(capsys, argv, match):
 
 def without_seconds(x):
     if isinstance(x, dict):
-        return {k: without_seconds(v) for k, v in x.items() if k != "seconds"}
+        return {k: without_seconds(v) for k, v in x.items() if k not in ("seconds", "wall_seconds")}
     if isinstance(x, list):
         return [without_seconds(v) for v in x]
     return x

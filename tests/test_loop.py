@@ -112,6 +112,13 @@ def test_rounds_refine_the_union_and_measure_against_pi_old(two_rounds):
         records = [json.loads(x) for s in stores for x in s.read_text().splitlines()[1:]]
         assert r["phases"]["campaign"]["env_steps"] == sum(x["steps"] for x in records) > 0
         assert all(0 < x["steps"] <= 10 for x in records)  # an episode's steps, at most the grid's horizon
+        # the round's refinement phases' wall time: the training in them, and the checks around it
+        walls = {name: json.loads((directory / "phases" / f"{name}.json").read_text())["wall_seconds"]
+                 for name in ("initial", "type1", "type2", "classify")}
+        assert walls["type1"] >= sum(t1["seconds"].values()) and walls["type2"] >= t2["seconds"]
+        trained = sum(r["phases"][p]["seconds"] for p in ("pi_sub", "alg2", "type2"))
+        assert r["phases"]["checks"]["seconds"] == pytest.approx(sum(walls.values()) - trained, abs=2e-3)
+    assert "| 1 | replays, anchors and checks around them |" in report
     assert cost["total"]["env_steps"] == sum(p["env_steps"] or 0 for r in cost["rounds"] for p in r["phases"].values())
     # a rerun continues: nothing is recomputed, the record is the same
     again = run_pipeline(grid_config(loop={"max_rounds": 2}, falsify={"budget": 24}), path, progress=False)

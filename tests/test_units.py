@@ -230,3 +230,14 @@ def test_corrected_on_both_bases():
     assert corrected_pct_all(violated_after) == pytest.approx(100 * 175 / 185)
     assert round(corrected_pct_all(violated_after), 1) == 94.6  # the paper rounds (185 - 10) / 185 down to 94.5
     assert corrected_pct_all(np.zeros(0, bool)) == 100.0
+
+
+def test_return_kept_is_below_one_for_a_lower_return_of_either_sign():
+    """The ratio where π_old's return is positive (CACC, the ant, multiwalker, the grid world), and
+    1 + (R_new - R_old) / |R_old| where it is a cost (MPE spread): a lower return keeps less."""
+    from marlrefine.metrics import return_kept
+
+    assert return_kept(88.4, 84.0) == 84.0 / 88.4 and return_kept(5.348, -5.019) == -5.019 / 5.348
+    assert return_kept(-27.2, -54.4) == pytest.approx(0.0)  # twice the cost: nothing kept
+    assert return_kept(-27.2, -28.56) == pytest.approx(0.95) and return_kept(-27.2, -13.6) == pytest.approx(1.5)
+    assert return_kept(0.0, 3.0) is None

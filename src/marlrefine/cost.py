@@ -6,6 +6,12 @@ for the trainers (π_sub, Alg. 2, Type-2, baselines A and B) and for the campaig
 evaluation record's ``steps``; stores written before they were counted give 0). D_v, the
 replays, the round certificates and the certificate roll out too, but their steps are not
 counted (None).
+
+``checks``: the rest of a round's refinement phases (initial, Type-1, Type-2, classify) beyond the
+training that π_sub, Alg. 2 and Type-2 report: replaying the counterexamples before and after
+each algorithm, Alg. 2's and Type-2's anchor (the policy's own nominal rollouts), the rule and
+face starts, the saddle states. It is each phase's wall seconds (:data:`WALL_SECONDS`, recorded
+since 2026-12-24) less the training in it, so a run made before has no such row.
 """
 
 from __future__ import annotations
@@ -14,10 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from marlrefine.falsify.store import store_counts
+from marlrefine.run_store import WALL_SECONDS
 from marlrefine.rundir import read_json
 
 # the refinement proper, C's cost in the paper's Fig. 5: π_sub, Alg. 2 and Type-2
 REFINEMENT = ("pi_sub", "alg2", "type2")
+# a round's phases (their records) that hold the refinement, with the replays and checks around it
+REFINEMENT_PHASES = ("initial", "type1", "type2", "classify")
 
 
 def _record(directory: Path, name: str) -> dict[str, Any]:
@@ -50,6 +59,11 @@ def round_cost(directory: Path, specs: list[str], k: int, loop_rows: dict[int, d
         phases["alg2"] = {"seconds": t1["seconds"].get("type1_update", 0.0), "env_steps": t1["steps_update"]}
     if t2:
         phases["type2"] = {"seconds": t2["seconds"], "env_steps": t2["steps"]}
+    walls: list[float] = [w for name in REFINEMENT_PHASES
+                          if isinstance(w := _record(directory, name).get(WALL_SECONDS), (int, float))]
+    if t1 and len(walls) == len(REFINEMENT_PHASES):
+        trained = sum(phases[p]["seconds"] for p in REFINEMENT if p in phases)
+        phases["checks"] = {"seconds": round(max(sum(walls) - trained, 0.0), 3), "env_steps": None}
     baselines = _record(directory, "baselines")
     for key in ("A", "B"):
         if key in baselines:

@@ -74,6 +74,19 @@ def policy_distance(env: VecEnv, old: Policy, new: Policy, params: np.ndarray, s
                     {"mean": float(norm.mean()), "std": float(norm.std()), "n": n})
 
 
+def return_kept(return_old: float, return_new: float) -> float | None:
+    """The share of π_old's nominal return that π_new keeps: 1 + (R_new - R_old) / |R_old|.
+
+    Where R_old > 0 this is R_new / R_old. Where R_old < 0 (a reward that is a cost, as MPE's)
+    the plain ratio would rise above 1 as π_new gets worse; this form stays below 1 then (R_new
+    twice as negative gives 0). None where R_old is 0."""
+    if return_old > 0:
+        return return_new / return_old
+    if return_old < 0:
+        return 1.0 + (return_new - return_old) / -return_old
+    return None
+
+
 def mean_return(env: VecEnv, policy: Policy, params: np.ndarray, seeds: np.ndarray) -> float:
     return float(np.concatenate([ep.returns()[keep] for ep, keep in rollout_batches(env, policy, params, seeds)]).mean())
 

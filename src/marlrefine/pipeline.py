@@ -19,7 +19,7 @@ from marlrefine.config import Config, ConfigError
 from marlrefine.cost import run_cost
 from marlrefine.experiment import check_trained_on, require_specs
 from marlrefine.falsify.store import store_counts
-from marlrefine.metrics import corrected_pct, corrected_pct_all
+from marlrefine.metrics import corrected_pct, corrected_pct_all, return_kept
 from marlrefine.numerics import numerics_report
 from marlrefine.phases import CERTIFY, FALSIFY, LOOP, PHASES, REPLAYS, TRAIN, RoundContext, refine_round, run_phase
 from marlrefine.records import PolicyFigures, RunMetrics, SpecCounts, read_counterexamples
@@ -114,7 +114,7 @@ def build_metrics(ctx: RoundContext, old_dir: Path) -> RunMetrics:
         seconds["certify"] = r["certify"]["seconds"]
     recoverable = r["initial"].recoverable
     r_old, r_new = measured.return_old, measured.return_new
-    first_pass = PolicyFigures("policies/safe", 1, measured.distance, (r_new / r_old) if r_old != 0 else None, r_old,
+    first_pass = PolicyFigures("policies/safe", 1, measured.distance, return_kept(r_old, r_new), r_old,
                                r_new, r["classify"].count())
     baselines = {}
     for key, b in (r["baselines"].results if "baselines" in r else {}).items():

@@ -44,6 +44,9 @@ from marlrefine.rl.networks import Architecture, Critic, Policy
 from marlrefine.rundir import digest, read_json, write_json
 
 INPUTS_FORMAT = "marlrefine-run-inputs/1"
+# the key of a phase record (phases/<name>.json) that holds the phase's wall seconds, written by
+# phases.run_phase and read by marlrefine.cost; not part of the record itself
+WALL_SECONDS = "wall_seconds"
 # a loop whose only changed input is max_rounds keeps its rounds (each depends on the rounds before
 # it, not on how many may follow): only its record and π_final are redone, without --force
 _LOOP_RECORD = ("policies/final", "phases/loop.json")

@@ -363,7 +363,8 @@ def failure_mode_lines(run: Path, explain: dict, space: ParamSpace, fig: Path) -
 
 
 COST_NAMES = {"falsify": "falsification (π_old)", "pi_sub": "Type-1 π_sub (Alg. 1)", "alg2": "Type-1 update (Alg. 2)",
-              "type2": "Type-2 (Alg. 3)", "baseline_A": "baseline A", "baseline_B": "baseline B",
+              "type2": "Type-2 (Alg. 3)", "checks": "replays, anchors and checks around them",
+              "baseline_A": "baseline A", "baseline_B": "baseline B",
               "measure": "D_v and returns", "campaign": "campaign on the refined policy",
               "confirmation": "confirmation campaign", "round_certificate": "round certificate (π_old, π_k, π_k+1)",
               "replays": "replays", "certify": "certificate"}
