@@ -86,12 +86,14 @@ def main() -> None:
         r_old = mean_return(env, old, nominal, seeds)
         hints = falsification_hints(run, names=env.param_space.names)
         out = {"run": run.as_posix(), "C steps": budget, "π_old return": r_old,
-               "π_old": (metrics["certificate"]["old"]["any"], 1.0),
-               "C": (metrics["certificate"]["final"]["any"], return_kept(r_old, mean_return(env, final, nominal, seeds)))}
+               "π_old": (metrics["certificate"]["old"]["any"], 1.0, r_old)}
+        r_final = mean_return(env, final, nominal, seeds)
+        out["C"] = (metrics["certificate"]["final"]["any"], return_kept(r_old, r_final), r_final)
         for kind in ("D", "L"):
             policy, steps, lam = fine_tune(cfg, old, old_critic, budget, kind, cfg.refine.seed)
             cert = certify_policy(cfg, policy, Path(args.out) / run.name / kind, progress=False, hints=hints)
-            out[kind] = (cert["any"], return_kept(r_old, mean_return(env, policy, nominal, seeds)))
+            r_kind = mean_return(env, policy, nominal, seeds)
+            out[kind] = (cert["any"], return_kept(r_old, r_kind), r_kind)
             out[f"{kind} steps"] = steps
             if lam is not None:
                 out["L λ"] = lam
@@ -102,10 +104,10 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for out in rows:
         for name in ("π_old", "C", "D", "L"):
-            cert, kept = out[name]
+            cert, kept, nominal_return = out[name]
             steps = out["C steps"] if name == "C" else out.get(f"{name} steps", "–")
             print(f"| {out['run']} | {steps} | {name} | {cert['p']:.4g} [{cert['low']:.4g}, {cert['high']:.4g}] | "
-                  f"{kept:.3f} | {kept * out['π_old return']:.4g} |")
+                  f"{kept:.3f} | {nominal_return:.4g} |")
 
 
 if __name__ == "__main__":
