@@ -69,7 +69,7 @@ from marlrefine.refine.type2 import find_saddle_states, safe_behaviour, train_ty
 from marlrefine.rl.mappo import MAPPOTrainer
 from marlrefine.rl.networks import Critic, Policy
 from marlrefine.rl.rollout import MixedStarts, every_start, nominal_draws
-from marlrefine.run_store import WALL_SECONDS, Phase, RunDir, counterexample_digest
+from marlrefine.run_store import Phase, RunDir, counterexample_digest
 from marlrefine.specs import Spec
 
 R = TypeVar("R")
@@ -365,15 +365,12 @@ class RoundContext:
 
 def run_phase(ctx: RoundContext, phase: Phase) -> Any:
     """The one resumable runner: ``phase``'s record read back from ``ctx.dir`` (its checkpoints
-    loaded) when it finished, else computed and saved with the phase's wall seconds (key
-    :data:`marlrefine.run_store.WALL_SECONDS`, read by :mod:`marlrefine.cost`); kept in
-    ``ctx.records``. None, and nothing run, when the phase's ``when(ctx)`` says the run has no such
-    phase."""
+    loaded) when it finished, else computed and saved with the phase's wall seconds (read by
+    :mod:`marlrefine.cost`); kept in ``ctx.records``. None, and nothing run, when the phase's
+    ``when(ctx)`` says the run has no such phase."""
     if phase.when is not None and not phase.when(ctx):
         return None
     if (done := ctx.dir.done(phase.name)) is not None:
-        if isinstance(done, dict):
-            done.pop(WALL_SECONDS, None)
         try:
             record = phase.record.from_json(done)
         except (KeyError, TypeError, ValueError, AttributeError, IndexError):
@@ -385,7 +382,7 @@ def run_phase(ctx: RoundContext, phase: Phase) -> Any:
         (ctx.dir.path / "phases").mkdir(parents=True, exist_ok=True)
         (ctx.dir.path / "logs").mkdir(exist_ok=True)
         record, seconds = timed(phase.compute, ctx)
-        ctx.dir.finish(phase.name, {**record.to_json(), WALL_SECONDS: round(seconds, 3)})
+        ctx.dir.finish(phase.name, record.to_json(), seconds)
     ctx.records[phase.name] = record
     return record
 

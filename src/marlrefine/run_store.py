@@ -44,8 +44,8 @@ from marlrefine.rl.networks import Architecture, Critic, Policy
 from marlrefine.rundir import digest, read_json, write_json
 
 INPUTS_FORMAT = "marlrefine-run-inputs/1"
-# the key of a phase record (phases/<name>.json) that holds the phase's wall seconds, written by
-# phases.run_phase and read by marlrefine.cost; not part of the record itself
+# the key of a phase record (phases/<name>.json) that holds the phase's wall seconds: written by
+# RunDir.finish, left out by RunDir.done (it is not part of the record), read by marlrefine.cost
 WALL_SECONDS = "wall_seconds"
 # a loop whose only changed input is max_rounds keeps its rounds (each depends on the rounds before
 # it, not on how many may follow): only its record and π_final are redone, without --force
@@ -211,10 +211,13 @@ class RunDir:
         if not f.exists():
             return None
         done: dict[str, Any] | None = read_json(f, f"delete it to recompute phase '{name}', or rerun with --force")
+        if isinstance(done, dict):  # the record itself, without the seconds finish() stored beside it
+            done.pop(WALL_SECONDS, None)
         return done
 
-    def finish(self, name: str, result: dict[str, Any]) -> dict[str, Any]:
-        write_json(self.phase_file(name), result)
+    def finish(self, name: str, result: dict[str, Any], seconds: float | None = None) -> dict[str, Any]:
+        """Save phase ``name``'s record, with the phase's wall ``seconds`` under :data:`WALL_SECONDS`."""
+        write_json(self.phase_file(name), result if seconds is None else {**result, WALL_SECONDS: round(seconds, 3)})
         return result
 
     def save_policy(self, name: str, policy: Policy, critic: Critic, **meta: Any) -> Path:
