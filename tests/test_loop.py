@@ -457,3 +457,38 @@ def test_the_anchor_of_a_finite_space_is_each_valid_start_once():
     expected = sorted(map(tuple, np.concatenate([ep.features[:, :T][mask], ep.actions[mask][:, None]], axis=1)))
     got = sorted(map(tuple, torch.cat([feats, acts[:, None].to(feats.dtype)], dim=1).numpy()))
     assert len(got) == int(mask.sum()) > 0 and got == expected
+
+
+
+@pytest.mark.parametrize("sub_init", ["old", "fresh"])
+def test_the_sub_policys_checks_are_recorded_as_its_saved_policy_replays_them(tmp_path, sub_init):
+    """[refine] sub_check_every: the Type-1 record keeps how many checked starts π_sub still
+    failed at each check. One check per iteration here, so there are as many as it ran, and the
+    first that passes is the last; the last is what the saved π_sub fails among the recoverable
+    counterexamples, replayed afresh. A copy of π_old keeps walking right for these 3 iterations
+    (it fails every start at every check); a fresh policy does not move and passes the first.
+    The report's cost table shows them."""
+    from marlrefine.builders import env_from
+    from marlrefine.records import params_array, read_counterexamples
+    from marlrefine.refine.classify import replay
+
+    cfg = grid_config(refine={"sub_check_every": 1, "sub_iterations": 3, "sub_init": sub_init},
+                      specs=[{"name": "left", "scope": "local", "formula": "always(col[i] <= 2)"}])
+    m = run_pipeline(cfg, tmp_path / "run", progress=False)
+    t1 = json.loads((tmp_path / "run" / "phases" / "type1.json").read_text())
+    initial = json.loads((tmp_path / "run" / "phases" / "initial.json").read_text())
+    checks = t1["sub_checks"]
+    recoverable_rows = np.flatnonzero(np.asarray(initial["violated"]) & (np.asarray(initial["first_violation"]) != 0))
+    assert checks["every"] == 1 and checks["starts"] == len(recoverable_rows) > 0
+    assert len(checks["failing"]) == t1["sub_iterations"] <= 3
+    assert all(0 < f <= checks["starts"] for f in checks["failing"][:-1])
+    assert t1["sub_iterations"] == 3 or checks["failing"][-1] == 0
+    env = env_from(cfg, 16)
+    cex = read_counterexamples(tmp_path / "run" / "counterexamples.json")
+    params, seeds = params_array([cex[i] for i in recoverable_rows], env.param_space.names)
+    sub = load_checkpoint(tmp_path / "run" / "policies" / "sub")[0]
+    assert int(replay(env, sub, specs_from(cfg), params, seeds).violated.sum()) == checks["failing"][-1]
+    assert checks["failing"] == ([checks["starts"]] * 3 if sub_init == "old" else [0])
+    assert m["cost"]["rounds"][0]["phases"]["pi_sub"]["checks"] == checks
+    failing = " → ".join(map(str, checks["failing"]))
+    assert f"failing at its checks, of {checks['starts']}: {failing})" in (tmp_path / "run" / "report.md").read_text()

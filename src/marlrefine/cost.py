@@ -55,7 +55,9 @@ def round_cost(directory: Path, specs: list[str], k: int, loop_rows: dict[int, d
             phases["falsify"] = falsify
     t1, t2 = _record(directory, "type1"), _record(directory, "type2")
     if t1:
-        phases["pi_sub"] = {"seconds": t1["seconds"].get("type1_sub", 0.0), "env_steps": t1["steps_sub"]}
+        phases["pi_sub"] = {"seconds": t1["seconds"].get("type1_sub", 0.0), "env_steps": t1["steps_sub"],
+                            "iterations": t1["sub_iterations"],
+                            **({"checks": t1["sub_checks"]} if t1.get("sub_checks") else {})}
         phases["alg2"] = {"seconds": t1["seconds"].get("type1_update", 0.0), "env_steps": t1["steps_update"]}
     if t2:
         phases["type2"] = {"seconds": t2["seconds"], "env_steps": t2["steps"]}

@@ -438,22 +438,35 @@ def initial_phase(ctx: RoundContext) -> Replay:
 
 
 def sub_policy_phase(ctx: RoundContext, checked: tuple[np.ndarray, np.ndarray], starts: tuple[np.ndarray, np.ndarray],
-                     specs: list[Spec] | None = None, log: str = "sub.csv") -> MAPPOTrainer:
+                     specs: list[Spec] | None = None,
+                     log: str = "sub.csv") -> tuple[MAPPOTrainer, dict[str, Any] | None]:
     """Alg. 1: π_sub trained from ``starts`` (params, seeds: the ``checked`` ones first, i.e. the
     recoverable counterexamples and the rule failures, then any predicted ones) with the penalty
     of ``specs`` (default all: φ_X), stopped early once it violates none of ``checked`` within
     ``refine_horizon`` steps, checked every ``sub_check_every`` iterations; between checks half of
-    its starts are the ones it still fails."""
+    its starts are the ones it still fails. Also the checks' history (:attr:`Type1Result.sub_checks`;
+    None without checks)."""
     rc = ctx.cfg.refine
     sub, sub_critic = ctx.sub_networks()
     sub_cfg = rc.train_config(rc.sub_iterations, ctx.cfg.train)
+    checks: dict[str, Any] | None = None
+    converged: Callable[[Policy], np.ndarray] | None = None
     if rc.sub_check_every:
         sub_cfg = replace(sub_cfg, checkpoint_every=rc.sub_check_every)
-    return train_sub_policy(ctx.train_env, sub, sub_critic, specs=ctx.train_specs if specs is None else specs,
-                            params=starts[0], seeds=starts[1], train=sub_cfg, shaping=rc.shaping,
-                            progress=ctx.progress, log_path=ctx.dir.path / "logs" / log,
-                            converged=ctx.still_failing(*checked, specs, ctx.sub_check_env) if rc.sub_check_every else None,
-                            jitter=rc.neighbourhood, std_floor=rc.sub_std)
+        failing = ctx.still_failing(*checked, specs, ctx.sub_check_env)
+        history: list[int] = []
+        checks = {"starts": len(checked[0]), "every": rc.sub_check_every, "failing": history}
+
+        def converged(policy: Policy) -> np.ndarray:
+            rows = failing(policy)
+            history.append(len(rows))
+            return rows
+
+    trainer = train_sub_policy(ctx.train_env, sub, sub_critic, specs=ctx.train_specs if specs is None else specs,
+                               params=starts[0], seeds=starts[1], train=sub_cfg, shaping=rc.shaping,
+                               progress=ctx.progress, log_path=ctx.dir.path / "logs" / log, converged=converged,
+                               jitter=rc.neighbourhood, std_floor=rc.sub_std)
+    return trainer, checks
 
 
 def ratio_update_settings(ctx: RoundContext, advantage: str) -> PolicyUpdate:
@@ -493,7 +506,7 @@ def type1_phase(ctx: RoundContext) -> Type1Result:
         anchor = type1_anchor(ctx)
         params, seeds, predicted = ctx.type1_starts(recoverable)
         starts, checked = (params, seeds), ctx.checked_starts(recoverable)
-        trainer, sub_seconds = timed(lambda: sub_policy_phase(ctx, checked, starts))
+        (trainer, sub_checks), sub_seconds = timed(lambda: sub_policy_phase(ctx, checked, starts))
         sub, sub_critic = trainer.policy, trainer.critic
         failing = ctx.still_failing(*checked)
         check = (lambda policy: not len(failing(policy))) if ctx.cfg.refine.update_check else None
@@ -505,13 +518,14 @@ def type1_phase(ctx: RoundContext) -> Type1Result:
     else:
         sub, sub_critic = ctx.start_networks(ctx.seeds.sub_init)
         (updated, updated_critic), steps, seconds, update_rounds = ctx.policies["start"], (0, 0, 0, 0), {}, None
+        sub_checks = None
     ctx.save_policy("sub", sub, sub_critic, steps=steps[0])
     ctx.save_policy("updated", updated, updated_critic, steps=steps[1])
     rules = ctx.rule_failures
     return Type1Result(*steps, seconds=seconds, after=ctx.recheck(updated), region_starts=predicted,
                        update_rounds=update_rounds,
                        rule_starts={"drawn": rules.drawn, "failing": len(rules.params), "rules": rules.rules}
-                       if rules.drawn else None, face_starts=len(ctx.face_failures[0]))
+                       if rules.drawn else None, face_starts=len(ctx.face_failures[0]), sub_checks=sub_checks)
 
 
 # --------------------------------------------------------------------------- #
@@ -638,7 +652,7 @@ def baseline_b(ctx: RoundContext) -> BaselineResult:
         if not rows.any():
             continue
         starts = (ctx.params[rows], ctx.seeds_of_cex[rows])
-        trainer = sub_policy_phase(ctx, starts, starts, specs=[spec], log=f"baseline_b_{spec.name}.csv")
+        trainer, _ = sub_policy_phase(ctx, starts, starts, specs=[spec], log=f"baseline_b_{spec.name}.csv")
         policy_b, critic_b, stats = ratio_update_phase(ctx, pol_b, (trainer.policy, trainer.critic), starts,
                                                        advantage="one", anchor=anchor, specs=[spec])
         pol_b = (policy_b, critic_b)

@@ -217,6 +217,9 @@ class Type1Result:
     # checked beside the counterexamples), and the rules drawn in
     rule_starts: dict[str, int] | None = None
     face_starts: int = 0  # [refine] face_starts: counterexamples moved onto the box's faces that π_k failed
+    # [refine] sub_check_every: π_sub's checks, {"starts": checked, "every": iterations between
+    # checks, "failing": starts still failing at each check} (the last check is at the last iteration)
+    sub_checks: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         out = {"steps_sub": self.steps_sub, "steps_update": self.steps_update,
@@ -230,6 +233,8 @@ class Type1Result:
             out["rule_starts"] = dict(self.rule_starts)
         if self.face_starts:
             out["face_starts"] = self.face_starts
+        if self.sub_checks is not None:
+            out["sub_checks"] = dict(self.sub_checks)
         return out
 
     @classmethod
@@ -239,7 +244,7 @@ class Type1Result:
                    Replay.from_json(d["after"]), int(d.get("region_starts", 0)),
                    None if rounds is None else int(rounds),
                    None if d.get("rule_starts") is None else {k: int(v) for k, v in d["rule_starts"].items()},
-                   int(d.get("face_starts", 0)))
+                   int(d.get("face_starts", 0)), None if d.get("sub_checks") is None else dict(d["sub_checks"]))
 
 
 @dataclass

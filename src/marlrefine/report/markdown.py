@@ -380,7 +380,7 @@ def cost_lines(cost: dict | None, seconds: dict) -> list[str]:
         for name, p in r["phases"].items():
             steps = "–" if p["env_steps"] is None else f"{p['env_steps']:,}"
             secs = "–" if p["seconds"] is None else f"{p['seconds']:.1f}"
-            lines.append(f"| {r['round']} | {COST_NAMES.get(name, name)} | {secs} | {steps} |")
+            lines.append(f"| {r['round']} | {COST_NAMES.get(name, name)}{sub_checks_text(p)} | {secs} | {steps} |")
     for name, p in cost["run"].items():
         lines.append(f"| – | {COST_NAMES.get(name, name)} | {p['seconds']:.1f} | – |")
     t = cost["total"]
@@ -389,6 +389,19 @@ def cost_lines(cost: dict | None, seconds: dict) -> list[str]:
               f"Refinement env steps (π_sub + Alg. 2 + Type-2) per round: {per_round}. D_v, the replays and the "
               "certificate's rollouts are not counted in env steps."]
     return lines
+
+
+def sub_checks_text(phase: dict) -> str:
+    """π_sub's iterations and its checks (``[refine] sub_check_every``) for the cost table: how
+    many of the checked starts it still failed at each, e.g. " (50 iterations; failing at its
+    checks, of 21: 9 → 4 → 3 → 3 → 2)"; "" for any other phase or a run made before."""
+    if "iterations" not in phase:
+        return ""
+    n = phase["iterations"]
+    iterations = f"{n} iteration{'' if n == 1 else 's'}"
+    if not (checks := phase.get("checks")):
+        return f" ({iterations})"
+    return f" ({iterations}; failing at its checks, of {checks['starts']}: " + " → ".join(map(str, checks["failing"])) + ")"
 
 
 def figures_text(p: dict, name: str) -> str:
