@@ -143,13 +143,13 @@ def test_a_killed_sweep_worker_is_retried_and_the_store_stays_consistent(ray_clu
         cfg, str(tmp_path / "policy"), tmp_path / "ray", seeds=1, methods=("random",), specs=(spec,),
         parallel=ParallelConfig("ray", 1), progress=False)))
     sweep.start()
-    deadline = time.time() + 120
+    deadline = time.time() + 300  # liveness bounds, not timings: a loaded 2-core machine needs minutes
     while time.time() < deadline and not (store.exists() and len(store.read_bytes().splitlines()) >= 6):
         time.sleep(0.05)
     assert store.exists(), "the campaign never started writing"
     first_pid = int(pid_file.read_text())
     os.kill(first_pid, signal.SIGKILL)
-    sweep.join(timeout=300)
+    sweep.join(timeout=900)  # Ray restarts the worker and reruns the task (over 300 s once, with 3 jobs on 2 cores)
     assert not sweep.is_alive() and result["tasks"] == {"done": 1, "failed": 0}
     assert int(pid_file.read_text()) != first_pid  # a new worker process ran the retry
     records = read_records(store)
