@@ -394,7 +394,8 @@ def cost_lines(cost: dict | None, seconds: dict) -> list[str]:
 def sub_checks_text(phase: dict) -> str:
     """π_sub's iterations and its checks (``[refine] sub_check_every``) for the cost table: how
     many of the checked starts it still failed at each, e.g. " (50 iterations; failing at its
-    checks, of 21: 9 → 4 → 3 → 3 → 2)"; "" for any other phase or a run made before."""
+    checks, of 21: 9 → 4 → 3 → 3 → 2)", or only its iterations without checks (or in a run
+    recorded before them); "" for any other phase."""
     if "iterations" not in phase:
         return ""
     n = phase["iterations"]
