@@ -459,7 +459,6 @@ def test_the_anchor_of_a_finite_space_is_each_valid_start_once():
     assert len(got) == int(mask.sum()) > 0 and got == expected
 
 
-
 @pytest.mark.parametrize("sub_init", ["old", "fresh"])
 def test_the_sub_policys_checks_are_recorded_as_its_saved_policy_replays_them(tmp_path, sub_init):
     """[refine] sub_check_every: the Type-1 record keeps how many checked starts π_sub still

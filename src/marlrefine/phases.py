@@ -449,13 +449,11 @@ def sub_policy_phase(ctx: RoundContext, checked: tuple[np.ndarray, np.ndarray], 
     rc = ctx.cfg.refine
     sub, sub_critic = ctx.sub_networks()
     sub_cfg = rc.train_config(rc.sub_iterations, ctx.cfg.train)
-    checks: dict[str, Any] | None = None
+    history: list[int] = []  # starts still failing at each check
     converged: Callable[[Policy], np.ndarray] | None = None
     if rc.sub_check_every:
         sub_cfg = replace(sub_cfg, checkpoint_every=rc.sub_check_every)
         failing = ctx.still_failing(*checked, specs, ctx.sub_check_env)
-        history: list[int] = []
-        checks = {"starts": len(checked[0]), "every": rc.sub_check_every, "failing": history}
 
         def converged(policy: Policy) -> np.ndarray:
             rows = failing(policy)
@@ -466,6 +464,7 @@ def sub_policy_phase(ctx: RoundContext, checked: tuple[np.ndarray, np.ndarray], 
                                params=starts[0], seeds=starts[1], train=sub_cfg, shaping=rc.shaping,
                                progress=ctx.progress, log_path=ctx.dir.path / "logs" / log, converged=converged,
                                jitter=rc.neighbourhood, std_floor=rc.sub_std)
+    checks = {"starts": len(checked[0]), "every": rc.sub_check_every, "failing": history} if rc.sub_check_every else None
     return trainer, checks
 
 
