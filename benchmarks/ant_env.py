@@ -1,15 +1,19 @@
 """The walled ant's step: its floor-load bookkeeping and observations, before and now.
 
-Two changes to ``envs.ant.WalledAnt``, with the same arithmetic:
+Three changes to ``envs.ant.WalledAnt``, with the same arithmetic:
 
 - the floor load of each physics substep finds the leg geoms touching the floor through a
   per-geom lookup (``geom_sides``) instead of two ``np.isin`` calls a substep;
 - ``step`` uses the observations MaMuJoCo's step has just built for the new state, instead of
-  building them a second time.
+  building them a second time;
+- (2026-12-24) MaMuJoCo's per-agent observation builder and its action map, Python loops over
+  the agents' joints and bodies, are replaced by the one gather + clip and the one scatter they
+  amount to (``observation_gather``, ``action_scatter``).
 
-Two ants step the same seeded random actions (a reset where an episode ends), one with the
-bookkeeping as it was patched back in, alternated in chunks in one process: steps per second,
-their ratio, and whether every observation, reward and load was identical.
+Three ants step the same seeded random actions (a reset where an episode ends), alternated in
+chunks in one process: the first with all three undone ("d80e7ca"), the second with the last
+one undone (MaMuJoCo's own maps), the third as shipped. Steps per second, the speed-ups, and
+whether every observation, reward and load was identical.
 
 Usage: python benchmarks/ant_env.py [--steps 2000] [--chunks 4]
 """
@@ -42,8 +46,16 @@ def isin_floor_load(model, data, floor, left, right, force):
     return float(total_l), float(total_r)
 
 
+def with_mamujoco_maps(env: WalledAnt) -> WalledAnt:
+    """``env`` with MaMuJoCo's own observation builder and action map (the instance's overrides gone)."""
+    for name in ("_get_obs", "map_local_actions_to_global_action"):
+        env.env.__dict__.pop(name, None)
+    return env
+
+
 def as_before(env: WalledAnt) -> WalledAnt:
-    """``env`` with the substeps' isin lookup and a second observation build per step."""
+    """``env`` with the substeps' isin lookup, a second observation build per step and MaMuJoCo's maps."""
+    with_mamujoco_maps(env)
     def substeps(sim, ctrl, n_frames):
         sim.data.ctrl[:] = ctrl
         best = np.zeros(2)
@@ -74,7 +86,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--chunks", type=int, default=4)
     args = ap.parse_args()
-    envs = {"before": as_before(WalledAnt(reset_noise=0.0)), "now": WalledAnt(reset_noise=0.0)}
+    envs = {"d80e7ca": as_before(WalledAnt(reset_noise=0.0)), "maps": with_mamujoco_maps(WalledAnt(reset_noise=0.0)),
+            "now": WalledAnt(reset_noise=0.0)}
     space = envs["now"].action_space(envs["now"].possible_agents[0])
     actions = np.random.default_rng(0).uniform(space.low, space.high, (args.steps, 2) + space.shape)
     traces: dict[str, list] = {name: [] for name in envs}
@@ -84,12 +97,16 @@ def main() -> None:
     for chunk in np.array_split(actions, args.chunks):
         for name, env in envs.items():
             rates[name].append(run(env, chunk, traces[name]))
-    same = all(all(np.array_equal(x, y) for x, y in zip(a, b)) for a, b in zip(*traces.values()))
-    before, now = (float(np.median(v)) for v in rates.values())
+    now_trace = traces["now"]
+    same = all(all(all(np.array_equal(x, y) for x, y in zip(a, b)) for a, b in zip(traces[name], now_trace))
+               for name in ("d80e7ca", "maps"))
+    before, maps, now = (float(np.median(rates[name])) for name in ("d80e7ca", "maps", "now"))
     print(f"WalledAnt, {args.steps} steps of seeded random actions, {args.chunks} alternated chunks:")
-    print("| before (isin, observations built twice) | now | speed-up | identical steps |")
-    print("|---|---|---|---|")
-    print(f"| {before:,.0f} steps/s | {now:,.0f} steps/s | {now / before:.2f} x | {same} |")
+    print("| d80e7ca (isin, observations built twice, MaMuJoCo's maps) | MaMuJoCo's maps | now "
+          "| now / MaMuJoCo's maps | now / d80e7ca | identical steps |")
+    print("|---|---|---|---|---|---|")
+    print(f"| {before:,.0f} steps/s | {maps:,.0f} steps/s | {now:,.0f} steps/s | {now / maps:.2f} x "
+          f"| {now / before:.2f} x | {same} |")
 
 
 if __name__ == "__main__":

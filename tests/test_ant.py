@@ -39,6 +39,33 @@ def test_walls_untouched_give_stock_ant_bit_for_bit():
     assert load > 1.0  # both sides' legs carried the ant at some step
 
 
+def test_the_observation_gather_and_action_scatter_are_mamujocos_own_maps_bit_for_bit():
+    """Ours replaces MaMuJoCo's per-agent observation builder and action map by one gather+clip
+    and one scatter; over random episodes both give exactly what MaMuJoCo's own methods give,
+    including the clipped contact forces."""
+    from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv
+
+    env = WalledAnt()
+    assert env._obs_gather is not None and env._action_slots is not None  # the fast maps are in use
+    index, low, high, _ = env._obs_gather
+    rng = np.random.default_rng(1)
+    env.reset(seed=1)
+    clipped = 0
+    for t in range(600):
+        act = {a: rng.uniform(-1, 1, 4).astype(np.float32) for a in env.possible_agents}
+        ours, stock = env._global_action(act), MultiAgentMujocoEnv.map_local_actions_to_global_action(env.env, act)
+        assert ours.dtype == stock.dtype and np.array_equal(ours, stock)
+        env.step(act)
+        ours, stock = env._mamujoco_obs(), MultiAgentMujocoEnv._get_obs(env.env)
+        assert all(ours[a].dtype == stock[a].dtype and np.array_equal(ours[a], stock[a]) for a in stock)
+        d = env.sim.data
+        source = np.concatenate([d.qpos, d.qvel, d.cfrc_ext.ravel()])[index]
+        clipped += int(((source > high) | (source < low)).sum())
+        if not env.agents:
+            env.reset(seed=t)
+    assert clipped > 0  # the clip bounds were exercised
+
+
 def test_agent0_drives_the_left_legs_and_sees_its_own_wall():
     env = WalledAnt()
     env.reset(seed=0)

@@ -88,3 +88,22 @@ def test_an_episodes_values_are_the_same_collected_alone_or_in_an_odd_batch():
         assert together.lengths[k] == n
         assert np.array_equal(together.values[k, : n + 1], alone.values[0, : n + 1]), k
         assert (together.values[k, n + 1:] == together.values[k, n]).all()  # frozen after the end
+
+
+def test_a_large_forward_pass_in_blocks_gives_each_row_what_a_small_batch_gives():
+    """forward_in_blocks (the critic over a whole collection) splits the rows into padded blocks;
+    each row's value is bit for bit the one it gets in a batch of 64, across block edges and in
+    the padded last block."""
+    import torch
+
+    from marlrefine.rl.networks import FORWARD_BLOCK, Critic, forward_in_blocks
+
+    critic = Critic(Architecture(obs_dim=11, state_dim=36, n_agents=3, action=ActionSpec("discrete", n=5)))
+    n = 2 * FORWARD_BLOCK + 37
+    rows = torch.as_tensor(np.random.default_rng(0).normal(size=(n, 39)).astype(np.float32))
+    with torch.inference_mode():
+        blocked = forward_in_blocks(critic, rows)
+        assert blocked.shape == (n,)
+        for start in (0, FORWARD_BLOCK - 32, FORWARD_BLOCK, 2 * FORWARD_BLOCK - 64, n - 64):
+            small = critic(rows[start:start + 64])
+            assert torch.equal(blocked[start:start + 64], small), start

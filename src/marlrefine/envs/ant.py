@@ -27,6 +27,12 @@ deterministic (a test).
 so that an agent can see the walls: its own wall's margin, the other wall's margin (both m) and
 the lateral velocity towards its own wall (m/s).
 
+MaMuJoCo builds each agent's observation in a Python loop over its joints and bodies, and its
+joint action in another; :func:`observation_gather` and :func:`action_scatter` find, once, the
+gather (with its ±1 clip of the contact forces) and the scatter they amount to, and the env uses
+those. The result is bit-identical (checked on random data when built, and by a test against
+MaMuJoCo's own methods); an ant rollout runs about 10 % faster.
+
 **Episode end.** Gymnasium's unhealthy test (torso z outside [0.2, 1.0]) and, as in
 Safe-MaMuJoCo, the ant toppling (``up_z < −0.7``); otherwise the horizon.
 
@@ -160,6 +166,62 @@ def _floor_load(model, data, floor: int, side: np.ndarray, force: np.ndarray) ->
     return float(total[1]), float(total[2])
 
 
+_PROBE_BOUND = 1e3  # beyond every clip bound MaMuJoCo's Ant observations apply (±1 on cfrc_ext)
+
+
+def observation_gather(env) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """MaMuJoCo's per-agent observations (``obsk.build_obs``, a Python loop over the agents' joints
+    and bodies) as one gather and one clip of ``[qpos, qvel, cfrc_ext]``: the index (n,) into that
+    vector, the clip bounds (n,) and where each agent's part ends, or None where the observation is
+    not such a gather.
+
+    Found by probing build_obs with data whose every entry is distinct and inside (0, 1), then
+    beyond ±:data:`_PROBE_BOUND`; then checked, bit for bit, on random data (MaMuJoCo builds its
+    global-state map the same way, ``map_local_observations_to_global_state``)."""
+    from types import SimpleNamespace
+
+    from gymnasium_robotics.envs.multiagent_mujoco.obsk import build_obs
+
+    data = env.single_agent_env.unwrapped.data
+    shapes = (data.qpos.shape, data.qvel.shape, data.cfrc_ext.shape)
+    cuts = np.cumsum([int(np.prod(sh)) for sh in shapes])
+
+    def built(values: np.ndarray) -> np.ndarray:
+        q, v, c = np.split(values, cuts[:2])
+        fake = SimpleNamespace(qpos=q, qvel=v, cfrc_ext=c.reshape(shapes[2]))
+        return np.concatenate([build_obs(fake, env.k_dicts[i], env.local_categories, env.mujoco_globals,
+                                         env.global_categories) for i in range(len(env.possible_agents))])
+
+    n = int(cuts[-1])
+    scale = 2.0 ** np.ceil(np.log2(n + 2))  # (k + 1) / scale: exact, distinct and inside (0, 1)
+    try:
+        index = np.rint(built((np.arange(n) + 1) / scale) * scale).astype(np.int64) - 1
+        high = built(np.full(n, _PROBE_BOUND))
+        low = built(np.full(n, -_PROBE_BOUND))
+        ends = np.cumsum([len(build_obs(data, env.k_dicts[i], env.local_categories, env.mujoco_globals,
+                                        env.global_categories)) for i in range(len(env.possible_agents))])
+        probe = np.random.default_rng(0).normal(scale=5.0, size=n)
+    except (AttributeError, IndexError, TypeError, ValueError):  # build_obs reads more than these fields
+        return None
+    high, low = np.where(high < _PROBE_BOUND, high, np.inf), np.where(low > -_PROBE_BOUND, low, -np.inf)
+    if index.min() < 0 or index.max() >= n or ends[-1] != len(index):
+        return None
+    if not np.array_equal(np.clip(probe[index], low, high), built(probe)):
+        return None
+    return index, low, high, ends[:-1]
+
+
+def action_scatter(env) -> np.ndarray | None:
+    """Where each agent's action entries go in the single-agent action, in agent order (MaMuJoCo's
+    ``map_local_actions_to_global_action`` as one scatter), or None where they do not cover it once."""
+    try:
+        slots = np.array([node.act_ids for part in env.agent_action_partitions for node in part], dtype=np.int64)
+    except (AttributeError, TypeError, ValueError):
+        return None
+    n = env.single_agent_env.action_space.shape[0]
+    return slots if np.array_equal(np.sort(slots), np.arange(n)) else None
+
+
 def _mamujoco():
     """MaMuJoCo, imported without the notice about Adroit envs that gymnasium_robotics prints."""
     import contextlib
@@ -210,6 +272,13 @@ class WalledAnt(ParallelEnv):
         self.recent = np.zeros((self.load_window, 2))
         self._steps = 0
         self.sim._step_mujoco_simulation = types.MethodType(self._substeps, self.sim)
+        # MaMuJoCo's observation and action maps, each as one array op (bit for bit the same; a test)
+        self._obs_gather = observation_gather(self.env)
+        if self._obs_gather is not None:
+            self.env._get_obs = self._mamujoco_obs
+        self._action_slots = action_scatter(self.env)
+        if self._action_slots is not None:
+            self.env.map_local_actions_to_global_action = self._global_action
         self.observation_spaces = {}
         for a in self.possible_agents:
             box = self.env.observation_space(a)
@@ -229,6 +298,21 @@ class WalledAnt(ParallelEnv):
             best = np.maximum(best, _floor_load(sim.model, sim.data, self.floor, self.geom_side, self._force))
         mujoco.mj_rnePostConstraint(sim.model, sim.data)
         self.step_load = best
+
+    def _mamujoco_obs(self) -> dict[str, np.ndarray]:
+        """What MaMuJoCo's ``_get_obs`` returns, from :func:`observation_gather`'s map."""
+        assert self._obs_gather is not None  # installed only with its map
+        d = self.sim.data
+        index, low, high, ends = self._obs_gather
+        flat = np.clip(np.concatenate([d.qpos, d.qvel, d.cfrc_ext.ravel()])[index], low, high)
+        return dict(zip(self.possible_agents, np.split(flat, ends)))
+
+    def _global_action(self, actions: dict[str, np.ndarray]) -> np.ndarray:
+        """What MaMuJoCo's ``map_local_actions_to_global_action`` returns, from :func:`action_scatter`."""
+        assert self._action_slots is not None  # installed only with its map
+        out = np.empty(len(self._action_slots))
+        out[self._action_slots] = np.concatenate([np.asarray(actions[a]).reshape(-1) for a in self.possible_agents])
+        return out
 
     # -- exact state (snapshots without replay) --------------------------------- #
     def _time_limit(self):

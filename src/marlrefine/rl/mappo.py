@@ -119,7 +119,8 @@ def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) 
     assert ep.values is not None  # gae checked it
     T = ep.actions.shape[1]
     mask = ep.active[:, :T]
-    cf = critic.features(ep.states[:, :T], ep.obs[:, :T], ep.features[:, :T])
+    steps = mask.any(axis=-1)  # (B,T) the steps someone acts at: the critic's inputs are built on those alone
+    cf = critic.features(ep.states[:, :T][steps], ep.obs[:, :T][steps], ep.features[:, :T][steps])
     t = torch.as_tensor
     return Samples(
         features=t(np.ascontiguousarray(ep.features[:, :T][mask])),
@@ -127,7 +128,7 @@ def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) 
         behaviour_log_prob=t((ep.log_probs if ep.behaviour_log_probs is None else ep.behaviour_log_probs)[mask]),
         advantages=t(adv[mask].astype(np.float32)),
         returns=t(ret[mask].astype(np.float32)),
-        critic_features=t(np.ascontiguousarray(cf[mask])),
+        critic_features=t(np.ascontiguousarray(cf[mask[steps]])),
         old_values=t(ep.values[:, :T][mask].astype(np.float32)),
         proximal_log_prob=None if ep.behaviour_log_probs is None else t(ep.log_probs[mask]),
     )

@@ -29,7 +29,7 @@ import torch
 
 from marlrefine.envs.base import ParamSpace, VecEnv
 from marlrefine.errors import EnvError
-from marlrefine.rl.networks import Critic, Policy, padded_rows
+from marlrefine.rl.networks import Critic, Policy, forward_in_blocks
 from marlrefine.specs import Spec
 
 
@@ -452,8 +452,8 @@ def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs
 
 
 def critic_values(critic: Critic, ep: Episodes) -> np.ndarray:
-    """V(s_t) (B,T+1,M) of every episode's states s_0..s_len, computed on those rows alone (padded to
-    a multiple of ROW_BLOCK, batch-invariant as :meth:`Policy.act` is); after an episode's end its
+    """V(s_t) (B,T+1,M) of every episode's states s_0..s_len, computed on those rows alone (in
+    padded blocks, batch-invariant as :meth:`Policy.act` is); after an episode's end its
     last value repeats, as its frozen state gives it. A refilled or early-ending batch is mostly
     frozen rows, which are not run through the critic."""
     T1, lengths = ep.obs.shape[1], ep.lengths
@@ -461,7 +461,7 @@ def critic_values(critic: Critic, ep: Episodes) -> np.ndarray:
     cf = critic.features(ep.states[kept], ep.obs[kept], ep.features[kept])  # (n, M, D)
     n, M = cf.shape[:2]
     rows = torch.as_tensor(cf.reshape(n * M, -1))
-    flat = critic(padded_rows(rows))[: n * M].numpy().reshape(n, M)
+    flat = forward_in_blocks(critic, rows).numpy().reshape(n, M)
     first = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])  # each episode's s_0 in ``flat``
     return flat[first[:, None] + np.minimum(np.arange(T1)[None, :], lengths[:, None])]
 
