@@ -31,7 +31,7 @@ MaMuJoCo builds each agent's observation in a Python loop over its joints and bo
 joint action in another; :func:`observation_gather` and :func:`action_scatter` find, once, the
 gather (with its ±1 clip of the contact forces) and the scatter they amount to, and the env uses
 those. The result is bit-identical (checked on random data when built, and by a test against
-MaMuJoCo's own methods); an ant rollout runs about 10 % faster.
+MaMuJoCo's own methods); the shipped policy's collections run 1.1–1.3× faster (BENCHMARKS.md).
 
 **Episode end.** Gymnasium's unhealthy test (torso z outside [0.2, 1.0]) and, as in
 Safe-MaMuJoCo, the ant toppling (``up_z < −0.7``); otherwise the horizon.
