@@ -64,6 +64,9 @@ def test_the_observation_gather_and_action_scatter_are_mamujocos_own_maps_bit_fo
         if not env.agents:
             env.reset(seed=t)
     assert clipped > 0  # the clip bounds were exercised
+    nan = {a: np.full(4, np.nan, np.float32) for a in env.possible_agents}
+    with pytest.raises(EnvError, match="NaN action"):
+        env.step(nan)
 
 
 def test_agent0_drives_the_left_legs_and_sees_its_own_wall():

@@ -312,6 +312,8 @@ class WalledAnt(ParallelEnv):
         assert self._action_slots is not None  # installed only with its map
         out = np.empty(len(self._action_slots))
         out[self._action_slots] = np.concatenate([np.asarray(actions[a]).reshape(-1) for a in self.possible_agents])
+        if np.isnan(out).any():  # MaMuJoCo asserts this; one line instead of its traceback
+            raise EnvError("ant: a NaN action; the policy's outputs are not finite (check its checkpoint)")
         return out
 
     # -- exact state (snapshots without replay) --------------------------------- #
