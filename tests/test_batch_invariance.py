@@ -107,3 +107,5 @@ def test_a_large_forward_pass_in_blocks_gives_each_row_what_a_small_batch_gives(
         for start in (0, FORWARD_BLOCK - 32, FORWARD_BLOCK, 2 * FORWARD_BLOCK - 64, n - 64):
             small = critic(rows[start:start + 64])
             assert torch.equal(blocked[start:start + 64], small), start
+        assert torch.equal(forward_in_blocks(critic, rows[:100]), blocked[:100])  # one block
+        assert forward_in_blocks(critic, rows[:0]).shape == (0,)

@@ -126,9 +126,11 @@ FORWARD_BLOCK = 4096  # rows per block of a large forward pass (a multiple of RO
 def forward_in_blocks(net: nn.Module, rows: torch.Tensor) -> torch.Tensor:
     """``net`` on ``rows`` (n, …), :data:`FORWARD_BLOCK` padded rows at a time: every row's output
     is the one a single padded pass gives, bit for bit (each block is a multiple of
-    :data:`ROW_BLOCK` rows), while a block's activations stay in cache (a critic's pass over the
-    500 K rows of a CACC collection runs about 4× faster than in one piece)."""
+    :data:`ROW_BLOCK` rows), while a block's activations stay in cache (the critic's values of a
+    CACC collection, 110 K rows, 2.3–2.7× faster than in one piece: benchmarks/critic_blocks.py)."""
     padded = padded_rows(rows)
+    if len(padded) <= FORWARD_BLOCK:  # one block (or none)
+        return net(padded)[: rows.shape[0]]
     out = torch.cat([net(padded[i:i + FORWARD_BLOCK]) for i in range(0, len(padded), FORWARD_BLOCK)])
     return out[: rows.shape[0]]
 
