@@ -15,6 +15,7 @@ Usage: python benchmarks/critic_blocks.py [--repeats 5]
 
 import argparse
 import time
+from unittest import mock
 
 import numpy as np
 import torch
@@ -22,20 +23,15 @@ import torch
 from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config
 from marlrefine.experiment import architecture_for, new_networks
+from marlrefine.rl import rollout
 from marlrefine.rl.mappo import episodes_to_samples
 from marlrefine.rl.networks import padded_rows
-from marlrefine.rl.rollout import NominalStarts, collect_episodes, critic_values
+from marlrefine.rl.rollout import NominalStarts, collect_episodes, critic_inputs, critic_values
 
 
-def one_pass_values(critic, ep) -> np.ndarray:
-    """critic_values as it was: the critic on all rows in one padded pass."""
-    T1, lengths = ep.obs.shape[1], ep.lengths
-    kept = np.arange(T1)[None, :] <= lengths[:, None]
-    cf = critic.features(ep.states[kept], ep.obs[kept], ep.features[kept])
-    n, M = cf.shape[:2]
-    flat = critic(padded_rows(torch.as_tensor(cf.reshape(n * M, -1))))[: n * M].numpy().reshape(n, M)
-    first = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])
-    return flat[first[:, None] + np.minimum(np.arange(T1)[None, :], lengths[:, None])]
+def one_pass(net, rows):
+    """The critic's pass as it was: all rows in one padded piece (patched in for ``forward_in_blocks``)."""
+    return net(padded_rows(rows))[: rows.shape[0]]
 
 
 def padded_critic_features(critic, ep) -> np.ndarray:
@@ -46,11 +42,10 @@ def padded_critic_features(critic, ep) -> np.ndarray:
 
 
 def acting_steps_critic_features(critic, ep) -> np.ndarray:
-    """episodes_to_samples' critic inputs now: built on the steps someone acts at, then masked."""
-    T = ep.actions.shape[1]
-    mask = ep.active[:, :T]
+    """episodes_to_samples' critic inputs now (``critic_inputs`` on the acting steps), then masked."""
+    mask = ep.active[:, :ep.actions.shape[1]]
     steps = mask.any(axis=-1)
-    return critic.features(ep.states[:, :T][steps], ep.obs[:, :T][steps], ep.features[:, :T][steps])[mask[steps]]
+    return critic_inputs(critic, ep, steps)[mask[steps]]
 
 
 def seconds(fn, repeats: int):
@@ -74,7 +69,8 @@ def main() -> None:
         ep = collect_episodes(env, policy, NominalStarts(), np.random.default_rng(0), torch.Generator().manual_seed(0),
                               critic=critic, specs=specs_from(cfg), refill_steps=env.horizon, cut=True)
         rows = int((ep.lengths + 1).sum()) * env.n_agents
-        old_v, old = seconds(lambda: one_pass_values(critic, ep), args.repeats)
+        with mock.patch.object(rollout, "forward_in_blocks", one_pass):
+            old_v, old = seconds(lambda: critic_values(critic, ep), args.repeats)
         new_v, new = seconds(lambda: critic_values(critic, ep), args.repeats)
     old_f, old_cf = seconds(lambda: padded_critic_features(critic, ep), args.repeats)
     new_f, new_cf = seconds(lambda: acting_steps_critic_features(critic, ep), args.repeats)

@@ -186,29 +186,27 @@ def observation_gather(env) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     shapes = (data.qpos.shape, data.qvel.shape, data.cfrc_ext.shape)
     cuts = np.cumsum([int(np.prod(sh)) for sh in shapes])
 
-    def built(values: np.ndarray) -> np.ndarray:
+    def built(values: np.ndarray) -> list[np.ndarray]:  # every agent's observation of these values
         q, v, c = np.split(values, cuts[:2])
         fake = SimpleNamespace(qpos=q, qvel=v, cfrc_ext=c.reshape(shapes[2]))
-        return np.concatenate([build_obs(fake, env.k_dicts[i], env.local_categories, env.mujoco_globals,
-                                         env.global_categories) for i in range(len(env.possible_agents))])
+        return [build_obs(fake, env.k_dicts[i], env.local_categories, env.mujoco_globals, env.global_categories)
+                for i in range(len(env.possible_agents))]
 
     n = int(cuts[-1])
     scale = 2.0 ** np.ceil(np.log2(n + 2))  # (k + 1) / scale: exact, distinct and inside (0, 1)
+    probe = np.random.default_rng(0).normal(scale=5.0, size=n)
     try:
-        index = np.rint(built((np.arange(n) + 1) / scale) * scale).astype(np.int64) - 1
-        high = built(np.full(n, _PROBE_BOUND))
-        low = built(np.full(n, -_PROBE_BOUND))
-        ends = np.cumsum([len(build_obs(data, env.k_dicts[i], env.local_categories, env.mujoco_globals,
-                                        env.global_categories)) for i in range(len(env.possible_agents))])
-        probe = np.random.default_rng(0).normal(scale=5.0, size=n)
+        coded = built((np.arange(n) + 1) / scale)
+        high = np.concatenate(built(np.full(n, _PROBE_BOUND)))
+        low = np.concatenate(built(np.full(n, -_PROBE_BOUND)))
+        checked = np.concatenate(built(probe))
     except (AttributeError, IndexError, TypeError, ValueError):  # build_obs reads more than these fields
         return None
+    index = np.rint(np.concatenate(coded) * scale).astype(np.int64) - 1
     high, low = np.where(high < _PROBE_BOUND, high, np.inf), np.where(low > -_PROBE_BOUND, low, -np.inf)
-    if index.min() < 0 or index.max() >= n or ends[-1] != len(index):
+    if index.min() < 0 or index.max() >= n or not np.array_equal(np.clip(probe[index], low, high), checked):
         return None
-    if not np.array_equal(np.clip(probe[index], low, high), built(probe)):
-        return None
-    return index, low, high, ends[:-1]
+    return index, low, high, np.cumsum([len(part) for part in coded])[:-1]
 
 
 def action_scatter(env) -> np.ndarray | None:

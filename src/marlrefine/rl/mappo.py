@@ -22,7 +22,7 @@ from marlrefine.envs.base import VecEnv
 from marlrefine.ranges import COUNT, COUNT0, FRACTION, SIZE, Range, check_ranges
 from marlrefine.rl.networks import Critic, Policy
 from marlrefine.rl.ppo import PPOConfig, Samples, make_optimizer, ppo_update
-from marlrefine.rl.rollout import Episodes, RewardShaping, StartProvider, collect_episodes, gae
+from marlrefine.rl.rollout import Episodes, RewardShaping, StartProvider, collect_episodes, critic_inputs, gae
 from marlrefine.specs import Spec
 
 LOG_FIELDS = ("iteration", "env_steps", "episodes", "mean_return", "mean_shaped_return", "success_rate",
@@ -119,8 +119,8 @@ def episodes_to_samples(ep: Episodes, gamma: float, lam: float, critic: Critic) 
     assert ep.values is not None  # gae checked it
     T = ep.actions.shape[1]
     mask = ep.active[:, :T]
-    steps = mask.any(axis=-1)  # (B,T) the steps someone acts at: the critic's inputs are built on those alone
-    cf = critic.features(ep.states[:, :T][steps], ep.obs[:, :T][steps], ep.features[:, :T][steps])
+    steps = np.asarray(mask.any(axis=-1))  # (B,T) the steps someone acts at
+    cf = critic_inputs(critic, ep, steps)
     t = torch.as_tensor
     return Samples(
         features=t(np.ascontiguousarray(ep.features[:, :T][mask])),

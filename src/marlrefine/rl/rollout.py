@@ -451,6 +451,14 @@ def _as_episodes(raw: dict, M: int, policy: Policy, critic: Critic | None, specs
     return ep
 
 
+def critic_inputs(critic: Critic, ep: Episodes, steps: np.ndarray) -> np.ndarray:
+    """The critic's inputs (n, M, D) at the n steps where ``steps`` ((B, T') bool over each
+    episode's first T' states) is set, in (b, t) order: built on those steps alone, not on the
+    padded batch."""
+    T = steps.shape[1]
+    return critic.features(ep.states[:, :T][steps], ep.obs[:, :T][steps], ep.features[:, :T][steps])
+
+
 def critic_values(critic: Critic, ep: Episodes) -> np.ndarray:
     """V(s_t) (B,T+1,M) of every episode's states s_0..s_len, computed on those rows alone (in
     padded blocks, batch-invariant as :meth:`Policy.act` is); after an episode's end its
@@ -458,7 +466,7 @@ def critic_values(critic: Critic, ep: Episodes) -> np.ndarray:
     frozen rows, which are not run through the critic."""
     T1, lengths = ep.obs.shape[1], ep.lengths
     kept = np.arange(T1)[None, :] <= lengths[:, None]  # s_0 .. s_len
-    cf = critic.features(ep.states[kept], ep.obs[kept], ep.features[kept])  # (n, M, D)
+    cf = critic_inputs(critic, ep, kept)  # (n, M, D)
     n, M = cf.shape[:2]
     rows = torch.as_tensor(cf.reshape(n * M, -1))
     flat = forward_in_blocks(critic, rows).numpy().reshape(n, M)
