@@ -127,7 +127,7 @@ def forward_in_blocks(net: nn.Module, rows: torch.Tensor) -> torch.Tensor:
     """``net`` on ``rows`` (n, …), :data:`FORWARD_BLOCK` padded rows at a time: every row's output
     is the one a single padded pass gives, bit for bit (each block is a multiple of
     :data:`ROW_BLOCK` rows), while a block's activations stay in cache (the critic's values of a
-    CACC collection, 110 K rows, about 2× faster than in one piece: benchmarks/critic_blocks.py)."""
+    CACC collection, 110 K rows, 1.8–2.6× faster than in one piece: benchmarks/critic_blocks.py)."""
     padded = padded_rows(rows)
     starts = range(0, max(len(padded), 1), FORWARD_BLOCK)  # one (empty) block for no rows
     return torch.cat([net(padded[i:i + FORWARD_BLOCK]) for i in starts])[: rows.shape[0]]
