@@ -50,8 +50,8 @@ demo-gridworld: $(STAMP)
 egl:
 	@ldconfig -p | grep -q 'libEGL.so.1' || (apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0)
 
-# The walled multi-agent Ant: the shipped policy, then the whole loop (60 min 15 s from a fresh
-# clone at eb803ca, 2026-12-24; docs/cost.md)
+# The walled multi-agent Ant: the shipped policy, then the whole loop (60 min 8 s from a fresh
+# clone at 08a124d, 2026-12-24; docs/cost.md)
 demo-ant: $(STAMP) egl
 	$(VENV)/bin/marlrefine evaluate --policy policies/ant --config configs/ant.toml --episodes 200
 	$(VENV)/bin/marlrefine run configs/ant.toml --out runs/demo/ant

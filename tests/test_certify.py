@@ -9,7 +9,7 @@ import pytest
 from conftest import POLICY, grid_config, one_line_error
 from marlrefine.builders import env_from, specs_from
 from marlrefine.certify.campaign import certify_policy
-from marlrefine.certify.estimate import Proposal, clopper_pearson, cross_entropy_fit
+from marlrefine.certify.estimate import Proposal, clopper_pearson, cross_entropy_fit, weighted_interval
 from marlrefine.cli import main
 from marlrefine.config import CertifyConfig
 from marlrefine.envs.gridworld import solve_gridworld
@@ -88,6 +88,18 @@ def test_clopper_pearson_is_exact_at_the_ends():
     assert clopper_pearson(0, 10)[0] == 0.0 and clopper_pearson(10, 10)[1] == 1.0
     low, high = clopper_pearson(5, 100)
     assert 0.016 < low < 0.017 and 0.112 < high < 0.113  # the textbook 95 % interval for 5/100
+
+
+def test_weighted_estimate_stays_a_probability_where_nearly_every_start_fails():
+    # importance weights above 1 on violations (a proposal thinner than the prior there) make the
+    # unbiased mean exceed 1; the reported estimate is clipped into its interval, inside [0, 1]
+    weights = np.array([1.25] * 9 + [0.25])
+    hits = np.ones(10, dtype=bool)
+    p, low, high = weighted_interval(weights, hits)
+    assert np.mean(weights) > 1 and 0.0 <= low <= p <= high <= 1.0 and p == 1.0
+    p, low, high = weighted_interval(np.full(10, 1.5), hits)  # no spread: low would be 1.5 too
+    assert (p, low, high) == (1.0, 1.0, 1.0)
+    assert weighted_interval(np.array([0.5, 1.5]), np.array([True, False]))[0] == 0.25
 
 
 def test_a_killed_certification_resumes_to_the_same_bytes(grid, tmp_path):

@@ -47,7 +47,10 @@ def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
 
 
 def weighted_interval(weights: np.ndarray, hits: np.ndarray, alpha: float = DEFENSIVE) -> tuple[float, float, float]:
-    """(p, low, high) from importance weights and violation indicators of i.i.d. proposal draws."""
+    """(p, low, high) from importance weights and violation indicators of i.i.d. proposal draws.
+
+    The weighted mean is unbiased but can exceed 1 where nearly every start fails (a π_old that
+    leaves the path everywhere gave 1.0104); p is reported clipped to the interval, a probability."""
     n = len(weights)
     if n == 0:
         return 0.0, 0.0, 1.0
@@ -56,7 +59,8 @@ def weighted_interval(weights: np.ndarray, hits: np.ndarray, alpha: float = DEFE
     if not hits.any():
         return 0.0, 0.0, min(1.0, -math.log(0.05) / (alpha * n))
     se = float(f.std(ddof=1) / math.sqrt(n)) if n > 1 else p
-    return p, max(0.0, p - Z95 * se), min(1.0, p + Z95 * se)
+    low, high = min(max(0.0, p - Z95 * se), 1.0), min(1.0, p + Z95 * se)
+    return min(max(p, low), high), low, high
 
 
 @dataclass(frozen=True)

@@ -237,8 +237,8 @@ def plot_certificate(certificate: dict, path: Path) -> Path | None:
         if not cert:
             continue
         y = np.arange(len(names)) + (0.15 if k == 0 else -0.15)
-        p = np.array([cert[n]["p"] for n in names])
         lo, hi = np.array([cert[n]["low"] for n in names]), np.array([cert[n]["high"] for n in names])
+        p = np.clip([cert[n]["p"] for n in names], lo, hi)  # stores before the estimate was clipped: p up to 1.01
         ax.errorbar(p, y, xerr=[p - lo, hi - p], fmt="o", color=colour, capsize=3,
                     label=f"π_{policy} ({cert[names[0]]['method']}, {cert[names[0]]['rollouts']} rollouts)")
     ax.set_yticks(np.arange(len(names)), [certificate_row_name(n) for n in names])
