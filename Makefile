@@ -34,11 +34,13 @@ demo: $(STAMP)
 paper-baselines: demo
 	$(VENV)/bin/marlrefine baselines runs/demo/cacc
 
-# Table 1 and Fig. 5 over 3 seeds on CACC and the grid world (docs/paper-tables.md; 27 min 19 s
+# Table 1 and Fig. 5 over 3 seeds on CACC, CACC's three-spec π_old (configs/cacc_three.toml; its
+# sweep 9 min 5 s with --backend ray --workers 2 at 7cc69d1, 2026-12-24) and the grid world (docs/paper-tables.md; 27 min 19 s
 # from a fresh clone at ad9d7fd, 18 and 9 min, with other jobs on the second core, 2026-12-18;
 # the CACC sweep alone 9 min 58 s at 648f2f5, 2026-12-24, a multiwalker run beside it)
 paper-tables: $(STAMP)
 	$(VENV)/bin/marlrefine sweep configs/cacc.toml --refine --baselines --seeds 3 --out runs/sweep_cacc_paper
+	$(VENV)/bin/marlrefine sweep configs/cacc_three.toml --refine --baselines --seeds 3 --out runs/sweep_cacc_three_paper
 	$(VENV)/bin/marlrefine sweep configs/gridworld.toml --refine --baselines --seeds 3 --out runs/sweep_gw_paper
 
 demo-gridworld: $(STAMP)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from marlrefine.builders import specs_from
+from marlrefine.builders import env_from, specs_from
 from marlrefine.config import load_config
 from marlrefine.envs import EnvError, make_env
 from marlrefine.envs.cacc import (
@@ -21,6 +21,8 @@ from marlrefine.envs.cacc import (
     bicycle_step,
     make_path,
 )
+from marlrefine.rl.checkpoint import load_checkpoint
+from marlrefine.rl.evaluate import rollout_outcomes
 
 
 def test_bicycle_step_matches_hand_computation():
@@ -215,3 +217,26 @@ def test_bad_reward_weights_are_refused_in_one_line():
                              ({"speed_weight": float("nan")}, "option 'speed_weight' must be a finite number")):
         with pytest.raises(EnvError, match=message):
             make_env("cacc", 1, **options)
+
+
+def test_the_three_spec_policy_fails_each_spec_where_its_campaign_did():
+    """policies/cacc_three (configs/cacc_three.toml) leaves the path from every start it does not
+    collide from, stops a car from some and collides in the close-and-fast corner; the shipped
+    policies/cacc fails only there."""
+    cfg = load_config("configs/cacc_three.toml")
+    names = ("mid_offset", "rear_offset", "mid_speed", "rear_speed")
+    starts = np.array([[4.98, 2.62, 0.99, -0.17],  # seed 0's lowest collision counterexample (rounded)
+                       [3.05, 2.73, -0.76, 0.18],  # its lowest `moving` one: a car stops at step ~219
+                       [2.5, 1.5, 0.0, 0.0]])  # the box's centre
+    violated = {}
+    for policy_dir in ("policies/cacc_three", "policies/cacc"):
+        env = env_from(cfg, len(starts))
+        assert env.param_space.names == names
+        policy = load_checkpoint(policy_dir)[0]
+        out = rollout_outcomes(env, policy, specs_from(cfg), starts, np.zeros(len(starts), dtype=np.int64))
+        violated[policy_dir] = {name: o.violated.tolist() for name, o in out.specs.items()}
+    # the collision (step 7) ends its episode before the path is left (steps 112-130)
+    assert violated["policies/cacc_three"] == {"path": [False, True, True], "collision": [True, False, False],
+                                               "moving": [False, True, False]}
+    assert violated["policies/cacc"] == {"path": [False] * 3, "collision": [True, False, False],
+                                         "moving": [False] * 3}
