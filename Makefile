@@ -35,7 +35,7 @@ paper-baselines: demo
 	$(VENV)/bin/marlrefine baselines runs/demo/cacc
 
 # Table 1 and Fig. 5 over 3 seeds on CACC, CACC's three-spec π_old (configs/cacc_three.toml; its
-# sweep 9 min 5 s with --backend ray --workers 2 at 7cc69d1, 2026-12-24) and the grid world (docs/paper-tables.md; 27 min 19 s
+# sweep 13 min 34 s as written, another sweep on the second core, at 82688dd, 2026-12-24) and the grid world (docs/paper-tables.md; 27 min 19 s
 # from a fresh clone at ad9d7fd, 18 and 9 min, with other jobs on the second core, 2026-12-18;
 # the CACC sweep alone 9 min 58 s at 648f2f5, 2026-12-24, a multiwalker run beside it)
 paper-tables: $(STAMP)
