@@ -107,9 +107,11 @@ def main() -> None:
 
 
 def falsifier(method: str, space, seed: int, f):
-    if method == "bo-fast":
-        return make_falsifier("bo", space, seed, **{**f.bo_options(), "acquisition": "fast"})
-    return make_falsifier(method, space, seed, **(f.bo_options() if method == "bo" else {}))
+    """``bo``: the joint q-batch log-EI (``qlogei``); ``bo-fast``: the ``fast`` acquisition."""
+    if method in ("bo", "bo-fast"):
+        return make_falsifier("bo", space, seed, **{**f.bo_options(),
+                                                    "acquisition": "fast" if method == "bo-fast" else "qlogei"})
+    return make_falsifier(method, space, seed)
 
 
 if __name__ == "__main__":

@@ -182,11 +182,21 @@ def test_both_bo_acquisitions_beat_random_are_seeded_and_keep_their_batch_apart(
         assert f._hypers is not None  # the next fit starts from these
 
 
-def test_bo_acquisition_is_validated_and_stays_out_of_old_store_identities(shipped):
+def test_the_configured_acquisition_is_the_one_bo_runs_and_qlogei_stays_out_of_store_identities(tmp_path, shipped):
+    from marlrefine.falsification import open_campaign
+
     _, cfg = shipped
-    # "qlogei", the default until the option's default became "fast", stays out: its stores resume
-    assert "acquisition" not in with_falsify(cfg, acquisition="qlogei").falsify.bo_options()
-    assert with_falsify(cfg, acquisition="fast").falsify.bo_options()["acquisition"] == "fast"
+    space = env_from(cfg, 1).param_space
+    identity = {"method": "bo", "seed": 0, "batch": 4, "deterministic": True, "policy": "p", "env": {"id": "grid"}}
+    (tmp_path / "falsify").mkdir()
+    for acquisition in ("qlogei", "fast"):
+        options = with_falsify(cfg, acquisition=acquisition).falsify.bo_options()
+        campaign = open_campaign(specs_from(cfg)[0], space, tmp_path / acquisition, identity, 8, options)
+        assert campaign.falsifier.acquisition == acquisition  # "qlogei" once ran "fast", the falsifier's default
+        header = json.loads((tmp_path / acquisition / "falsify" / f"{campaign.spec.name}.jsonl").read_text()
+                            .splitlines()[0])
+        # "qlogei", the only acquisition before the option existed, stays out: those stores resume
+        assert ("acquisition" in json.dumps(header)) == (acquisition == "fast")
     from marlrefine.config import FalsifyConfig
 
     assert FalsifyConfig().acquisition == "fast"  # the default

@@ -94,13 +94,10 @@ class FalsifyConfig:
                             "candidates": Range(1, 1_000_000), "exclusion_radius": FRACTION, "mc_samples": SIZE})
 
     def bo_options(self) -> dict:
-        """The BO falsifier's options (part of a store's identity; the default acquisition is left
-        out so that stores made before the option existed still resume)."""
-        opts: dict[str, Any] = {"initial": self.initial, "candidates": self.candidates,
-                "exclusion_radius": self.exclusion_radius, "mc_samples": self.mc_samples}
-        if self.acquisition != "qlogei":
-            opts["acquisition"] = self.acquisition
-        return opts
+        """The BO falsifier's options, the acquisition included (a store names them without
+        ``"qlogei"``: :func:`marlrefine.falsification.stored_bo_options`)."""
+        return {"initial": self.initial, "candidates": self.candidates, "exclusion_radius": self.exclusion_radius,
+                "mc_samples": self.mc_samples, "acquisition": self.acquisition}
 
 
 def _refine_ppo() -> PPOConfig:

@@ -65,6 +65,12 @@ def falsify_policy(cfg: Config, policy: Policy, run: str | Path, spec_names: Seq
         return _falsify_locked(cfg, policy, run, specs, progress, plots)
 
 
+def stored_bo_options(bo_options: dict[str, Any]) -> dict[str, Any]:
+    """BO's options as a store's identity names them: ``"qlogei"``, the only acquisition before the
+    option existed, is left out, so that the stores made then still resume."""
+    return {k: v for k, v in bo_options.items() if not (k == "acquisition" and v == "qlogei")}
+
+
 def open_campaign(spec: Spec, space: ParamSpace, run: Path, identity: dict[str, Any], budget: int,
                   bo_options: dict[str, Any]) -> Campaign:
     """The resumable campaign of ``spec`` in ``run/falsify/<spec>.jsonl``: ``identity`` (method,
@@ -73,7 +79,7 @@ def open_campaign(spec: Spec, space: ParamSpace, run: Path, identity: dict[str, 
     method, seed, batch = identity["method"], identity["seed"], identity["batch"]
     store = EvaluationStore(run / "falsify" / f"{spec.name}.jsonl",
                             {"spec": spec.name, "scope": spec.scope, "formula": spec.formula, **identity,
-                             **({"bo": bo_options} if method == "bo" else {})})
+                             **({"bo": stored_bo_options(bo_options)} if method == "bo" else {})})
     options = {**bo_options, "composition": spec.gp_tree} if method == "bo" else {}
     return Campaign(spec, make_falsifier(method, space, seed, **options), store, budget, batch, seed)
 
