@@ -5,8 +5,8 @@ recall of the exact counterexample set (distinct counterexamples found /
 all counterexamples, from evaluating every start), falsification rate
 (campaigns with at least one counterexample), mean and median evaluations to
 the first counterexample; then the time of one BO step (GP fit + acquisition)
-at 50, 100 and 200 observations. ``bo`` is the default acquisition (joint q-batch log-EI),
-``bo-fast`` is ``[falsify] acquisition = "fast"`` (warm-started per-conjunct GPs, per-candidate
+at 50, 100 and 200 observations. ``bo`` is ``[falsify] acquisition = "qlogei"`` (joint q-batch log-EI),
+``bo-fast`` is ``acquisition = "fast"``, the default (warm-started per-conjunct GPs, per-candidate
 log-EI, greedy batch). torch runs on one thread, as the CLI does.
 
 Usage: python benchmarks/falsification.py [--seeds 10] [--budget 100] [--batch 8]
