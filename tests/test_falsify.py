@@ -186,17 +186,17 @@ def test_the_configured_acquisition_is_the_one_bo_runs_and_qlogei_stays_out_of_s
     from marlrefine.falsification import open_campaign
 
     _, cfg = shipped
-    space = env_from(cfg, 1).param_space
+    env = env_from(cfg, 1)
     identity = {"method": "bo", "seed": 0, "batch": 4, "deterministic": True, "policy": "p", "env": {"id": "grid"}}
-    (tmp_path / "falsify").mkdir()
     for acquisition in ("qlogei", "fast"):
         options = with_falsify(cfg, acquisition=acquisition).falsify.bo_options()
-        campaign = open_campaign(specs_from(cfg)[0], space, tmp_path / acquisition, identity, 8, options)
+        campaign = open_campaign(specs_from(cfg)[0], env.param_space, tmp_path / acquisition, identity, 8, options)
         assert campaign.falsifier.acquisition == acquisition  # "qlogei" once ran "fast", the falsifier's default
         header = json.loads((tmp_path / acquisition / "falsify" / f"{campaign.spec.name}.jsonl").read_text()
                             .splitlines()[0])
         # "qlogei", the only acquisition before the option existed, stays out: those stores resume
-        assert ("acquisition" in json.dumps(header)) == (acquisition == "fast")
+        assert header["identity"]["bo"].get("acquisition") == (None if acquisition == "qlogei" else "fast")
+    env.close()
     from marlrefine.config import FalsifyConfig
 
     assert FalsifyConfig().acquisition == "fast"  # the default
