@@ -228,13 +228,14 @@ def test_the_three_spec_policy_fails_each_spec_where_its_campaign_did():
     starts = np.array([[4.98, 2.62, 0.99, -0.17],  # seed 0's lowest collision counterexample (rounded)
                        [3.05, 2.73, -0.76, 0.18],  # its lowest `moving` one: a car stops at step ~219
                        [2.5, 1.5, 0.0, 0.0]])  # the box's centre
+    env = env_from(cfg, len(starts))
+    assert env.param_space.names == names
     violated = {}
     for policy_dir in ("policies/cacc_three", "policies/cacc"):
-        env = env_from(cfg, len(starts))
-        assert env.param_space.names == names
         policy = load_checkpoint(policy_dir)[0]
         out = rollout_outcomes(env, policy, specs_from(cfg), starts, np.zeros(len(starts), dtype=np.int64))
         violated[policy_dir] = {name: o.violated.tolist() for name, o in out.specs.items()}
+    env.close()
     # the collision (step 7) ends its episode before the path is left (steps 112-130)
     assert violated["policies/cacc_three"] == {"path": [False, True, True], "collision": [True, False, False],
                                                "moving": [False, True, False]}

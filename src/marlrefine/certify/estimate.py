@@ -59,8 +59,8 @@ def weighted_interval(weights: np.ndarray, hits: np.ndarray, alpha: float = DEFE
     if not hits.any():
         return 0.0, 0.0, min(1.0, -math.log(0.05) / (alpha * n))
     se = float(f.std(ddof=1) / math.sqrt(n)) if n > 1 else p
-    low, high = min(max(0.0, p - Z95 * se), 1.0), min(1.0, p + Z95 * se)
-    return min(max(p, low), high), low, high
+    low, high = np.clip([p - Z95 * se, p + Z95 * se], 0.0, 1.0)
+    return float(np.clip(p, low, high)), float(low), float(high)
 
 
 @dataclass(frozen=True)
